@@ -1,0 +1,210 @@
+"""Configuration of the BEV-injection connector."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from transformers import PretrainedConfig
+
+TEMPORAL_WINDOWS = ("causal", "symmetric")
+MODALITIES = ("camera+lidar", "camera", "lidar")
+
+
+class BevConnectorConfig(PretrainedConfig):
+    r"""Configuration of [`BevInjectionConnector`], the only trained part of a BEV-injected LLM.
+
+    The connector reads per-agent BEV feature maps produced by a frozen BEV encoder, fuses them over time and
+    across agents in the ego frame, distils them into a few instruction-aware tokens and projects those tokens to
+    the hidden size of a frozen LLM. Every ablation and ego-only baseline of the paper is a configuration.
+
+    Args:
+        bev_channels (`int`, defaults to 32):
+            Channels `C` of one agent's BEV feature map `[C, H, W]` (the frozen encoder's output).
+        bev_height (`int`, defaults to 64):
+            Rows `H` of the BEV map. Row 0 is the far front (`x = +bev_range_m`), see `bev_connector.geometry`.
+        bev_width (`int`, defaults to 64):
+            Columns `W` of the BEV map. Column 0 is the far left (`y = +bev_range_m`).
+        bev_range_m (`float`, defaults to 64.0):
+            Half extent of the square, agent-centred BEV grid in metres: it covers `x, y` in `[-r, r]`.
+            The cell size is `2 * bev_range_m / bev_height` (2 m by default).
+        num_frames (`int`, defaults to 3):
+            Frames `T` in the temporal window (the paper uses three key frames).
+        temporal_window (`str`, defaults to `"causal"`):
+            `"causal"`: frames `t-T+1 .. t` (the last frame is the current one). `"symmetric"`: the paper's window
+            `t-Δ .. t+Δ` with `T = 2Δ+1`; it uses future frames and therefore leaks the answer to blockage
+            prediction. The current frame is the last one (causal) or the middle one (symmetric).
+        max_agents (`int`, defaults to 6):
+            Agents `A` per sample: the ego (index 0) and up to `A-1` helpers.
+        aggregator_channels (`int`, defaults to 64):
+            Output channels of the Conv3x3 that fuses the concatenated agent maps (BEVFusion's ConvFuser shape).
+        bev_patch_size (`int`, defaults to 2):
+            The aggregated map is cut into `p x p` patches before the Q-Former cross-attends to it, so the
+            Q-Former sees `(H/p) * (W/p)` BEV tokens.
+        temporal_num_heads (`int`, defaults to 4):
+            Heads of the temporal self-attention; must divide `bev_channels`.
+        num_query_tokens (`int`, defaults to 16):
+            Learned queries `N_q` of the Q-Former: the number of BEV tokens `F_bev` injected into the LLM.
+        qformer_hidden_size (`int`, defaults to 256):
+            Hidden size of the Q-Former and of the ego cross-attention.
+        qformer_num_hidden_layers (`int`, defaults to 2):
+            Layers of the Q-Former.
+        qformer_num_attention_heads (`int`, defaults to 4):
+            Attention heads of the Q-Former and of the ego cross-attention.
+        qformer_intermediate_size (`int`, defaults to 512):
+            Feed-forward size of the Q-Former.
+        qformer_cross_attention_frequency (`int`, defaults to 1):
+            Every this many Q-Former layers cross-attend to the BEV tokens.
+        max_instruction_tokens (`int`, defaults to 128):
+            Length of the Q-Former's position table; a longer instruction is rejected with a `ValueError`.
+        ego_token_grid (`int`, defaults to 4):
+            The ego BEV map is pooled to a `g x g` grid: `g*g` ego tokens `F_ego`.
+        llm_hidden_size (`int`, defaults to 4096):
+            Hidden size of the frozen LLM the tokens are injected into (4096 for Llama-3.2-11B-Vision's text
+            model). `attach()` sets it from the backbone.
+        backbone_name_or_path (`str`, *optional*):
+            The backbone this connector was trained on, recorded for the model card and reloading.
+        use_temporal_fusion (`bool`, defaults to `True`):
+            Temporal self-attention over the window. Off: only the current frame of each agent is used.
+        use_multi_agent_warp (`bool`, defaults to `True`):
+            Warp helper maps into the ego frame from the poses. Off: helper maps are concatenated in their own
+            frames (the paper's "w/o multi-agent warp" ablation).
+        use_helpers (`bool`, defaults to `True`):
+            Use helper agents at all. Off: the ego-only baseline.
+        use_qformer (`bool`, defaults to `True`):
+            Instruction-aware Q-Former. Off: the aggregated map is pooled to `num_query_tokens` cells and
+            projected (the paper's "w/o Q-Former" ablation); the instruction does not shape the BEV tokens.
+        use_ego_cross_attention (`bool`, defaults to `True`):
+            `F'_ego = F_ego + CrossAttn(F_ego, F_bev)`. Off: `F'_ego = F_ego`.
+        modality (`str`, defaults to `"camera+lidar"`):
+            Which sensors the frozen encoder used for the BEV features this connector reads: `"camera+lidar"`,
+            `"camera"` or `"lidar"`. Recorded so that features and connector match.
+        dropout (`float`, defaults to 0.0):
+            Dropout in the connector's attention blocks.
+        initializer_range (`float`, defaults to 0.02):
+            Standard deviation of the normal initialisation of linear and embedding weights.
+    """
+
+    model_type = "bev_connector"
+
+    def __init__(
+        self,
+        bev_channels: int = 32,
+        bev_height: int = 64,
+        bev_width: int = 64,
+        bev_range_m: float = 64.0,
+        num_frames: int = 3,
+        temporal_window: str = "causal",
+        max_agents: int = 6,
+        aggregator_channels: int = 64,
+        bev_patch_size: int = 2,
+        temporal_num_heads: int = 4,
+        num_query_tokens: int = 16,
+        qformer_hidden_size: int = 256,
+        qformer_num_hidden_layers: int = 2,
+        qformer_num_attention_heads: int = 4,
+        qformer_intermediate_size: int = 512,
+        qformer_cross_attention_frequency: int = 1,
+        max_instruction_tokens: int = 128,
+        ego_token_grid: int = 4,
+        llm_hidden_size: int = 4096,
+        backbone_name_or_path: str | None = None,
+        use_temporal_fusion: bool = True,
+        use_multi_agent_warp: bool = True,
+        use_helpers: bool = True,
+        use_qformer: bool = True,
+        use_ego_cross_attention: bool = True,
+        modality: str = "camera+lidar",
+        dropout: float = 0.0,
+        initializer_range: float = 0.02,
+        **kwargs: Any,
+    ) -> None:
+        self.bev_channels = bev_channels
+        self.bev_height = bev_height
+        self.bev_width = bev_width
+        self.bev_range_m = float(bev_range_m)
+        self.num_frames = num_frames
+        self.temporal_window = temporal_window
+        self.max_agents = max_agents
+        self.aggregator_channels = aggregator_channels
+        self.bev_patch_size = bev_patch_size
+        self.temporal_num_heads = temporal_num_heads
+        self.num_query_tokens = num_query_tokens
+        self.qformer_hidden_size = qformer_hidden_size
+        self.qformer_num_hidden_layers = qformer_num_hidden_layers
+        self.qformer_num_attention_heads = qformer_num_attention_heads
+        self.qformer_intermediate_size = qformer_intermediate_size
+        self.qformer_cross_attention_frequency = qformer_cross_attention_frequency
+        self.max_instruction_tokens = max_instruction_tokens
+        self.ego_token_grid = ego_token_grid
+        self.llm_hidden_size = llm_hidden_size
+        self.backbone_name_or_path = backbone_name_or_path
+        self.use_temporal_fusion = use_temporal_fusion
+        self.use_multi_agent_warp = use_multi_agent_warp
+        self.use_helpers = use_helpers
+        self.use_qformer = use_qformer
+        self.use_ego_cross_attention = use_ego_cross_attention
+        self.modality = modality
+        self.dropout = dropout
+        self.initializer_range = initializer_range
+        super().__init__(**kwargs)
+        self.validate()
+
+    @property
+    def bev_resolution_m(self) -> float:
+        """Cell size of the BEV grid in metres."""
+        return 2.0 * self.bev_range_m / self.bev_height
+
+    @property
+    def current_frame_index(self) -> int:
+        """Index of frame `t` inside the window: the last (causal) or the middle one (symmetric)."""
+        return self.num_frames - 1 if self.temporal_window == "causal" else self.num_frames // 2
+
+    @property
+    def num_injected_tokens(self) -> int:
+        """Tokens the connector injects into the LLM: `g*g` ego tokens + `N_q` BEV tokens."""
+        return self.ego_token_grid**2 + self.num_query_tokens
+
+    def validate(self) -> None:
+        """Raise a `ValueError` naming the first field whose value cannot work."""
+        positive = [
+            "bev_channels", "bev_height", "bev_width", "num_frames", "max_agents", "aggregator_channels",
+            "bev_patch_size", "temporal_num_heads", "num_query_tokens", "qformer_hidden_size",
+            "qformer_num_hidden_layers", "qformer_num_attention_heads", "qformer_intermediate_size",
+            "qformer_cross_attention_frequency", "max_instruction_tokens", "ego_token_grid", "llm_hidden_size",
+        ]  # fmt: skip
+        for name in positive:
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
+                raise ValueError(f"BevConnectorConfig.{name} must be a positive integer, got {value!r}")
+        if not self.bev_range_m > 0:
+            raise ValueError(f"BevConnectorConfig.bev_range_m must be > 0 metres, got {self.bev_range_m!r}")
+        if self.bev_height != self.bev_width:
+            raise ValueError(
+                f"BevConnectorConfig needs a square BEV grid: bev_height={self.bev_height}, bev_width={self.bev_width}"
+            )
+        if self.temporal_window not in TEMPORAL_WINDOWS:
+            raise ValueError(
+                f"BevConnectorConfig.temporal_window must be one of {TEMPORAL_WINDOWS}, got {self.temporal_window!r}"
+            )
+        if self.temporal_window == "symmetric" and self.num_frames % 2 == 0:
+            raise ValueError(
+                f"BevConnectorConfig.num_frames must be odd (2Δ+1) for the symmetric window, got {self.num_frames}"
+            )
+        if self.modality not in MODALITIES:
+            raise ValueError(f"BevConnectorConfig.modality must be one of {MODALITIES}, got {self.modality!r}")
+        if self.bev_channels % self.temporal_num_heads:
+            raise ValueError(
+                f"BevConnectorConfig.temporal_num_heads={self.temporal_num_heads} must divide "
+                f"bev_channels={self.bev_channels}"
+            )
+        if self.qformer_hidden_size % self.qformer_num_attention_heads:
+            raise ValueError(
+                f"BevConnectorConfig.qformer_num_attention_heads={self.qformer_num_attention_heads} must divide "
+                f"qformer_hidden_size={self.qformer_hidden_size}"
+            )
+        if self.bev_height % self.bev_patch_size:
+            raise ValueError(
+                f"BevConnectorConfig.bev_patch_size={self.bev_patch_size} must divide bev_height={self.bev_height}"
+            )
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"BevConnectorConfig.dropout must be in [0, 1), got {self.dropout!r}")
