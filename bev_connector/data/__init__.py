@@ -1,0 +1,1 @@
+"""Dataset loading, task templates and batch collation."""

@@ -1,0 +1,1 @@
+"""Frozen BEVFusion-style BEV encoder and its feature cache."""

@@ -1,0 +1,1 @@
+"""Metrics, answer scoring, baselines and the paper's experiments."""

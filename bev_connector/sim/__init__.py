@@ -1,0 +1,1 @@
+"""Embedded V2I co-simulator: procedural town, traffic, Sionna RT radio, Mitsuba LiDAR and cameras."""
