@@ -1,0 +1,285 @@
+"""The paper's classification metrics, their bootstrap confidence intervals and a per-weather breakdown.
+
+All three tasks are binary (label 1 = LoS / available / will be blocked). A prediction is `0`, `1` or `None`
+(the answer could not be decoded). `None` always counts as wrong: it lowers accuracy, and for the F1 of class `c`
+it is a false negative when the truth is `c` and never a false positive (the model did not claim `c`).
+
+Which figure the paper reports per task (DESIGN.md §5, Table I):
+
+- LoS/NLoS: accuracy and macro-F1 (mean of the F1 of class 1 and of class 0);
+- availability: accuracy and F1 of the positive class ("available");
+- blockage: accuracy, precision and recall of the positive class ("will be blocked");
+- the overall figure: the macro-average of the three accuracies.
+
+Confidence intervals come from a percentile bootstrap that resamples **whole episodes** with replacement
+(a cluster bootstrap): the samples of one episode share a town, its traffic and consecutive frames, so they are
+strongly correlated, and resampling single samples would give intervals that are too narrow. The same episode
+draw is used for every task, so the interval of the macro-average keeps the correlation between tasks.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+TASKS = ("los", "availability", "blockage")
+METRIC_NAMES = ("accuracy", "macro_f1", "f1", "precision", "recall")
+# The figures Table I shows per task, in the paper's order.
+PAPER_TASK_METRICS: dict[str, tuple[str, ...]] = {
+    "los": ("accuracy", "macro_f1"),
+    "availability": ("accuracy", "f1"),
+    "blockage": ("accuracy", "precision", "recall"),
+}
+
+
+@dataclass(frozen=True)
+class EvalRecord:
+    """One answered test sample.
+
+    Args:
+        sample_id: `"{episode_id}/{frame_index}/{task}/{template}"`.
+        episode_id: episode the sample comes from (the bootstrap's resampling unit).
+        task: `los`, `availability` or `blockage`.
+        weather: `noon`, `night` or `rain`.
+        label: the truth, 0 or 1.
+        prediction: the decoded answer, 0, 1 or `None` when it could not be decoded.
+    """
+
+    sample_id: str
+    episode_id: int
+    task: str
+    weather: str
+    label: int
+    prediction: int | None
+
+
+def _as_labels(values: Sequence[int], name: str) -> np.ndarray:
+    array = np.asarray(values)
+    if array.ndim != 1:
+        raise ValueError(f"{name} must be a 1-D sequence of 0/1 labels, got shape {array.shape}")
+    if array.size and not np.isin(array, (0, 1)).all():
+        raise ValueError(f"{name} must hold only 0 and 1, got values {sorted(set(array.tolist()))}")
+    return array.astype(np.int64)
+
+
+def _as_predictions(values: Sequence[int | None], size: int) -> np.ndarray:
+    """Predictions as int64 with -1 standing for an undecoded answer (`None`)."""
+    if len(values) != size:
+        raise ValueError(
+            f"predictions must have one entry per label: {len(values)} predictions, {size} labels"
+        )
+    array = np.asarray([-1 if value is None else value for value in values], dtype=np.int64)
+    if array.size and not np.isin(array, (-1, 0, 1)).all():
+        raise ValueError(f"predictions must be 0, 1 or None, got values {sorted(set(array.tolist()))}")
+    return array
+
+
+def _safe_ratio(numerator: float, denominator: float) -> float:
+    # 0/0 -> 0.0, the convention of scikit-learn's zero_division=0: a class never predicted has precision 0.
+    return float(numerator) / float(denominator) if denominator else 0.0
+
+
+def _class_f1(labels: np.ndarray, predictions: np.ndarray, positive: int) -> tuple[float, float, float]:
+    """Precision, recall and F1 of class `positive`."""
+    true_positive = float(np.sum((predictions == positive) & (labels == positive)))
+    false_positive = float(np.sum((predictions == positive) & (labels != positive)))
+    false_negative = float(np.sum((predictions != positive) & (labels == positive)))
+    precision = _safe_ratio(true_positive, true_positive + false_positive)
+    recall = _safe_ratio(true_positive, true_positive + false_negative)
+    f1 = _safe_ratio(2 * true_positive, 2 * true_positive + false_positive + false_negative)
+    return precision, recall, f1
+
+
+def binary_metrics(labels: Sequence[int], predictions: Sequence[int | None]) -> dict[str, float]:
+    """Accuracy, macro-F1, and precision / recall / F1 of the positive class (label 1).
+
+    Args:
+        labels: `[N]` truths in {0, 1}.
+        predictions: `[N]` predictions in {0, 1, None}; `None` is always wrong (see the module docstring).
+
+    Returns:
+        `accuracy`, `macro_f1`, `f1`, `precision`, `recall` as fractions in [0, 1] (NaN for an empty input),
+        plus `support` (N), `positives` (truths equal to 1) and `undecoded` (predictions equal to None).
+    """
+    truth = _as_labels(labels, "labels")
+    return _binary_metrics_arrays(truth, _as_predictions(predictions, truth.size))
+
+
+def _binary_metrics_arrays(truth: np.ndarray, predicted: np.ndarray) -> dict[str, float]:
+    """`binary_metrics` on validated int64 arrays, -1 standing for `None`."""
+    if truth.size == 0:
+        nan = math.nan
+        return dict(
+            accuracy=nan, macro_f1=nan, f1=nan, precision=nan, recall=nan, support=0, positives=0, undecoded=0
+        )
+    precision, recall, f1 = _class_f1(truth, predicted, positive=1)
+    _, _, f1_negative = _class_f1(truth, predicted, positive=0)
+    return dict(
+        accuracy=float(np.mean(predicted == truth)),
+        macro_f1=(f1 + f1_negative) / 2.0,
+        f1=f1,
+        precision=precision,
+        recall=recall,
+        support=int(truth.size),
+        positives=int(truth.sum()),
+        undecoded=int(np.sum(predicted == -1)),
+    )
+
+
+def _record_arrays(records: Sequence[EvalRecord]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`(task index [N], labels [N], predictions [N] with -1 for None)`, validated."""
+    for record in records:
+        if record.task not in TASKS:
+            raise ValueError(
+                f"EvalRecord.task must be one of {TASKS}, got {record.task!r} ({record.sample_id})"
+            )
+    tasks = np.asarray([TASKS.index(record.task) for record in records], dtype=np.int64)
+    labels = _as_labels([record.label for record in records], "EvalRecord.label")
+    predictions = _as_predictions([record.prediction for record in records], labels.size)
+    return tasks, labels, predictions
+
+
+def _metrics_from_arrays(tasks: np.ndarray, labels: np.ndarray, predictions: np.ndarray) -> dict:
+    result: dict[str, dict[str, float]] = {}
+    for task_index, task in enumerate(TASKS):
+        mask = tasks == task_index
+        if mask.any():
+            result[task] = _binary_metrics_arrays(labels[mask], predictions[mask])
+    result["overall"] = {"macro_accuracy": macro_accuracy(result), "support": int(labels.size)}
+    return result
+
+
+def metrics_by_task(records: Sequence[EvalRecord]) -> dict[str, dict[str, float]]:
+    """`binary_metrics` per task present in `records`, plus `macro_accuracy` under the key `"overall"`.
+
+    `overall["macro_accuracy"]` is the unweighted mean of the task accuracies (the paper's "macro-average"); it is
+    NaN unless all three tasks are present, so a missing task cannot pass unnoticed.
+    """
+    return _metrics_from_arrays(*_record_arrays(records))
+
+
+def macro_accuracy(per_task: Mapping[str, Mapping[str, float]]) -> float:
+    """Unweighted mean of the accuracies of the three tasks; NaN when a task is missing or empty."""
+    values = [per_task[task]["accuracy"] for task in TASKS if task in per_task]
+    if len(values) != len(TASKS) or any(math.isnan(value) for value in values):
+        return math.nan
+    return float(np.mean(values))
+
+
+def bootstrap_intervals(
+    records: Sequence[EvalRecord],
+    num_resamples: int = 1000,
+    confidence: float = 0.95,
+    seed: int = 0,
+    unit: str = "episode",
+) -> dict[str, dict[str, tuple[float, float]]]:
+    """Percentile-bootstrap confidence intervals of every figure `metrics_by_task` returns.
+
+    Args:
+        records: the answered test samples.
+        num_resamples: bootstrap replicates.
+        confidence: two-sided level of the interval, e.g. 0.95.
+        seed: seed of the resampling (`numpy.random.default_rng`), so intervals repeat exactly.
+        unit: `"episode"` resamples whole episodes (the default, honest when samples of an episode correlate);
+            `"sample"` resamples single samples.
+
+    Returns:
+        `{task or "overall": {metric: (low, high)}}` for the same keys as `metrics_by_task`, `support` excluded.
+        Replicates where a figure is undefined (NaN, e.g. a task absent from the drawn episodes) are dropped.
+    """
+    if unit not in ("episode", "sample"):
+        raise ValueError(f"bootstrap unit must be 'episode' or 'sample', got {unit!r}")
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence!r}")
+    if num_resamples <= 0:
+        raise ValueError(f"num_resamples must be a positive integer, got {num_resamples!r}")
+    tasks, labels, predictions = _record_arrays(records)
+    if unit == "episode":
+        episodes = np.asarray([int(record.episode_id) for record in records], dtype=np.int64)
+        groups = [np.flatnonzero(episodes == episode) for episode in np.unique(episodes)]
+    else:
+        groups = [np.asarray([index]) for index in range(len(records))]
+    if not groups:
+        return {}
+    rng = np.random.default_rng(seed)
+    replicates: dict[str, dict[str, list[float]]] = {}
+    for _ in range(num_resamples):
+        drawn = rng.integers(0, len(groups), size=len(groups))
+        index = np.concatenate([groups[group] for group in drawn])
+        for key, figures in _metrics_from_arrays(tasks[index], labels[index], predictions[index]).items():
+            for metric, value in figures.items():
+                if metric in ("support", "positives", "undecoded"):
+                    continue
+                replicates.setdefault(key, {}).setdefault(metric, []).append(float(value))
+    tail = (1.0 - confidence) / 2.0 * 100.0
+    intervals: dict[str, dict[str, tuple[float, float]]] = {}
+    for key, figures in replicates.items():
+        for metric, values in figures.items():
+            finite = np.asarray([value for value in values if not math.isnan(value)])
+            if finite.size == 0:
+                bounds = (math.nan, math.nan)
+            else:
+                bounds = (float(np.percentile(finite, tail)), float(np.percentile(finite, 100.0 - tail)))
+            intervals.setdefault(key, {})[metric] = bounds
+    return intervals
+
+
+def breakdown(
+    records: Sequence[EvalRecord], key: Callable[[EvalRecord], str]
+) -> dict[str, dict[str, dict[str, float]]]:
+    """`metrics_by_task` of each group of records sharing `key(record)` (e.g. the weather)."""
+    groups: dict[str, list[EvalRecord]] = {}
+    for record in records:
+        groups.setdefault(key(record), []).append(record)
+    return {name: metrics_by_task(group) for name, group in sorted(groups.items())}
+
+
+def evaluate_records(
+    records: Sequence[EvalRecord],
+    num_resamples: int = 1000,
+    confidence: float = 0.95,
+    seed: int = 0,
+    unit: str = "episode",
+) -> dict:
+    """Everything reported about one system's answers, as a JSON-ready dict.
+
+    Returns:
+        `{"metrics": metrics_by_task, "intervals": bootstrap_intervals (as [low, high] lists),
+        "by_weather": breakdown by weather, "bootstrap": {unit, num_resamples, confidence, seed},
+        "num_samples": N, "num_episodes": E}`.
+    """
+    intervals = bootstrap_intervals(records, num_resamples, confidence, seed, unit)
+    return {
+        "metrics": metrics_by_task(records),
+        "intervals": {
+            key: {metric: list(bounds) for metric, bounds in figures.items()}
+            for key, figures in intervals.items()
+        },
+        "by_weather": breakdown(records, key=lambda record: record.weather),
+        "bootstrap": {"unit": unit, "num_resamples": num_resamples, "confidence": confidence, "seed": seed},
+        "num_samples": len(records),
+        "num_episodes": len({record.episode_id for record in records}),
+    }
+
+
+def records_to_dicts(records: Iterable[EvalRecord]) -> list[dict]:
+    """Records as plain dicts (for JSON)."""
+    return [asdict(record) for record in records]
+
+
+def records_from_dicts(rows: Iterable[Mapping]) -> list[EvalRecord]:
+    """Inverse of `records_to_dicts`."""
+    return [
+        EvalRecord(
+            sample_id=str(row["sample_id"]),
+            episode_id=int(row["episode_id"]),
+            task=str(row["task"]),
+            weather=str(row["weather"]),
+            label=int(row["label"]),
+            prediction=None if row["prediction"] is None else int(row["prediction"]),
+        )
+        for row in rows
+    ]

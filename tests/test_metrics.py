@@ -1,0 +1,162 @@
+"""Metrics on cases computed by hand."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from bev_connector.eval.metrics import (
+    EvalRecord,
+    binary_metrics,
+    bootstrap_intervals,
+    breakdown,
+    evaluate_records,
+    macro_accuracy,
+    metrics_by_task,
+    records_from_dicts,
+    records_to_dicts,
+)
+
+
+def test_binary_metrics_hand_computed():
+    # TP = 2 (0, 2), FN = 1 (1), FP = 1 (3), TN = 1 (4).
+    figures = binary_metrics([1, 1, 1, 0, 0], [1, 0, 1, 1, 0])
+    assert figures["accuracy"] == pytest.approx(3 / 5)
+    assert figures["precision"] == pytest.approx(2 / 3)
+    assert figures["recall"] == pytest.approx(2 / 3)
+    assert figures["f1"] == pytest.approx(2 / 3)
+    # class 0: TP = 1, FP = 1 (sample 1), FN = 1 (sample 3) -> F1 = 2 / 4.
+    assert figures["macro_f1"] == pytest.approx((2 / 3 + 1 / 2) / 2)
+    assert (figures["support"], figures["positives"], figures["undecoded"]) == (5, 3, 0)
+
+
+def test_precision_and_recall_differ_when_errors_are_one_sided():
+    # TP = 1, FP = 3, FN = 0: precision 1/4, recall 1, F1 = 2 / (2 + 3) = 0.4.
+    figures = binary_metrics([1, 0, 0, 0], [1, 1, 1, 1])
+    assert figures["precision"] == pytest.approx(0.25)
+    assert figures["recall"] == pytest.approx(1.0)
+    assert figures["f1"] == pytest.approx(0.4)
+    # class 0 is never predicted: its F1 is 0, so macro-F1 = 0.2.
+    assert figures["macro_f1"] == pytest.approx(0.2)
+
+
+def test_undecoded_answers_count_as_wrong_but_never_as_false_positives():
+    figures = binary_metrics([1, 0, 0], [None, None, 0])
+    assert figures["accuracy"] == pytest.approx(1 / 3)
+    assert figures["undecoded"] == 2
+    # class 1: TP 0, FP 0, FN 1 -> precision 0 (0/0), recall 0, F1 0.
+    assert (figures["precision"], figures["recall"], figures["f1"]) == (0.0, 0.0, 0.0)
+    # class 0: TP 1, FP 0, FN 1 (the None on a true 0) -> F1 = 2/3.
+    assert figures["macro_f1"] == pytest.approx((0 + 2 / 3) / 2)
+
+
+def test_empty_input_is_nan_and_bad_input_is_refused():
+    assert math.isnan(binary_metrics([], [])["accuracy"])
+    with pytest.raises(ValueError, match="labels"):
+        binary_metrics([0, 2], [0, 1])
+    with pytest.raises(ValueError, match="predictions"):
+        binary_metrics([0, 1], [0])
+    with pytest.raises(ValueError, match="predictions"):
+        binary_metrics([0, 1], [0, 3])
+
+
+def _record(index: int, episode: int, task: str, label: int, prediction: int | None, weather: str = "noon"):
+    return EvalRecord(f"{episode}/{index}/{task}/0", episode, task, weather, label, prediction)
+
+
+def test_macro_accuracy_is_the_unweighted_mean_of_the_three_tasks():
+    records = [
+        # los: 2 samples, 1 right -> 0.5
+        _record(0, 0, "los", 1, 1),
+        _record(1, 0, "los", 0, 1),
+        # availability: 1 sample, right -> 1.0
+        _record(2, 0, "availability", 1, 1),
+        # blockage: 4 samples, 1 right -> 0.25
+        _record(3, 0, "blockage", 1, 0),
+        _record(4, 0, "blockage", 0, 1),
+        _record(5, 0, "blockage", 0, None),
+        _record(6, 0, "blockage", 1, 1),
+    ]
+    figures = metrics_by_task(records)
+    assert figures["los"]["accuracy"] == pytest.approx(0.5)
+    assert figures["availability"]["accuracy"] == pytest.approx(1.0)
+    assert figures["blockage"]["accuracy"] == pytest.approx(0.25)
+    # unweighted: (0.5 + 1 + 0.25) / 3, not the pooled 4/7.
+    assert figures["overall"]["macro_accuracy"] == pytest.approx(1.75 / 3)
+    assert math.isnan(macro_accuracy({"los": figures["los"]}))
+
+
+def test_unknown_task_is_refused():
+    with pytest.raises(ValueError, match="task"):
+        metrics_by_task([_record(0, 0, "weather", 1, 1)])
+
+
+def test_breakdown_by_weather():
+    records = [
+        _record(0, 0, "los", 1, 1, "noon"),
+        _record(1, 1, "los", 1, 0, "rain"),
+        _record(2, 1, "los", 0, 0, "rain"),
+    ]
+    groups = breakdown(records, key=lambda record: record.weather)
+    assert sorted(groups) == ["noon", "rain"]
+    assert groups["noon"]["los"]["accuracy"] == pytest.approx(1.0)
+    assert groups["rain"]["los"]["accuracy"] == pytest.approx(0.5)
+
+
+def _correlated_records(num_episodes: int = 10, per_episode: int = 20) -> list[EvalRecord]:
+    """Every task in every episode; even episodes are answered right, odd episodes wrong."""
+    records = []
+    for episode in range(num_episodes):
+        for index in range(per_episode):
+            task = ("los", "availability", "blockage")[index % 3]
+            label = index % 2
+            prediction = label if episode % 2 == 0 else 1 - label
+            records.append(_record(index, episode, task, label, prediction))
+    return records
+
+
+def test_bootstrap_is_degenerate_when_every_answer_is_right():
+    records = [_record(i, i % 4, ("los", "availability", "blockage")[i % 3], i % 2, i % 2) for i in range(24)]
+    intervals = bootstrap_intervals(records, num_resamples=50, seed=0)
+    assert intervals["overall"]["macro_accuracy"] == (1.0, 1.0)
+    assert intervals["los"]["accuracy"] == (1.0, 1.0)
+
+
+def test_episode_bootstrap_is_wider_than_sample_bootstrap_for_correlated_answers():
+    records = _correlated_records()
+    point = metrics_by_task(records)["overall"]["macro_accuracy"]
+    assert point == pytest.approx(0.5)
+    by_episode = bootstrap_intervals(records, num_resamples=300, seed=1, unit="episode")["overall"][
+        "macro_accuracy"
+    ]
+    by_sample = bootstrap_intervals(records, num_resamples=300, seed=1, unit="sample")["overall"][
+        "macro_accuracy"
+    ]
+    assert by_episode[0] <= point <= by_episode[1]
+    assert by_sample[0] <= point <= by_sample[1]
+    # 10 episodes of all-right / all-wrong: the episode interval's half-width is about 1.96 * 0.5 / sqrt(10) = 0.31;
+    # 200 independent-looking samples would give about 1.96 * 0.5 / sqrt(200) = 0.07.
+    assert by_episode[1] - by_episode[0] > 0.4
+    assert by_sample[1] - by_sample[0] < 0.2
+
+
+def test_bootstrap_repeats_with_its_seed_and_checks_arguments():
+    records = _correlated_records(6, 9)
+    assert bootstrap_intervals(records, 40, seed=3) == bootstrap_intervals(records, 40, seed=3)
+    assert bootstrap_intervals(records, 40, seed=3) != bootstrap_intervals(records, 40, seed=4)
+    with pytest.raises(ValueError, match="unit"):
+        bootstrap_intervals(records, unit="frame")
+    with pytest.raises(ValueError, match="confidence"):
+        bootstrap_intervals(records, confidence=1.5)
+
+
+def test_evaluate_records_report_and_round_trip():
+    records = _correlated_records(4, 6)
+    report = evaluate_records(records, num_resamples=20, seed=0)
+    assert report["num_samples"] == 24 and report["num_episodes"] == 4
+    assert report["bootstrap"]["unit"] == "episode"
+    assert set(report["by_weather"]) == {"noon"}
+    low, high = report["intervals"]["overall"]["macro_accuracy"]
+    assert low <= report["metrics"]["overall"]["macro_accuracy"] <= high
+    assert records_from_dicts(records_to_dicts(records)) == records
