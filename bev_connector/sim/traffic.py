@@ -1,0 +1,352 @@
+"""Traffic on the town's road grid: ego, helpers and background vehicles (incl. trucks, buses, vans), 10 Hz.
+
+Every vehicle follows its lane (one lane per direction, right-hand traffic), turns at intersections (straight,
+left or right, chosen by its own seeded generator; no U-turns unless at a dead end), keeps a gap to the vehicle
+ahead on its path and drives at its own desired speed. Cross traffic at intersections is not arbitrated (boxes
+may pass through each other inside an intersection): it does not change what the sensors and the radio see
+in a way that matters for the labels.
+
+Scenarios create the paper's situation (a blocker the ego cannot see yet, which a helper can): tall vehicles are
+spawned behind the ego on its own lane, around the corner of the ego's next intersection (hidden by the corner
+buildings), and elsewhere at random; helpers are spawned just behind some of them, so they see them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .town import Town
+
+VEHICLE_CLASSES = ("car", "van", "truck", "bus")
+# length, width, height (m) and (min, max) desired speed (m/s) per class
+VEHICLE_SIZES = {
+    "car": (4.5, 1.8, 1.5),
+    "van": (5.2, 2.0, 2.4),
+    "truck": (8.5, 2.5, 3.8),
+    "bus": (12.0, 2.55, 3.3),
+}
+VEHICLE_SPEEDS = {"car": (6.0, 12.0), "van": (5.0, 10.0), "truck": (4.0, 8.0), "bus": (4.0, 8.0)}
+TALL_CLASSES = ("van", "truck", "bus")
+DT_S = 0.1
+_DIRECTIONS = np.array([[1, 0], [0, 1], [-1, 0], [0, -1]])  # E, N, W, S
+
+
+@dataclass(frozen=True)
+class TrafficConfig:
+    """Who drives.
+
+    Args:
+        num_helpers: cooperative vehicles besides the ego (agent indices 1..num_helpers).
+        num_background_cars: extra non-cooperative cars.
+        num_tall: extra non-cooperative tall vehicles (van, truck or bus), the likely blockers.
+        helpers_near_blockers: how many helpers are spawned right behind a tall vehicle (they see it).
+        min_gap_m: bumper-to-bumper gap kept to the vehicle ahead.
+        antenna_height_above_roof_m: the ego's antenna sits this much above its roof centre.
+    """
+
+    num_helpers: int = 5
+    num_background_cars: int = 4
+    num_tall: int = 5
+    helpers_near_blockers: int = 2
+    min_gap_m: float = 3.0
+    antenna_height_above_roof_m: float = 0.1
+
+    def __post_init__(self) -> None:
+        for name in ("num_helpers", "num_background_cars", "num_tall", "helpers_near_blockers"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 0:
+                raise ValueError(f"traffic.{name} must be an int >= 0, got {value!r}")
+        if self.min_gap_m <= 0:
+            raise ValueError(f"traffic.min_gap_m must be > 0, got {self.min_gap_m}")
+
+
+class Route:
+    """A polyline in a lane that grows at its end by legs chosen at each intersection.
+
+    Args:
+        town: the road grid.
+        node: `(i, j)` intersection the route leaves.
+        heading: index into `_DIRECTIONS` (0 E, 1 N, 2 W, 3 S).
+        seed: seed of the generator that picks the turns (two routes with one seed turn alike).
+        back_m: extend the route this far backwards in its first lane (so a vehicle can start behind `node`).
+    """
+
+    def __init__(self, town: Town, node: tuple[int, int], heading: int, seed: int, back_m: float = 0.0):
+        self.town = town
+        self.start_node, self.start_heading, self.seed, self.back_m = node, heading, seed, back_m
+        self.rng = np.random.default_rng(seed)
+        cfg = town.config
+        self.half_road = cfg.road_width_m / 2
+        self.lane = cfg.lane_offset_m
+        self.node = node
+        self.heading = heading
+        start = self._lane_point(node, heading, self.half_road - back_m)
+        self.points = [start]
+        self._append_straight()
+
+    def _lane_point(self, node: tuple[int, int], heading: int, along: float) -> np.ndarray:
+        h = _DIRECTIONS[heading].astype(np.float64)
+        right = np.array([h[1], -h[0]])
+        return self.town.intersection_xy(*node) + right * self.lane + h * along
+
+    def _append_straight(self) -> None:
+        nxt = (self.node[0] + _DIRECTIONS[self.heading][0], self.node[1] + _DIRECTIONS[self.heading][1])
+        self.points.append(self._lane_point(nxt, self.heading, -self.half_road))
+        self.node = nxt
+
+    def _append_turn(self) -> None:
+        count = len(self.town.road_positions_m)
+        options = []
+        for turn in (0, 1, -1):  # straight, left, right
+            heading = (self.heading + turn) % 4
+            nxt = self.node[0] + _DIRECTIONS[heading][0], self.node[1] + _DIRECTIONS[heading][1]
+            if 0 <= nxt[0] < count and 0 <= nxt[1] < count:
+                options.append(heading)
+        if not options:
+            options = [(self.heading + 2) % 4]
+        new_heading = int(options[self.rng.integers(len(options))])
+        entry = self.points[-1]
+        exit_point = self._lane_point(self.node, new_heading, self.half_road)
+        if new_heading != self.heading:
+            # Quadratic Bezier through the corner where the two lane lines cross.
+            h = _DIRECTIONS[self.heading].astype(np.float64)
+            corner = entry + h * float(np.dot(exit_point - entry, h))
+            for u in np.linspace(0, 1, 8)[1:-1]:
+                self.points.append((1 - u) ** 2 * entry + 2 * u * (1 - u) * corner + u**2 * exit_point)
+        self.points.append(exit_point)
+        self.heading = new_heading
+        self._append_straight()
+
+    def ensure_length(self, length_m: float) -> None:
+        """Grow the route until it is at least `length_m` long."""
+        while self.length() < length_m:
+            self._append_turn()
+
+    def length(self) -> float:
+        pts = np.asarray(self.points)
+        return float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
+
+    def pose_at(self, s: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+        """`(xy [..., 2], yaw [...])` at arc lengths `s` (clamped to the route)."""
+        pts = np.asarray(self.points)
+        seg = np.diff(pts, axis=0)
+        seg_len = np.linalg.norm(seg, axis=1)
+        cum = np.concatenate([[0.0], np.cumsum(seg_len)])
+        s = np.clip(np.asarray(s, dtype=np.float64), 0.0, cum[-1] - 1e-6)
+        k = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(seg) - 1)
+        frac = (s - cum[k]) / np.maximum(seg_len[k], 1e-9)
+        xy = pts[k] + seg[k] * frac[..., None]
+        yaw = np.arctan2(seg[k, 1], seg[k, 0])
+        return xy, yaw
+
+
+@dataclass
+class Vehicle:
+    """One vehicle: identity, box size and its motion state along its route."""
+
+    vehicle_id: int
+    vehicle_class: str
+    size: np.ndarray  # [3] length, width, height
+    desired_speed: float
+    route: Route
+    s: float
+    speed: float
+    role: str  # ego, helper, background
+
+
+@dataclass
+class TrafficFrames:
+    """Vehicle states of one episode.
+
+    Attributes:
+        boxes: `[T, M, 7]` float32 `cx, cy, cz, length, width, height, yaw` (cz = box centre), world frame.
+        speeds: `[T, M]` float32 m/s.
+        vehicle_ids: `[M]` int32 (0..9999).
+        vehicle_classes: `[M]` class names.
+        agent_vehicle_index: `[A]` index into the M vehicles of agent a (0 = ego, 1.. = helpers).
+        ego_antenna: `[T, 3]` world position of the ego's antenna.
+    """
+
+    boxes: np.ndarray
+    speeds: np.ndarray
+    vehicle_ids: np.ndarray
+    vehicle_classes: list[str]
+    agent_vehicle_index: np.ndarray
+    ego_antenna: np.ndarray
+
+
+def _random_edge(rng: np.random.Generator, town: Town) -> tuple[tuple[int, int], int]:
+    """A random directed road segment `(node, heading)` whose far end is inside the grid."""
+    count = len(town.road_positions_m)
+    while True:
+        node = (int(rng.integers(count)), int(rng.integers(count)))
+        heading = int(rng.integers(4))
+        nxt = node[0] + _DIRECTIONS[heading][0], node[1] + _DIRECTIONS[heading][1]
+        if 0 <= nxt[0] < count and 0 <= nxt[1] < count:
+            return node, heading
+
+
+def _overlaps(candidate: Vehicle, others: list[Vehicle]) -> bool:
+    xy, _ = candidate.route.pose_at(candidate.s)
+    for other in others:
+        oxy, _ = other.route.pose_at(other.s)
+        if np.linalg.norm(xy - oxy) < (candidate.size[0] + other.size[0]) / 2 + 1.0:
+            return True
+    return False
+
+
+def spawn_vehicles(town: Town, config: TrafficConfig, rng: np.random.Generator) -> list[Vehicle]:
+    """Place the ego, the helpers and the background traffic (scenario-biased, seeded).
+
+    Returns:
+        Vehicles with ids 0.. in spawn order; the ego is the first, helpers have role `helper`.
+    """
+    edge_len = town.config.block_pitch_m - town.config.road_width_m
+    back_m = 15.0  # every route starts 15 m before its first node's exit, so followers fit behind
+    vehicles: list[Vehicle] = []
+
+    def add(cls: str, role: str, route: Route, s_abs: float) -> Vehicle | None:
+        low, high = VEHICLE_SPEEDS[cls]
+        desired = float(rng.uniform(low, high))
+        v = Vehicle(
+            len(vehicles), cls, np.array(VEHICLE_SIZES[cls]), desired, route, s_abs, 0.7 * desired, role
+        )
+        if s_abs < 0 or _overlaps(v, vehicles):
+            return None
+        vehicles.append(v)
+        return v
+
+    def new_route(node: tuple[int, int], heading: int) -> Route:
+        return Route(town, node, heading, int(rng.integers(2**31)), back_m=back_m)
+
+    def add_random(cls: str, role: str, tries: int = 30) -> Vehicle | None:
+        for _ in range(tries):
+            node, heading = _random_edge(rng, town)
+            v = add(cls, role, new_route(node, heading), back_m + float(rng.uniform(0, edge_len)))
+            if v is not None:
+                return v
+        return None
+
+    def add_behind(leader: Vehicle, cls: str, role: str) -> Vehicle | None:
+        # Same route seed as the leader: the follower makes the same turns and stays behind it.
+        r = leader.route
+        gap = (leader.size[0] + VEHICLE_SIZES[cls][0]) / 2 + float(rng.uniform(4.0, 10.0))
+        return add(cls, role, Route(town, r.start_node, r.start_heading, r.seed, r.back_m), leader.s - gap)
+
+    # Ego: on a segment leading into or out of the RSU's intersection, so it passes the RSU.
+    ci, cj = town.rsu_intersection
+    heading = int(rng.integers(4))
+    d = _DIRECTIONS[heading]
+    node = (ci - d[0], cj - d[1]) if rng.random() < 0.6 else (ci, cj)
+    ego = add("car", "ego", new_route(node, heading), back_m + float(rng.uniform(0.35, 0.7) * edge_len))
+    assert ego is not None  # the first vehicle cannot overlap anything
+
+    blockers: list[Vehicle] = []
+    # 1) a tall vehicle following the ego in its lane ("behind")
+    if config.num_tall > 0:
+        v = add_behind(ego, str(rng.choice(TALL_CLASSES)), "background")
+        if v is not None:
+            blockers.append(v)
+    # 2) tall vehicles around the corners of the ego's next intersection, driving into it ("around a corner")
+    nxt = (node[0] + d[0], node[1] + d[1])
+    count = len(town.road_positions_m)
+    for turn in (1, -1):
+        h_cross = (heading + turn) % 4
+        dc = _DIRECTIONS[h_cross]
+        start = (nxt[0] - dc[0], nxt[1] - dc[1])
+        if 0 <= start[0] < count and 0 <= start[1] < count and len(blockers) < config.num_tall:
+            s_abs = back_m + float(rng.uniform(0.2, 0.6) * edge_len)
+            v = add(str(rng.choice(TALL_CLASSES)), "background", new_route(start, h_cross), s_abs)
+            if v is not None:
+                blockers.append(v)
+    # 3) the rest anywhere
+    while len(blockers) < config.num_tall:
+        v = add_random(str(rng.choice(TALL_CLASSES)), "background")
+        if v is None:
+            break
+        blockers.append(v)
+
+    # Helpers: some right behind a blocker the ego is unlikely to see (the newest ones), the rest anywhere.
+    for k in range(config.num_helpers):
+        v = None
+        if k < min(config.helpers_near_blockers, len(blockers)):
+            v = add_behind(blockers[-1 - k], "car", "helper")
+        if v is None:
+            v = add_random("car", "helper")
+        if v is None:
+            raise RuntimeError("could not place every helper: the town is too small for traffic.num_helpers")
+    for _ in range(config.num_background_cars):
+        add_random("car", "background")
+    return vehicles
+
+
+def _leader_gap(
+    vehicle: Vehicle,
+    others_xy: np.ndarray,
+    others_yaw: np.ndarray,
+    others_len: np.ndarray,
+    look_ahead_m: float,
+) -> float:
+    """Bumper-to-bumper distance to the nearest vehicle ahead on this vehicle's path that drives the same way.
+
+    Vehicles crossing the path (other heading) are ignored, so intersections never deadlock. inf if none.
+    """
+    steps = np.arange(1.0, look_ahead_m + 1.0)
+    ahead_xy, ahead_yaw = vehicle.route.pose_at(vehicle.s + steps)
+    dist = np.linalg.norm(ahead_xy[:, None, :] - others_xy[None, :, :], axis=-1)  # [steps, others]
+    same_way = np.cos(ahead_yaw[:, None] - others_yaw[None, :]) > 0.5
+    hit = (dist < 1.6) & same_way  # within a lane's half width of the path
+    if not hit.any():
+        return float("inf")
+    first_step = np.argmax(hit.any(axis=1))
+    other = int(np.argmax(hit[first_step]))
+    return float(steps[first_step] - vehicle.size[0] / 2 - others_len[other] / 2)
+
+
+def simulate_traffic(
+    town: Town, config: TrafficConfig, num_frames: int, rng: np.random.Generator
+) -> TrafficFrames:
+    """Spawn the vehicles and drive them for `num_frames` frames at 10 Hz.
+
+    Returns:
+        `TrafficFrames` with `[T, M, 7]` boxes; agent 0 is the ego, agents 1.. the helpers.
+    """
+    if not isinstance(num_frames, int) or num_frames < 1:
+        raise ValueError(f"num_frames must be an int >= 1, got {num_frames!r}")
+    vehicles = spawn_vehicles(town, config, rng)
+    count = len(vehicles)
+    boxes = np.zeros((num_frames, count, 7), dtype=np.float32)
+    speeds = np.zeros((num_frames, count), dtype=np.float32)
+    lengths = np.array([v.size[0] for v in vehicles])
+    for v in vehicles:
+        v.route.ensure_length(v.s + 12.0 * DT_S * num_frames + 60.0)
+    for t in range(num_frames):
+        poses = [v.route.pose_at(v.s) for v in vehicles]
+        xy = np.array([p[0] for p in poses])
+        yaw = np.array([float(p[1]) for p in poses])
+        for k, v in enumerate(vehicles):
+            boxes[t, k] = [xy[k, 0], xy[k, 1], v.size[2] / 2, *v.size, float(poses[k][1])]
+            speeds[t, k] = v.speed
+        # Update speeds (simple gap keeping with bounded acceleration), then advance.
+        for k, v in enumerate(vehicles):
+            others = np.arange(count) != k
+            gap = _leader_gap(v, xy[others], yaw[others], lengths[others], look_ahead_m=25.0)
+            target = min(v.desired_speed, max(0.0, (gap - config.min_gap_m) / 1.2))
+            accel = np.clip((target - v.speed) / DT_S, -6.0, 2.5)
+            v.speed = float(max(0.0, v.speed + accel * DT_S))
+        for v in vehicles:
+            v.s += v.speed * DT_S
+    agents = [0] + [k for k, v in enumerate(vehicles) if v.role == "helper"]
+    ego_antenna = np.stack(
+        [boxes[:, 0, 0], boxes[:, 0, 1], boxes[:, 0, 5] + config.antenna_height_above_roof_m], axis=-1
+    ).astype(np.float64)
+    return TrafficFrames(
+        boxes=boxes,
+        speeds=speeds,
+        vehicle_ids=np.array([v.vehicle_id for v in vehicles], dtype=np.int32),
+        vehicle_classes=[v.vehicle_class for v in vehicles],
+        agent_vehicle_index=np.array(agents, dtype=np.int32),
+        ego_antenna=ego_antenna,
+    )
