@@ -1,0 +1,116 @@
+"""Non-LLM baseline heads learn a synthetic problem, keep their shapes and repeat with their seed."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from bev_connector.configuration_bev_connector import BevConnectorConfig
+from bev_connector.eval.baselines import (
+    EGO_LLM_BASELINES,
+    HeadTrainingArguments,
+    SequenceHead,
+    SequenceHeadConfig,
+    majority_label,
+    predict_labels,
+    train_sequence_head,
+)
+
+FRAMES, CHANNELS, SIZE = 3, 4, 16
+
+
+def _moving_blob(num_samples: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Noise maps with a bright 4x4 blob moving 4 cells per frame; label 1 = it moves right (towards high columns)."""
+    generator = torch.Generator().manual_seed(seed)
+    bev = 0.5 * torch.randn(num_samples, FRAMES, CHANNELS, SIZE, SIZE, generator=generator)
+    labels = torch.randint(0, 2, (num_samples,), generator=generator)
+    for index in range(num_samples):
+        row = int(torch.randint(0, SIZE - 4, (1,), generator=generator))
+        start = int(torch.randint(0, 5, (1,), generator=generator))
+        columns = [start, start + 4, start + 8]
+        if labels[index] == 0:
+            columns = columns[::-1]
+        for frame, column in enumerate(columns):
+            bev[index, frame, 0, row : row + 4, column : column + 4] += 3.0
+    return bev.half(), labels  # the feature cache stores float16
+
+
+@pytest.fixture(scope="module")
+def splits():
+    return _moving_blob(256, seed=0), _moving_blob(64, seed=1), _moving_blob(128, seed=2)
+
+
+@pytest.mark.parametrize("kind", ["lstm", "gru", "transformer"])
+def test_head_learns_a_learnable_problem(kind, splits):
+    (train_bev, train_labels), (val_bev, val_labels), (test_bev, test_labels) = splits
+    config = SequenceHeadConfig(
+        kind=kind, in_channels=CHANNELS, num_frames=FRAMES, stem_channels=16, hidden_size=32
+    )
+    trained = train_sequence_head(
+        config, train_bev, train_labels, val_bev, val_labels, HeadTrainingArguments(seed=0, max_epochs=25)
+    )
+    accuracy = (torch.tensor(predict_labels(trained.model, test_bev)) == test_labels).float().mean().item()
+    # chance is 0.5 (balanced labels); a head that learned the motion direction gets nearly all right.
+    assert accuracy >= 0.85, (kind, accuracy, trained.history[-1])
+    assert trained.history and 0 <= trained.best_epoch < len(trained.history)
+
+
+def test_depths_and_output_shape_follow_the_paper():
+    for kind, layers in (("lstm", 3), ("gru", 3), ("transformer", 4)):
+        head = SequenceHead(SequenceHeadConfig(kind=kind, in_channels=CHANNELS, num_frames=FRAMES))
+        assert head.config.num_layers == layers
+        assert head(torch.randn(5, FRAMES, CHANNELS, SIZE, SIZE)).shape == (5, 2)
+    assert len(SequenceHead(SequenceHeadConfig("transformer", CHANNELS, FRAMES)).sequence.layers) == 4
+    assert SequenceHead(SequenceHeadConfig("lstm", CHANNELS, FRAMES)).sequence.num_layers == 3
+
+
+def test_bad_shapes_and_configs_are_refused():
+    head = SequenceHead(SequenceHeadConfig(kind="gru", in_channels=CHANNELS, num_frames=FRAMES))
+    with pytest.raises(ValueError, match="bev"):
+        head(torch.randn(2, CHANNELS, SIZE, SIZE))
+    with pytest.raises(ValueError, match="channels"):
+        head(torch.randn(2, FRAMES, CHANNELS + 1, SIZE, SIZE))
+    with pytest.raises(ValueError, match="kind"):
+        SequenceHeadConfig(kind="mlp", in_channels=CHANNELS, num_frames=FRAMES)
+    with pytest.raises(ValueError, match="labels"):
+        train_sequence_head(
+            SequenceHeadConfig("gru", CHANNELS, FRAMES),
+            torch.randn(4, FRAMES, CHANNELS, SIZE, SIZE),
+            torch.tensor([0, 1, 2, 0]),
+            torch.randn(2, FRAMES, CHANNELS, SIZE, SIZE),
+            torch.tensor([0, 1]),
+        )
+
+
+def test_training_repeats_with_its_seed(splits):
+    (train_bev, train_labels), (val_bev, val_labels), _ = splits
+    config = SequenceHeadConfig(
+        kind="gru", in_channels=CHANNELS, num_frames=FRAMES, stem_channels=8, hidden_size=16
+    )
+
+    def run(seed: int) -> SequenceHead:
+        arguments = HeadTrainingArguments(seed=seed, max_epochs=2)
+        return train_sequence_head(
+            config, train_bev[:64], train_labels[:64], val_bev, val_labels, arguments
+        ).model
+
+    first, again, other = run(0), run(0), run(1)
+    for name, tensor in first.state_dict().items():
+        assert torch.equal(tensor, again.state_dict()[name]), name
+    assert any(not torch.equal(t, other.state_dict()[n]) for n, t in first.state_dict().items())
+
+
+def test_ego_llm_baselines_are_valid_connector_configs():
+    for name, overrides in EGO_LLM_BASELINES.items():
+        config = BevConnectorConfig(**overrides)
+        assert config.use_helpers is False, name
+    assert {overrides["modality"] for overrides in EGO_LLM_BASELINES.values()} == {
+        "camera+lidar",
+        "camera",
+        "lidar",
+    }
+
+
+def test_majority_label():
+    assert majority_label([1, 1, 0]) == 1
+    assert majority_label([0, 1]) == 0
