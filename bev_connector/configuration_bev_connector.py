@@ -61,6 +61,10 @@ class BevConnectorConfig(PretrainedConfig):
         llm_hidden_size (`int`, defaults to 4096):
             Hidden size of the frozen LLM the tokens are injected into (4096 for Llama-3.2-11B-Vision's text
             model). `attach()` sets it from the backbone.
+        target_embedding_std (`float`, defaults to 0.02):
+            Initial per-channel scale of the connector's output (a LayerNorm whose weight starts at this value), so
+            that injected tokens start with the element scale of the frozen LLM's own input embeddings (the standard
+            deviation of its embedding table; `attach()` can set it from the backbone). The scale is learned.
         backbone_name_or_path (`str`, *optional*):
             The backbone this connector was trained on, recorded for the model card and reloading.
         use_temporal_fusion (`bool`, defaults to `True`):
@@ -107,6 +111,7 @@ class BevConnectorConfig(PretrainedConfig):
         max_instruction_tokens: int = 128,
         ego_token_grid: int = 4,
         llm_hidden_size: int = 4096,
+        target_embedding_std: float = 0.02,
         backbone_name_or_path: str | None = None,
         use_temporal_fusion: bool = True,
         use_multi_agent_warp: bool = True,
@@ -137,6 +142,7 @@ class BevConnectorConfig(PretrainedConfig):
         self.max_instruction_tokens = max_instruction_tokens
         self.ego_token_grid = ego_token_grid
         self.llm_hidden_size = llm_hidden_size
+        self.target_embedding_std = float(target_embedding_std)
         self.backbone_name_or_path = backbone_name_or_path
         self.use_temporal_fusion = use_temporal_fusion
         self.use_multi_agent_warp = use_multi_agent_warp
@@ -176,6 +182,14 @@ class BevConnectorConfig(PretrainedConfig):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
                 raise ValueError(f"BevConnectorConfig.{name} must be a positive integer, got {value!r}")
+        switches = [
+            "use_temporal_fusion", "use_multi_agent_warp", "use_helpers", "use_qformer", "use_ego_cross_attention",
+        ]  # fmt: skip
+        for name in switches:
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(
+                    f"BevConnectorConfig.{name} must be True or False, got {getattr(self, name)!r}"
+                )
         if not self.bev_range_m > 0:
             raise ValueError(f"BevConnectorConfig.bev_range_m must be > 0 metres, got {self.bev_range_m!r}")
         if self.bev_height != self.bev_width:
@@ -191,7 +205,9 @@ class BevConnectorConfig(PretrainedConfig):
                 f"BevConnectorConfig.num_frames must be odd (2Δ+1) for the symmetric window, got {self.num_frames}"
             )
         if self.modality not in MODALITIES:
-            raise ValueError(f"BevConnectorConfig.modality must be one of {MODALITIES}, got {self.modality!r}")
+            raise ValueError(
+                f"BevConnectorConfig.modality must be one of {MODALITIES}, got {self.modality!r}"
+            )
         if self.bev_channels % self.temporal_num_heads:
             raise ValueError(
                 f"BevConnectorConfig.temporal_num_heads={self.temporal_num_heads} must divide "
@@ -205,6 +221,10 @@ class BevConnectorConfig(PretrainedConfig):
         if self.bev_height % self.bev_patch_size:
             raise ValueError(
                 f"BevConnectorConfig.bev_patch_size={self.bev_patch_size} must divide bev_height={self.bev_height}"
+            )
+        if not self.target_embedding_std > 0:
+            raise ValueError(
+                f"BevConnectorConfig.target_embedding_std must be > 0, got {self.target_embedding_std!r}"
             )
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"BevConnectorConfig.dropout must be in [0, 1), got {self.dropout!r}")

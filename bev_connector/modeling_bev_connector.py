@@ -1,0 +1,632 @@
+"""The BEV-injection connector: the only trained part of a BEV-injected LLM (the paper's §III, DESIGN.md §1).
+
+Pipeline for a batch `bev [B, A, T, C, H, W]` (agent 0 is the ego), `poses [B, A, T, 6]`, `agent_mask [B, A]`:
+
+1. temporal fusion per agent: the window's frames are aligned into the agent's own current frame with its own
+   poses (`geometry.warp_bev`), then every cell of the current frame attends to the same cell across the window
+   (BEVFormer's temporal self-attention, per cell, generalised to `T` frames);
+2. every helper's fused map is warped into the ego frame at time `t`, with its valid-area mask;
+3. `concat(ego, warped helpers, their valid masks)` -> Conv3x3 + GroupNorm + ReLU -> `B_agg` (ConvFuser shape);
+4. an instruction-aware Q-Former (`transformers.InstructBlipQFormerModel`) distils `B_agg` into `N_q` tokens
+   `F_bev`: learned queries and instruction tokens share self-attention, only the queries cross-attend to the
+   BEV patches;
+5. ego tokens `F_ego` (the ego's fused map pooled to `g x g`), `F'_ego = F_ego + CrossAttn(F_ego, F_bev)`;
+6. `[F'_ego; F_bev]` is projected to the LLM's hidden size.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+from transformers import (
+    AutoConfig,
+    AutoModel,
+    InstructBlipQFormerConfig,
+    InstructBlipQFormerModel,
+    PreTrainedModel,
+)
+from transformers import initialization as init
+from transformers.utils import ModelOutput
+
+from . import geometry
+from .configuration_bev_connector import BevConnectorConfig
+
+__all__ = [
+    "BevConnectorOutput",
+    "BevInjectionConnectorPreTrainedModel",
+    "BevInjectionConnector",
+    "component_parameter_counts",
+]
+
+
+@dataclass
+class BevConnectorOutput(ModelOutput):
+    """Output of [`BevInjectionConnector`].
+
+    Args:
+        inputs_embeds (`torch.FloatTensor` of shape `[B, N_inj, llm_hidden_size]`):
+            The tokens to inject into the LLM, `[F'_ego; F_bev]` with `N_inj = g*g + N_q`.
+        attention_mask (`torch.LongTensor` of shape `[B, N_inj]`):
+            Ones: every injected token is attended to.
+        ego_tokens (`torch.FloatTensor` of shape `[B, g*g, llm_hidden_size]`):
+            `F'_ego`, projected (the first `g*g` rows of `inputs_embeds`).
+        bev_tokens (`torch.FloatTensor` of shape `[B, N_q, llm_hidden_size]`):
+            `F_bev`, projected (the last `N_q` rows of `inputs_embeds`).
+        aggregated_bev (`torch.FloatTensor` of shape `[B, aggregator_channels, H, W]`):
+            `B_agg`, the fused multi-agent map in the ego frame (for inspection and plots).
+    """
+
+    inputs_embeds: torch.FloatTensor | None = None
+    attention_mask: torch.LongTensor | None = None
+    ego_tokens: torch.FloatTensor | None = None
+    bev_tokens: torch.FloatTensor | None = None
+    aggregated_bev: torch.FloatTensor | None = None
+
+
+def planar_sincos_embedding(rows: int, cols: int, dim: int, *, device, dtype) -> torch.Tensor:
+    """Fixed 2-D sine-cosine position embedding of a `rows x cols` grid (row-major), `[rows*cols, dim]`.
+
+    A quarter of the channels each holds sin/cos of the row and of the column index at geometric frequencies;
+    channels left over when `dim` is not a multiple of 4 are zero. Parameter-free, so it costs nothing in the
+    budget and does not depend on the map size it was trained with.
+    """
+    quarter = dim // 4
+    omega = 1.0 / (10000.0 ** (torch.arange(quarter, device=device, dtype=torch.float32) / max(quarter, 1)))
+    row_index, col_index = torch.meshgrid(
+        torch.arange(rows, device=device, dtype=torch.float32),
+        torch.arange(cols, device=device, dtype=torch.float32),
+        indexing="ij",
+    )
+    row_angles = row_index.reshape(-1, 1) * omega
+    col_angles = col_index.reshape(-1, 1) * omega
+    parts = [row_angles.sin(), row_angles.cos(), col_angles.sin(), col_angles.cos()]
+    embedding = torch.cat(parts, dim=-1)
+    embedding = F.pad(embedding, (0, dim - embedding.shape[-1]))
+    return embedding.to(dtype)
+
+
+def _near_square_factors(n: int) -> tuple[int, int]:
+    """`(rows, cols)` with `rows * cols = n` and `rows <= cols` as close as possible."""
+    rows = int(math.isqrt(n))
+    while n % rows:
+        rows -= 1
+    return rows, n // rows
+
+
+def _group_count(channels: int) -> int:
+    """GroupNorm groups: 8 where they divide the channels, else the largest of 4, 2, 1 that does."""
+    return next(groups for groups in (8, 4, 2, 1) if channels % groups == 0)
+
+
+class TemporalSelfAttention(nn.Module):
+    """Per-cell temporal self-attention over the aligned window (BEVFormer TSA generalised to `T` frames).
+
+    Each cell of the current frame (query) attends to the same cell of every frame of the window (keys/values),
+    frames told apart by a learned frame embedding. Cells that fell outside a past map after alignment
+    (valid < 0.5) are not attended to; the current frame is always attended to. Output: `LayerNorm(current +
+    attention)` per cell.
+    """
+
+    def __init__(self, config: BevConnectorConfig) -> None:
+        super().__init__()
+        self.frame_embedding = nn.Parameter(torch.zeros(config.num_frames, config.bev_channels))
+        self.attention = nn.MultiheadAttention(
+            config.bev_channels, config.temporal_num_heads, dropout=config.dropout, batch_first=True
+        )
+        self.norm = nn.LayerNorm(config.bev_channels)
+
+    def forward(self, frames: torch.Tensor, valid: torch.Tensor, current: int) -> torch.Tensor:
+        """Fuse a window of aligned maps.
+
+        Args:
+            frames: `[N, T, C, H, W]`, every frame already aligned into the current frame's grid.
+            valid: `[N, T, 1, H, W]`, where each aligned frame has data (1 for the current frame).
+            current: index of the current frame in the window.
+
+        Returns:
+            `[N, C, H, W]`, the fused current map.
+        """
+        n, t, c, h, w = frames.shape
+        cells = frames.permute(0, 3, 4, 1, 2).reshape(n * h * w, t, c)  # one length-T sequence per cell
+        keys = cells + self.frame_embedding.to(cells.dtype)
+        query = keys[:, current : current + 1]
+        ignore = (valid.permute(0, 3, 4, 1, 2).reshape(n * h * w, t) < 0.5).clone()
+        ignore[:, current] = False
+        attended, _ = self.attention(query, keys, keys, key_padding_mask=ignore, need_weights=False)
+        fused = self.norm(cells[:, current : current + 1] + attended)
+        return fused.reshape(n, h, w, c).permute(0, 3, 1, 2)
+
+
+class ConvFuser(nn.Module):
+    """Conv3x3 + GroupNorm + ReLU over the channel-concatenated agent maps (BEVFusion's ConvFuser shape).
+
+    GroupNorm rather than BatchNorm: batches are small and train/eval behave the same.
+    """
+
+    def __init__(self, in_channels: int, out_channels: int) -> None:
+        super().__init__()
+        self.conv = nn.Conv2d(in_channels, out_channels, kernel_size=3, padding=1, bias=False)
+        self.norm = nn.GroupNorm(_group_count(out_channels), out_channels)
+
+    def forward(self, stacked: torch.Tensor) -> torch.Tensor:
+        """`[B, in_channels, H, W]` -> `B_agg [B, out_channels, H, W]`."""
+        return F.relu(self.norm(self.conv(stacked)))
+
+
+class InstructionAwareQFormer(nn.Module):
+    """InstructBLIP's Q-Former over the aggregated BEV map, with the instruction given as LLM embeddings.
+
+    The BEV map is cut into `p x p` patches (a strided convolution), given a fixed 2-D position embedding and
+    normalised: these are the Q-Former's encoder states. The instruction arrives as the frozen LLM's own input
+    embeddings `[B, L, llm_hidden_size]`; a LayerNorm + Linear brings them to the Q-Former width and they are fed
+    as the Q-Former's text stream. The Q-Former's word-embedding table is replaced by an identity (its
+    `set_input_embeddings`), so it has no vocabulary and the connector does not depend on any tokenizer; its
+    position table (`max_instruction_tokens`) and embedding LayerNorm are kept. Queries and instruction share
+    self-attention; only the `N_q` queries cross-attend to the BEV (InstructBLIP's `query_length`). The first
+    `N_q` outputs are the BEV tokens.
+    """
+
+    def __init__(self, config: BevConnectorConfig) -> None:
+        super().__init__()
+        width = config.qformer_hidden_size
+        self.patch_size = config.bev_patch_size
+        self.patch_embedding = nn.Conv2d(
+            config.aggregator_channels, width, kernel_size=config.bev_patch_size, stride=config.bev_patch_size
+        )
+        self.patch_norm = nn.LayerNorm(width)
+        self.query_tokens = nn.Parameter(torch.zeros(1, config.num_query_tokens, width))
+        self.instruction_projection = nn.Sequential(
+            nn.LayerNorm(config.llm_hidden_size), nn.Linear(config.llm_hidden_size, width)
+        )
+        qformer_config = InstructBlipQFormerConfig(
+            vocab_size=1,  # replaced by an identity below
+            hidden_size=width,
+            num_hidden_layers=config.qformer_num_hidden_layers,
+            num_attention_heads=config.qformer_num_attention_heads,
+            intermediate_size=config.qformer_intermediate_size,
+            hidden_dropout_prob=config.dropout,
+            attention_probs_dropout_prob=config.dropout,
+            max_position_embeddings=config.max_instruction_tokens,
+            cross_attention_frequency=config.qformer_cross_attention_frequency,
+            encoder_hidden_size=width,
+            initializer_range=config.initializer_range,
+            pad_token_id=0,
+        )
+        self.qformer = InstructBlipQFormerModel(qformer_config)
+        # The text stream takes projected LLM embeddings: the Q-Former's "input_ids" are those embeddings.
+        self.qformer.set_input_embeddings(nn.Identity())
+
+    def bev_states(self, aggregated: torch.Tensor) -> torch.Tensor:
+        """`B_agg [B, C_agg, H, W]` -> BEV tokens `[B, (H/p)*(W/p), D_q]` (row-major patches)."""
+        patches = self.patch_embedding(aggregated)  # [B, D_q, H/p, W/p]
+        b, d, rows, cols = patches.shape
+        tokens = patches.flatten(2).transpose(1, 2)
+        position = planar_sincos_embedding(rows, cols, d, device=tokens.device, dtype=tokens.dtype)
+        return self.patch_norm(tokens + position)
+
+    def forward(
+        self,
+        aggregated: torch.Tensor,
+        instruction_embeds: torch.Tensor | None,
+        instruction_mask: torch.Tensor | None,
+    ) -> torch.Tensor:
+        """Distil `B_agg [B, C_agg, H, W]` into `F_bev [B, N_q, D_q]`, guided by the instruction if given."""
+        encoder_states = self.bev_states(aggregated)
+        batch = aggregated.shape[0]
+        queries = self.query_tokens.expand(batch, -1, -1).to(encoder_states.dtype)
+        num_queries = queries.shape[1]
+        if instruction_embeds is None:
+            text, attention_mask = None, None
+        else:
+            text = self.instruction_projection(instruction_embeds.to(encoder_states.dtype))
+            if instruction_mask is None:
+                instruction_mask = torch.ones(text.shape[:2], dtype=torch.long, device=text.device)
+            query_mask = torch.ones(batch, num_queries, dtype=torch.long, device=text.device)
+            attention_mask = torch.cat(
+                [query_mask, instruction_mask.to(device=text.device, dtype=torch.long)], 1
+            )
+        output = self.qformer(
+            input_ids=text,
+            attention_mask=attention_mask,
+            query_embeds=queries,
+            encoder_hidden_states=encoder_states,
+        )
+        return output.last_hidden_state[:, :num_queries]
+
+
+class PooledBevTokens(nn.Module):
+    """The "w/o Q-Former" ablation: `B_agg` average-pooled to `N_q` cells (a near-square grid) and projected.
+
+    The instruction does not shape these tokens.
+    """
+
+    def __init__(self, config: BevConnectorConfig) -> None:
+        super().__init__()
+        self.grid = _near_square_factors(config.num_query_tokens)
+        self.projection = nn.Linear(config.aggregator_channels, config.qformer_hidden_size)
+        self.norm = nn.LayerNorm(config.qformer_hidden_size)
+
+    def forward(self, aggregated: torch.Tensor) -> torch.Tensor:
+        """`B_agg [B, C_agg, H, W]` -> `[B, N_q, D_q]`."""
+        pooled = F.adaptive_avg_pool2d(aggregated, self.grid).flatten(2).transpose(1, 2)
+        tokens = self.projection(pooled)
+        position = planar_sincos_embedding(
+            *self.grid, tokens.shape[-1], device=tokens.device, dtype=tokens.dtype
+        )
+        return self.norm(tokens + position)
+
+
+class EgoTokens(nn.Module):
+    """`F_ego`: the ego's fused BEV map pooled to a `g x g` grid, projected to the Q-Former width."""
+
+    def __init__(self, config: BevConnectorConfig) -> None:
+        super().__init__()
+        self.grid = config.ego_token_grid
+        self.projection = nn.Linear(config.bev_channels, config.qformer_hidden_size)
+        self.norm = nn.LayerNorm(config.qformer_hidden_size)
+
+    def forward(self, ego_bev: torch.Tensor) -> torch.Tensor:
+        """`[B, C, H, W]` -> `[B, g*g, D_q]` (row-major: row 0 is the far front)."""
+        pooled = F.adaptive_avg_pool2d(ego_bev, self.grid).flatten(2).transpose(1, 2)
+        tokens = self.projection(pooled)
+        position = planar_sincos_embedding(
+            self.grid, self.grid, tokens.shape[-1], device=tokens.device, dtype=tokens.dtype
+        )
+        return self.norm(tokens + position)
+
+
+class EgoCrossAttention(nn.Module):
+    """`F'_ego = F_ego + CrossAttn(F_ego, F_bev)` (pre-norm multi-head attention)."""
+
+    def __init__(self, config: BevConnectorConfig) -> None:
+        super().__init__()
+        width = config.qformer_hidden_size
+        self.query_norm = nn.LayerNorm(width)
+        self.key_norm = nn.LayerNorm(width)
+        self.attention = nn.MultiheadAttention(
+            width, config.qformer_num_attention_heads, dropout=config.dropout, batch_first=True
+        )
+
+    def forward(self, ego_tokens: torch.Tensor, bev_tokens: torch.Tensor) -> torch.Tensor:
+        """`[B, g*g, D_q]`, `[B, N_q, D_q]` -> `[B, g*g, D_q]`."""
+        keys = self.key_norm(bev_tokens)
+        attended, _ = self.attention(self.query_norm(ego_tokens), keys, keys, need_weights=False)
+        return ego_tokens + attended
+
+
+class OutputScaleLayerNorm(nn.LayerNorm):
+    """LayerNorm whose per-channel weight is initialised to `target_embedding_std` instead of 1."""
+
+    def __init__(self, hidden_size: int, target_embedding_std: float) -> None:
+        super().__init__(hidden_size)
+        self.target_embedding_std = target_embedding_std
+
+
+class TokenProjection(nn.Module):
+    """Q-Former width -> LLM hidden size: Linear-GELU-Linear, then a LayerNorm whose learned per-channel scale
+    starts at `target_embedding_std`, so the injected tokens start at the element scale of the LLM's own
+    input embeddings (per-token RMS ≈ `target_embedding_std`)."""
+
+    def __init__(self, config: BevConnectorConfig) -> None:
+        super().__init__()
+        width = config.qformer_hidden_size
+        self.mlp = nn.Sequential(nn.Linear(width, width), nn.GELU(), nn.Linear(width, config.llm_hidden_size))
+        self.output_norm = OutputScaleLayerNorm(config.llm_hidden_size, config.target_embedding_std)
+
+    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+        """`[B, N, D_q]` -> `[B, N, llm_hidden_size]`."""
+        return self.output_norm(self.mlp(tokens))
+
+
+class BevInjectionConnectorPreTrainedModel(PreTrainedModel):
+    """Weight initialisation and loading/saving for the connector."""
+
+    config_class = BevConnectorConfig
+    config: BevConnectorConfig
+    base_model_prefix = "bev_connector"
+    main_input_name = "bev"
+    supports_gradient_checkpointing = False
+
+    @torch.no_grad()
+    def _init_weights(self, module: nn.Module) -> None:
+        """Linear/conv weights ~ N(0, initializer_range), norms at identity, plus the connector's own tensors."""
+        super()._init_weights(module)
+        std = self.config.initializer_range
+        if isinstance(module, TemporalSelfAttention):
+            init.normal_(module.frame_embedding, mean=0.0, std=std)
+        elif isinstance(module, InstructionAwareQFormer):
+            # Random, not zero (InstructBLIP zeroes them before loading pretrained weights): identical queries
+            # would stay identical when training from scratch.
+            init.normal_(module.query_tokens, mean=0.0, std=std)
+        elif isinstance(module, OutputScaleLayerNorm):
+            init.constant_(module.weight, module.target_embedding_std)
+
+
+class BevInjectionConnector(BevInjectionConnectorPreTrainedModel):
+    """The BEV-injection connector: collaborative BEV maps -> a few tokens in the frozen LLM's embedding space.
+
+    Submodules (their names are the keys of `component_parameter_counts`): `temporal_fusion` (if
+    `use_temporal_fusion`), `aggregator`, `qformer` (if `use_qformer`) or `bev_pooling` (otherwise),
+    `ego_tokens`, `ego_cross_attention` (if `use_ego_cross_attention`), `projection`.
+    """
+
+    def __init__(self, config: BevConnectorConfig) -> None:
+        super().__init__(config)
+        self.temporal_fusion = TemporalSelfAttention(config) if config.use_temporal_fusion else None
+        in_channels = config.bev_channels
+        if config.use_helpers:
+            # Each helper slot brings its warped map and its valid-area mask.
+            in_channels += (config.max_agents - 1) * (config.bev_channels + 1)
+        self.aggregator = ConvFuser(in_channels, config.aggregator_channels)
+        self.qformer = InstructionAwareQFormer(config) if config.use_qformer else None
+        self.bev_pooling = None if config.use_qformer else PooledBevTokens(config)
+        self.ego_tokens = EgoTokens(config)
+        self.ego_cross_attention = EgoCrossAttention(config) if config.use_ego_cross_attention else None
+        self.projection = TokenProjection(config)
+        self.post_init()
+
+    # ----------------------------------------------------------------------------------------------- checks
+    def _validate_inputs(
+        self,
+        bev: torch.Tensor,
+        poses: torch.Tensor,
+        agent_mask: torch.Tensor,
+        instruction_embeds: torch.Tensor | None,
+        instruction_mask: torch.Tensor | None,
+    ) -> torch.Tensor:
+        """Raise a `ValueError` naming the first bad field; return `agent_mask` as bool."""
+        cfg = self.config
+        expected = f"[B, A<={cfg.max_agents}, {cfg.num_frames}, {cfg.bev_channels}, {cfg.bev_height}, {cfg.bev_width}]"
+        if not isinstance(bev, torch.Tensor) or bev.ndim != 6:
+            raise ValueError(f"bev must be a tensor of shape {expected}, got {_shape(bev)}")
+        b, a, t, c, h, w = bev.shape
+        if not 1 <= a <= cfg.max_agents:
+            raise ValueError(
+                f"bev has {a} agents (dim 1); expected 1..max_agents={cfg.max_agents}: {expected}"
+            )
+        if t != cfg.num_frames:
+            raise ValueError(
+                f"bev has {t} frames (dim 2); the config's num_frames is {cfg.num_frames}: {expected}"
+            )
+        if (c, h, w) != (cfg.bev_channels, cfg.bev_height, cfg.bev_width):
+            raise ValueError(f"bev maps are [C, H, W] = {[c, h, w]}; expected {expected}")
+        if not bev.is_floating_point():
+            raise ValueError(f"bev must be a floating-point tensor, got {bev.dtype}")
+        if not isinstance(poses, torch.Tensor) or poses.ndim != 4 or poses.shape[-1] != 6:
+            raise ValueError(
+                f"poses must be a tensor of shape [B, A, T, 6] = [{b}, {a}, {t}, 6], got {_shape(poses)}"
+            )
+        if poses.shape[0] != b or poses.shape[2] != t:
+            raise ValueError(f"poses must have shape [B, A, T, 6] = [{b}, {a}, {t}, 6], got {_shape(poses)}")
+        if poses.shape[1] != a:
+            raise ValueError(
+                f"agent count mismatch: poses has {poses.shape[1]} agents, bev has {a} (poses [B, A, T, 6])"
+            )
+        if not poses.is_floating_point():
+            raise ValueError(f"poses must be a floating-point tensor, got {poses.dtype}")
+        if not isinstance(agent_mask, torch.Tensor) or agent_mask.ndim != 2 or agent_mask.shape[0] != b:
+            raise ValueError(
+                f"agent_mask must be a bool tensor of shape [B, A] = [{b}, {a}], got {_shape(agent_mask)}"
+            )
+        if agent_mask.shape[1] != a:
+            raise ValueError(
+                f"agent count mismatch: agent_mask has {agent_mask.shape[1]} agents, bev has {a} (agent_mask [B, A])"
+            )
+        if agent_mask.dtype != torch.bool:
+            if agent_mask.is_floating_point() or not ((agent_mask == 0) | (agent_mask == 1)).all():
+                raise ValueError(f"agent_mask must be bool (or integer 0/1), got dtype {agent_mask.dtype}")
+            agent_mask = agent_mask.bool()
+        if not agent_mask[:, 0].all():
+            raise ValueError("agent_mask[:, 0] must be True: agent 0 is the ego and cannot be masked out")
+        present = agent_mask.to(bev.device)
+        # Only present agents must be finite: absent agents' entries are ignored, whatever they hold.
+        if not torch.isfinite(poses.to(bev.device)[present]).all():
+            raise ValueError("poses contain NaN or inf for a present agent (agent_mask True)")
+        if not torch.isfinite(bev[present]).all():
+            raise ValueError("bev contains NaN or inf for a present agent (agent_mask True)")
+        if instruction_embeds is not None:
+            if not isinstance(instruction_embeds, torch.Tensor) or instruction_embeds.ndim != 3:
+                raise ValueError(
+                    f"instruction_embeds must have shape [B, L, llm_hidden_size={cfg.llm_hidden_size}], "
+                    f"got {_shape(instruction_embeds)}"
+                )
+            if instruction_embeds.shape[0] != b:
+                raise ValueError(f"instruction_embeds has batch {instruction_embeds.shape[0]}, bev has {b}")
+            if instruction_embeds.shape[2] != cfg.llm_hidden_size:
+                raise ValueError(
+                    f"instruction_embeds has hidden size {instruction_embeds.shape[2]}; the connector's "
+                    f"llm_hidden_size is {cfg.llm_hidden_size}"
+                )
+            if instruction_embeds.shape[1] > cfg.max_instruction_tokens:
+                raise ValueError(
+                    f"instruction_embeds has {instruction_embeds.shape[1]} tokens, more than "
+                    f"max_instruction_tokens={cfg.max_instruction_tokens} (the Q-Former's position table)"
+                )
+            if not torch.isfinite(instruction_embeds).all():
+                raise ValueError("instruction_embeds contain NaN or inf")
+            if instruction_mask is not None and tuple(instruction_mask.shape) != tuple(
+                instruction_embeds.shape[:2]
+            ):
+                raise ValueError(
+                    f"instruction_mask must have shape [B, L] = {list(instruction_embeds.shape[:2])}, "
+                    f"got {_shape(instruction_mask)}"
+                )
+        elif instruction_mask is not None:
+            raise ValueError("instruction_mask was given without instruction_embeds")
+        return agent_mask
+
+    # ---------------------------------------------------------------------------------------------- stages
+    def _fuse_time(self, frames: torch.Tensor, poses: torch.Tensor) -> torch.Tensor:
+        """Temporal fusion of each agent's window in its own current frame.
+
+        Args:
+            frames: `[N, T, C, H, W]` one agent's maps per row, each in the agent's frame at that time.
+            poses: `[N, T, 6]` float32 world poses of the same agent.
+
+        Returns:
+            `[N, C, H, W]` the fused map in the agent's frame at the current time `t`.
+        """
+        current = self.config.current_frame_index
+        if self.temporal_fusion is None:
+            return frames[:, current]
+        n, t, c, h, w = frames.shape
+        T_world_agent = geometry.pose_to_matrix(poses)  # [N, T, 4, 4]
+        # Frame tau of the window seen from the agent's own frame at time t: T_now_then.
+        T_now_then = geometry.relative_transform(T_world_agent[:, current : current + 1], T_world_agent)
+        aligned, valid = geometry.warp_bev(
+            frames.flatten(0, 1), T_now_then.flatten(0, 1), self.config.bev_range_m
+        )
+        aligned = aligned.view(n, t, c, h, w).clone()
+        valid = valid.view(n, t, 1, h, w).clone()
+        aligned[:, current] = frames[:, current]  # the current frame needs no resampling
+        valid[:, current] = 1.0
+        return self.temporal_fusion(aligned * valid, valid, current)
+
+    def _aggregate(
+        self, fused: torch.Tensor, poses_now: torch.Tensor, agent_mask: torch.Tensor
+    ) -> torch.Tensor:
+        """Warp helpers into the ego frame and fuse all agents with the ConvFuser.
+
+        Args:
+            fused: `[B, A_used, C, H, W]` temporally fused maps (agent 0 the ego).
+            poses_now: `[B, A_used, 6]` float32 world poses at the current time.
+            agent_mask: `[B, A_used]` bool.
+
+        Returns:
+            `B_agg [B, aggregator_channels, H, W]` in the ego frame.
+        """
+        ego = fused[:, 0]
+        if not self.config.use_helpers:
+            return self.aggregator(ego)
+        b, a, c, h, w = fused.shape
+        helpers = fused[:, 1:]
+        if a > 1 and self.config.use_multi_agent_warp:
+            T_world = geometry.pose_to_matrix(poses_now)  # [B, A, 4, 4]
+            T_ego_agent = geometry.relative_transform(T_world[:, :1], T_world[:, 1:])
+            warped, valid = geometry.warp_bev(
+                helpers.flatten(0, 1), T_ego_agent.flatten(0, 1), self.config.bev_range_m
+            )
+            warped, valid = warped.view(b, a - 1, c, h, w), valid.view(b, a - 1, 1, h, w)
+        else:
+            # "w/o multi-agent warp": helper maps stay in their own frames.
+            warped, valid = helpers, torch.ones_like(helpers[:, :, :1])
+        present = agent_mask[:, 1:, None, None, None].to(warped.dtype)
+        slots = torch.cat([warped * present, valid * present], dim=2)  # absent helpers are exact zeros
+        missing = self.config.max_agents - a
+        if missing:
+            slots = torch.cat([slots, slots.new_zeros(b, missing, c + 1, h, w)], dim=1)
+        return self.aggregator(torch.cat([ego, slots.flatten(1, 2)], dim=1))
+
+    # --------------------------------------------------------------------------------------------- forward
+    def forward(
+        self,
+        bev: torch.Tensor,
+        poses: torch.Tensor,
+        agent_mask: torch.Tensor,
+        instruction_embeds: torch.Tensor | None = None,
+        instruction_mask: torch.Tensor | None = None,
+        return_dict: bool | None = True,
+    ) -> BevConnectorOutput | tuple[torch.Tensor, ...]:
+        """Turn collaborative BEV maps into tokens for the frozen LLM.
+
+        Args:
+            bev: `[B, A, T, C, H, W]` per-agent BEV features, agent 0 the ego, each map in its agent's frame at that
+                frame (grid mapping of `bev_connector.geometry`). `A <= max_agents`; missing slots count as absent.
+            poses: `[B, A, T, 6]` world poses `(x, y, z, roll, pitch, yaw)` (metres, radians) of the agents.
+            agent_mask: `[B, A]` bool, True where the agent's data is present; `agent_mask[:, 0]` must be True.
+                Absent agents contribute nothing: their `bev` and `poses` entries are never read.
+            instruction_embeds: `[B, L, llm_hidden_size]`, the frozen LLM's input embeddings of the instruction
+                tokens (`L <= max_instruction_tokens`), read by the Q-Former. Optional.
+            instruction_mask: `[B, L]`, 1 for real instruction tokens, 0 for padding.
+            return_dict: return a `BevConnectorOutput` (default) or a tuple.
+
+        Returns:
+            `BevConnectorOutput` with `inputs_embeds [B, g*g + N_q, llm_hidden_size]`, `attention_mask [B, N_inj]`,
+            `ego_tokens [B, g*g, llm_hidden_size]`, `bev_tokens [B, N_q, llm_hidden_size]`, `aggregated_bev`.
+        """
+        agent_mask = self._validate_inputs(bev, poses, agent_mask, instruction_embeds, instruction_mask)
+        cfg = self.config
+        current = cfg.current_frame_index
+        agent_mask = agent_mask.to(bev.device)
+        used = bev.shape[1] if cfg.use_helpers else 1
+        present = agent_mask[:, :used]
+        # Absent agents are replaced at the door (zero maps, the ego's poses), so nothing of theirs flows on.
+        frames = torch.where(present[:, :, None, None, None, None], bev[:, :used], 0.0).to(self.dtype)
+        poses = poses[:, :used].to(device=bev.device, dtype=torch.float32)
+        poses = torch.where(present[:, :, None, None], poses, poses[:, :1].expand_as(poses))
+
+        b, a = frames.shape[:2]
+        fused = self._fuse_time(frames.flatten(0, 1), poses.flatten(0, 1)).view(b, a, *frames.shape[3:])
+        aggregated = self._aggregate(fused, poses[:, :, current], present)
+
+        if self.qformer is not None:
+            bev_tokens = self.qformer(aggregated, instruction_embeds, instruction_mask)
+        else:
+            bev_tokens = self.bev_pooling(aggregated)
+        ego_tokens = self.ego_tokens(fused[:, 0])
+        if self.ego_cross_attention is not None:
+            ego_tokens = self.ego_cross_attention(ego_tokens, bev_tokens)
+
+        inputs_embeds = self.projection(torch.cat([ego_tokens, bev_tokens], dim=1))
+        num_ego = ego_tokens.shape[1]
+        attention_mask = torch.ones(inputs_embeds.shape[:2], dtype=torch.long, device=inputs_embeds.device)
+        output = BevConnectorOutput(
+            inputs_embeds=inputs_embeds,
+            attention_mask=attention_mask,
+            ego_tokens=inputs_embeds[:, :num_ego],
+            bev_tokens=inputs_embeds[:, num_ego:],
+            aggregated_bev=aggregated,
+        )
+        return output if return_dict or return_dict is None else output.to_tuple()
+
+
+def _shape(value: object) -> str:
+    return str(list(value.shape)) if isinstance(value, torch.Tensor) else type(value).__name__
+
+
+COMPONENTS = (
+    "temporal_fusion",
+    "aggregator",
+    "qformer",
+    "bev_pooling",
+    "ego_tokens",
+    "ego_cross_attention",
+    "projection",
+)
+
+
+def component_parameter_counts(model_or_config: BevInjectionConnector | BevConnectorConfig) -> dict[str, int]:
+    """Trainable-size breakdown of a connector: parameters per component and in total.
+
+    Args:
+        model_or_config: a connector, or a config (the connector is then built on the meta device: no memory,
+            no initialisation).
+
+    Returns:
+        `{"temporal_fusion", "aggregator", "qformer", "bev_pooling", "ego_tokens", "ego_cross_attention",
+        "projection", "total"}` -> number of parameters (0 for a component the config switches off).
+    """
+    if isinstance(model_or_config, BevConnectorConfig):
+        with torch.device("meta"):
+            model = BevInjectionConnector(model_or_config)
+    elif isinstance(model_or_config, BevInjectionConnector):
+        model = model_or_config
+    else:
+        raise ValueError(
+            f"model_or_config must be a BevInjectionConnector or a BevConnectorConfig, got {type(model_or_config).__name__}"
+        )
+    counts = {}
+    for name in COMPONENTS:
+        module = getattr(model, name)
+        counts[name] = 0 if module is None else sum(p.numel() for p in module.parameters())
+    counts["total"] = sum(p.numel() for p in model.parameters())
+    return counts
+
+
+# Registered at import; exist_ok makes a re-import (or a reload) harmless.
+AutoConfig.register(BevConnectorConfig.model_type, BevConnectorConfig, exist_ok=True)
+AutoModel.register(BevConnectorConfig, BevInjectionConnector, exist_ok=True)
