@@ -1,0 +1,90 @@
+"""Batch collation for connector training: pad the text, build the labels, stack the BEV tensors."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+IGNORE_INDEX = -100  # label of positions the loss skips (prompt and padding)
+METADATA_KEYS = ("sample_id", "task", "weather", "label")
+
+
+def _pad(sequences: Sequence[torch.Tensor], value: int, side: str) -> torch.Tensor:
+    """Pad 1-D LongTensors to `[B, L_max]` with `value` on the `side` ("right" or "left")."""
+    length = max(int(seq.numel()) for seq in sequences)
+    out = torch.full((len(sequences), length), value, dtype=torch.long)
+    for row, seq in enumerate(sequences):
+        if side == "right":
+            out[row, : seq.numel()] = seq
+        else:
+            out[row, length - seq.numel() :] = seq
+    return out
+
+
+@dataclass
+class BevDataCollator:
+    """Collate items of [`BevInstructionDataset`] into one batch for `BevInjectedModel.forward`.
+
+    Each item holds `input_ids` `[L]` (prompt followed by answer), `prompt_length` (int), `instruction_input_ids`
+    `[L_i]`, `bev` `[A, T, C, H, W]`, `poses` `[A, T, 6]`, `agent_mask` `[A]` and the metadata fields
+    `sample_id`, `task`, `weather`, `label`.
+
+    Returns a dict with
+        `input_ids` `[B, L]` and `attention_mask` `[B, L]` (padded on `padding_side`),
+        `labels` `[B, L]`: the token ids of the answer, `-100` on prompt and padding positions,
+        `instruction_input_ids` `[B, L_i]` and `instruction_attention_mask` `[B, L_i]` (right-padded),
+        `bev` `[B, A, T, C, H, W]` (float32), `poses` `[B, A, T, 6]` (float32), `agent_mask` `[B, A]` (bool),
+        and, with `keep_metadata=True`, `sample_id`, `task`, `weather` (lists of str) and `label` `[B]` (long).
+
+    Args:
+        pad_token_id: token id written into padding positions (they are masked anyway).
+        padding_side: `"right"` for training; `"left"` when the batch feeds `generate()`.
+        keep_metadata: also return the metadata fields (the model's forward does not take them).
+    """
+
+    pad_token_id: int
+    padding_side: str = "right"
+    keep_metadata: bool = False
+
+    def __post_init__(self) -> None:
+        if self.padding_side not in ("right", "left"):
+            raise ValueError(
+                f"BevDataCollator.padding_side must be 'right' or 'left', got {self.padding_side!r}"
+            )
+        if not isinstance(self.pad_token_id, int):
+            raise ValueError(f"BevDataCollator.pad_token_id must be an int, got {self.pad_token_id!r}")
+
+    def __call__(self, items: Sequence[dict[str, Any]]) -> dict[str, Any]:
+        if not items:
+            raise ValueError("BevDataCollator got an empty list of items")
+        input_ids = [torch.as_tensor(item["input_ids"], dtype=torch.long) for item in items]
+        labels = []
+        for item, ids in zip(items, input_ids, strict=True):
+            prompt_length = int(item["prompt_length"])
+            if not 0 < prompt_length < ids.numel():
+                raise ValueError(
+                    f"item {item.get('sample_id', '?')}: prompt_length={prompt_length} must leave at least one "
+                    f"answer token in input_ids of length {ids.numel()}"
+                )
+            label = ids.clone()
+            label[:prompt_length] = IGNORE_INDEX
+            labels.append(label)
+        instruction_ids = [torch.as_tensor(item["instruction_input_ids"], dtype=torch.long) for item in items]
+        batch: dict[str, Any] = {
+            "input_ids": _pad(input_ids, self.pad_token_id, self.padding_side),
+            "attention_mask": _pad([torch.ones_like(ids) for ids in input_ids], 0, self.padding_side),
+            "labels": _pad(labels, IGNORE_INDEX, self.padding_side),
+            "instruction_input_ids": _pad(instruction_ids, self.pad_token_id, "right"),
+            "instruction_attention_mask": _pad([torch.ones_like(ids) for ids in instruction_ids], 0, "right"),
+            "bev": torch.stack([torch.as_tensor(item["bev"]).float() for item in items]),
+            "poses": torch.stack([torch.as_tensor(item["poses"]).float() for item in items]),
+            "agent_mask": torch.stack([torch.as_tensor(item["agent_mask"]).bool() for item in items]),
+        }
+        if self.keep_metadata:
+            for key in ("sample_id", "task", "weather"):
+                batch[key] = [item[key] for item in items]
+            batch["label"] = torch.tensor([int(item["label"]) for item in items], dtype=torch.long)
+        return batch

@@ -1,0 +1,206 @@
+"""Train only the connector of a BEV-injected model with the Hugging Face `Trainer`.
+
+`ConnectorTrainer` is a `Trainer` whose checkpoints hold the connector only (config + safetensors): the default
+saving either fails on tied embeddings or silently writes the whole frozen LLM into every checkpoint. Resuming and
+best-checkpoint selection read those connector-only folders back. The optimizer is built by the stock Trainer
+from the parameters that require grad, which are the connector's only, so no optimizer state is ever allocated for
+the frozen backbone (also under DDP, FSDP and DeepSpeed ZeRO).
+
+During evaluation it also scores the first answer token of each sample between the two classes' first tokens
+(e.g. "Yes" against "No"): that is the log-likelihood decision between the two answers at the token where they
+differ, cheap enough to run at every evaluation. It reports accuracy per task and the majority-class rate of the
+evaluated labels as the reference a model must beat.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from transformers import EvalPrediction, Trainer
+
+from .data.collator import IGNORE_INDEX
+from .modeling_bev_connector import BevInjectionConnector
+
+METADATA_INPUTS = ("task_index", "class_label")  # collated for the metrics, never passed to the model
+
+
+def find_connector(model: nn.Module) -> tuple[BevInjectionConnector, str]:
+    """The connector inside a (possibly DDP/FSDP-wrapped) BEV-injected model and its parameter-name prefix."""
+    for name, module in model.named_modules():
+        if isinstance(module, BevInjectionConnector):
+            return module, f"{name}." if name else ""
+    raise ValueError(f"{type(model).__name__} holds no BevInjectionConnector: was it built with attach()?")
+
+
+def load_connector_weights(model: nn.Module, folder: str | os.PathLike[str]) -> None:
+    """Load the connector weights saved in `folder` (a connector-only checkpoint) into `model`'s connector.
+
+    Raises a `ValueError` naming both sizes when the checkpoint was trained for another LLM hidden size.
+    """
+    connector, _ = find_connector(model)
+    saved = BevInjectionConnector.from_pretrained(str(folder))
+    if saved.config.llm_hidden_size != connector.config.llm_hidden_size:
+        raise ValueError(
+            f"checkpoint {str(folder)!r} has llm_hidden_size={saved.config.llm_hidden_size}, but the backbone's "
+            f"hidden size is {connector.config.llm_hidden_size}"
+        )
+    connector.load_state_dict(saved.state_dict(), strict=True)
+
+
+def trainable_parameter_names(model: nn.Module) -> list[str]:
+    """Names of the parameters that require grad (the connector's only, after `attach()`)."""
+    return [name for name, p in model.named_parameters() if p.requires_grad]
+
+
+def first_token_class_scores(
+    logits: torch.Tensor, labels: torch.Tensor, candidates: torch.Tensor
+) -> torch.Tensor:
+    """Log-probabilities of the two classes' first answer tokens at the first answer position.
+
+    Args:
+        logits: `[B, L_out, V]` from the model; `L_out >= L` (injected tokens come before the answer, so text
+            position `i` after the injection point is output position `i + L_out - L`).
+        labels: `[B, L]` text labels, `-100` on prompt and padding.
+        candidates: `[B, 2]` token ids of the first answer token of class 0 and of class 1 (`-1`: unknown).
+
+    Returns:
+        `[B, 2]` float32 log-probabilities (NaN where the candidates are unknown).
+    """
+    offset = logits.shape[1] - labels.shape[1]
+    if offset < 0:
+        raise ValueError(f"logits cover {logits.shape[1]} positions, fewer than the {labels.shape[1]} labels")
+    is_answer = labels != IGNORE_INDEX
+    first = is_answer.float().argmax(dim=1)  # first answer position per row
+    # The token at text position p is predicted by the output at position p - 1.
+    position = (first + offset - 1).clamp(min=0)
+    rows = torch.arange(labels.shape[0], device=labels.device)
+    log_probs = torch.log_softmax(logits[rows, position].float(), dim=-1)  # [B, V]
+    scores = log_probs.gather(1, candidates.clamp(min=0))
+    return scores.masked_fill(candidates < 0, float("nan"))
+
+
+def build_compute_metrics(task_names: Sequence[str]) -> Callable[[EvalPrediction], dict[str, float]]:
+    """`compute_metrics` for `ConnectorTrainer`: accuracy per task from the first-token scores.
+
+    Reports `accuracy_<task>`, `majority_<task>` (share of the most frequent class among that task's evaluated
+    labels), `n_<task>`, and `macro_accuracy` (mean over the tasks that were scored).
+    """
+
+    def compute_metrics(prediction: EvalPrediction) -> dict[str, float]:
+        scores = np.asarray(prediction.predictions, dtype=np.float64)  # [N, 2]
+        meta = np.asarray(prediction.label_ids)  # [N, 2]: task index, class label
+        metrics: dict[str, float] = {}
+        accuracies = []
+        for index, task in enumerate(task_names):
+            rows = (meta[:, 0] == index) & ~np.isnan(scores).any(axis=1)
+            if not rows.any():
+                continue
+            truth = meta[rows, 1]
+            predicted = scores[rows].argmax(axis=1)
+            accuracy = float((predicted == truth).mean())
+            metrics[f"accuracy_{task}"] = accuracy
+            metrics[f"majority_{task}"] = float(max(truth.mean(), 1.0 - truth.mean()))
+            metrics[f"n_{task}"] = float(rows.sum())
+            accuracies.append(accuracy)
+        if accuracies:
+            metrics["macro_accuracy"] = float(np.mean(accuracies))
+        return metrics
+
+    return compute_metrics
+
+
+class ConnectorTrainer(Trainer):
+    """A `Trainer` for a `BevInjectedModel` that trains, saves and reloads the connector only.
+
+    Args:
+        candidate_token_ids: `[num_tasks, 2]` first answer token of class 0 / class 1 per task (`-1` where unknown),
+            from `BevInstructionDataset.class_first_tokens()`; enables the per-task accuracy at evaluation.
+        *args, **kwargs: as for `transformers.Trainer`. Pass `processing_class=None` (the default here) so that no
+            tokenizer is copied into every connector checkpoint.
+    """
+
+    def __init__(self, *args: Any, candidate_token_ids: torch.Tensor | None = None, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.candidate_token_ids = candidate_token_ids
+        find_connector(self.model)  # fail early on a model that is not BEV-injected
+
+    # ---- the frozen backbone stays in eval mode ---------------------------------------------------------
+    def _frozen_modules(self, model: nn.Module) -> list[nn.Module]:
+        """Modules none of whose parameters (recursively) train: the frozen backbone's, computed once."""
+        if getattr(self, "_frozen_module_cache", None) is None:
+            unwrapped = self.accelerator.unwrap_model(model)
+            connector, _ = find_connector(unwrapped)
+            # The connector's parameter-free modules (its dropout) train with it.
+            keep = {id(m) for m in connector.modules()}
+            keep |= {id(m) for m in unwrapped.modules() if any(p.requires_grad for p in m.parameters())}
+            self._frozen_module_cache = [m for m in unwrapped.modules() if id(m) not in keep]
+        return self._frozen_module_cache
+
+    def _keep_backbone_in_eval(self, model: nn.Module) -> None:
+        """`model.train()` (called by the Trainer at every step) would switch the frozen backbone's dropout on."""
+        for module in self._frozen_modules(model):
+            if module.training:
+                module.eval()
+
+    def compute_loss(
+        self,
+        model: nn.Module,
+        inputs: dict[str, Any],
+        return_outputs: bool = False,
+        num_items_in_batch: torch.Tensor | int | None = None,
+    ) -> Any:
+        inputs = {k: v for k, v in inputs.items() if k not in METADATA_INPUTS}
+        if model.training:
+            self._keep_backbone_in_eval(model)
+        return super().compute_loss(
+            model, inputs, return_outputs=return_outputs, num_items_in_batch=num_items_in_batch
+        )
+
+    def prediction_step(
+        self,
+        model: nn.Module,
+        inputs: dict[str, Any],
+        prediction_loss_only: bool,
+        ignore_keys: list[str] | None = None,
+    ) -> tuple[torch.Tensor | None, torch.Tensor | None, torch.Tensor | None]:
+        inputs = self._prepare_inputs(inputs)
+        meta = {k: inputs.pop(k) for k in METADATA_INPUTS if k in inputs}
+        with torch.no_grad(), self.compute_loss_context_manager():
+            outputs = model(**inputs)
+        loss = outputs.loss.detach().mean()
+        if prediction_loss_only or self.candidate_token_ids is None or len(meta) != len(METADATA_INPUTS):
+            return loss, None, None
+        candidates = self.candidate_token_ids.to(meta["task_index"].device)[meta["task_index"]]
+        scores = first_token_class_scores(outputs.logits, inputs["labels"], candidates)
+        return loss, scores, torch.stack([meta["task_index"], meta["class_label"]], dim=-1)
+
+    # ---- connector-only checkpoints ---------------------------------------------------------------------
+    def _save(
+        self, output_dir: str | None = None, state_dict: Mapping[str, torch.Tensor] | None = None
+    ) -> None:
+        output_dir = output_dir if output_dir is not None else self.args.output_dir
+        if not self.args.should_save:
+            return
+        os.makedirs(output_dir, exist_ok=True)
+        unwrapped = self.accelerator.unwrap_model(self.model)
+        connector, prefix = find_connector(unwrapped)
+        connector_state = None
+        if state_dict is not None:
+            # FSDP / DeepSpeed hand over a gathered full state dict: keep the connector's entries only.
+            connector_state = {k[len(prefix) :]: v for k, v in state_dict.items() if k.startswith(prefix)}
+            if not connector_state:
+                connector_state = None
+        connector.save_pretrained(output_dir, state_dict=connector_state)
+
+    def _load_from_checkpoint(self, resume_from_checkpoint: str, model: nn.Module | None = None) -> None:
+        load_connector_weights(
+            self.accelerator.unwrap_model(model if model is not None else self.model), resume_from_checkpoint
+        )
+
+    def _load_best_model(self) -> None:
+        load_connector_weights(self.accelerator.unwrap_model(self.model), self.state.best_model_checkpoint)
