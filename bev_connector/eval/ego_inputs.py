@@ -1,0 +1,108 @@
+"""The ego's cached BEV window per sample: the input of the non-LLM baseline heads.
+
+Samples of one `(episode, frame)` share their inputs (several tasks and paraphrase templates ask about the same
+frame), so the windows are gathered once per distinct frame and indexed per sample.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..encoder.window import FramesMeta, gather_windows
+
+
+@dataclass
+class EgoWindows:
+    """Ego BEV windows of a set of samples.
+
+    Attributes:
+        bev: `[F, T, C, H, W]` float16, one window per distinct `(episode_id, frame_index)`.
+        frame_of_sample: `[N]` int64, the row of `bev` each sample reads.
+        samples: the samples' metadata columns (`sample_id`, `episode_id`, `frame_index`, `task`, `weather`,
+            `label`), lists of length `N`.
+    """
+
+    bev: torch.Tensor
+    frame_of_sample: torch.Tensor
+    samples: dict[str, list]
+
+    def __len__(self) -> int:
+        return int(self.frame_of_sample.numel())
+
+    def select(self, indices: Sequence[int]) -> EgoWindows:
+        """The windows of a subset of the samples (the frame table is shared, not copied)."""
+        index = torch.as_tensor(list(indices), dtype=torch.long)
+        return EgoWindows(
+            bev=self.bev,
+            frame_of_sample=self.frame_of_sample[index],
+            samples={key: [values[i] for i in index.tolist()] for key, values in self.samples.items()},
+        )
+
+    def of_task(self, task: str) -> EgoWindows:
+        return self.select([i for i, name in enumerate(self.samples["task"]) if name == task])
+
+    def inputs(self) -> torch.Tensor:
+        """`[N, T, C, H, W]` float16 inputs, one per sample."""
+        return self.bev[self.frame_of_sample]
+
+    def labels(self) -> torch.Tensor:
+        return torch.as_tensor(self.samples["label"], dtype=torch.long)
+
+    def distinct(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """`(inputs [M, T, C, H, W], labels [M])` with one row per distinct (frame, label) pair.
+
+        Within one task a frame has one label, so this drops the paraphrase duplicates, which would only
+        re-weight the training loss.
+        """
+        pairs = sorted(
+            {
+                (int(f), int(label))
+                for f, label in zip(self.frame_of_sample.tolist(), self.samples["label"], strict=True)
+            }
+        )
+        frames = torch.as_tensor([f for f, _ in pairs], dtype=torch.long)
+        return self.bev[frames], torch.as_tensor([label for _, label in pairs], dtype=torch.long)
+
+
+SAMPLE_COLUMNS = ("sample_id", "episode_id", "frame_index", "task", "weather", "label")
+
+
+def ego_windows(
+    cache,
+    samples: Mapping[str, Sequence] | object,
+    num_frames: int,
+    temporal_window: str = "causal",
+    frames_meta: FramesMeta | None = None,
+) -> EgoWindows:
+    """Gather the ego's window `[T, C, H, W]` of every sample from a BEV feature cache.
+
+    Args:
+        cache: a `BevFeatureCache` (or anything with `.features [N, C, H, W]` and `.frames_meta`).
+        samples: a `samples` split (`datasets.Dataset`) or a dict of its columns.
+        num_frames: `T`.
+        temporal_window: `"causal"` or `"symmetric"` (see `bev_connector.encoder.window.window_frames`).
+        frames_meta: defaults to `cache.frames_meta`.
+    """
+    columns = {key: list(samples[key]) for key in SAMPLE_COLUMNS}
+    if not columns["sample_id"]:
+        raise ValueError("ego_windows: no samples given")
+    meta = frames_meta if frames_meta is not None else cache.frames_meta
+    keys = list(zip(columns["episode_id"], columns["frame_index"], strict=True))
+    distinct = sorted(set((int(e), int(f)) for e, f in keys))
+    position = {key: row for row, key in enumerate(distinct)}
+    window = gather_windows(
+        cache,
+        meta,
+        [e for e, _ in distinct],
+        [f for _, f in distinct],
+        num_frames=num_frames,
+        temporal_window=temporal_window,
+        num_agents=1,
+    )
+    bev = torch.from_numpy(np.ascontiguousarray(window.bev[:, 0]))  # [F, T, C, H, W], the ego only
+    frame_of_sample = torch.as_tensor([position[(int(e), int(f))] for e, f in keys], dtype=torch.long)
+    return EgoWindows(bev=bev, frame_of_sample=frame_of_sample, samples=columns)

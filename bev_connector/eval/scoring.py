@@ -1,0 +1,262 @@
+"""Decode a BEV-injected model's answers in two ways: candidate log-likelihood and parsed free generation.
+
+- **Likelihood**: for every sample, each candidate verdict of its task (`CANDIDATE_ANSWERS[task]`, e.g.
+  `{1: "Yes, ...", 0: "No, ..."}`) is appended to the prompt, and the sum of the log-probabilities of its tokens
+  under the model (connector tokens injected) is its score; the best-scoring candidate is the prediction.
+  It always yields a label, so it measures what the model knows even when its free text is malformed.
+- **Generation**: greedy decoding from the prompt, parsed with `parse_answer(task, text)`; an answer the parser
+  cannot read is `None` (counted wrong by the metrics). It measures what a user of `generate()` gets.
+
+Both take *items* of `BevInstructionDataset` (the dicts `BevDataCollator` collates: `input_ids` = prompt + answer,
+`prompt_length`, `instruction_input_ids`, `bev [A, T, C, H, W]`, `poses [A, T, 6]`, `agent_mask [A]`, `task`, ...).
+Only the prompt part of `input_ids` is used; the stored answer is never shown to the model.
+
+Alignment: sequences are left-padded, and the wrapper keeps the text tokens last (both injection layouts,
+`bev_connector.sequence_assembly`), so the last `k` input tokens are predicted by the last `k+1 .. 2` outputs
+whatever the number of injected tokens.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import nn
+from tqdm.auto import tqdm
+
+MODEL_INPUT_KEYS = (
+    "input_ids",
+    "attention_mask",
+    "instruction_input_ids",
+    "instruction_attention_mask",
+    "bev",
+    "poses",
+    "agent_mask",
+)
+
+
+@dataclass
+class DecodedAnswer:
+    """One sample's answer under one decoding.
+
+    Attributes:
+        sample_id: the sample.
+        prediction: decoded label (0 / 1), or `None` if generation could not be parsed.
+        scores: likelihood decoding: `{label: summed log-probability}` of each candidate; empty for generation.
+        text: generation: the generated text; likelihood: the winning candidate's text.
+    """
+
+    sample_id: str
+    prediction: int | None
+    scores: dict[int, float]
+    text: str
+
+
+def _left_pad(rows: Sequence[Sequence[int]], value: int) -> torch.Tensor:
+    width = max(len(row) for row in rows)
+    return torch.tensor([[value] * (width - len(row)) + list(row) for row in rows], dtype=torch.long)
+
+
+def _right_pad(rows: Sequence[Sequence[int]], value: int) -> torch.Tensor:
+    width = max(len(row) for row in rows)
+    return torch.tensor([list(row) + [value] * (width - len(row)) for row in rows], dtype=torch.long)
+
+
+def prompt_ids(item: Mapping[str, Any]) -> list[int]:
+    """The prompt tokens of a dataset item (its `input_ids` without the stored answer)."""
+    ids = torch.as_tensor(item["input_ids"]).tolist()
+    length = int(item["prompt_length"])
+    if not 0 < length <= len(ids):
+        raise ValueError(
+            f"item {item.get('sample_id', '?')}: prompt_length={length} outside input_ids of {len(ids)}"
+        )
+    return ids[:length]
+
+
+def build_batch(
+    items: Sequence[Mapping[str, Any]],
+    continuations: Sequence[Sequence[int]],
+    pad_token_id: int,
+    device: torch.device | str = "cpu",
+) -> dict[str, torch.Tensor]:
+    """Model inputs for `prompt(item) + continuation` per row, left-padded.
+
+    Returns `input_ids`, `attention_mask` `[B, S]`, `instruction_input_ids`, `instruction_attention_mask`
+    `[B, L_i]` (right-padded, as the collator does), `bev [B, A, T, C, H, W]`, `poses [B, A, T, 6]`,
+    `agent_mask [B, A]`.
+    """
+    if len(items) != len(continuations):
+        raise ValueError(f"build_batch: {len(items)} items but {len(continuations)} continuations")
+    rows = [prompt_ids(item) + list(extra) for item, extra in zip(items, continuations, strict=True)]
+    instructions = [torch.as_tensor(item["instruction_input_ids"]).tolist() for item in items]
+    batch = {
+        "input_ids": _left_pad(rows, pad_token_id),
+        "attention_mask": _left_pad([[1] * len(row) for row in rows], 0),
+        "instruction_input_ids": _right_pad(instructions, pad_token_id),
+        "instruction_attention_mask": _right_pad([[1] * len(row) for row in instructions], 0),
+        "bev": torch.stack([torch.as_tensor(item["bev"]).float() for item in items]),
+        "poses": torch.stack([torch.as_tensor(item["poses"]).float() for item in items]),
+        "agent_mask": torch.stack([torch.as_tensor(item["agent_mask"]).bool() for item in items]),
+    }
+    return {key: value.to(device) for key, value in batch.items()}
+
+
+def _model_device(model: nn.Module) -> torch.device:
+    return next(p.device for p in model.parameters())
+
+
+@torch.no_grad()
+def continuation_log_likelihoods(
+    model: nn.Module,
+    items: Sequence[Mapping[str, Any]],
+    continuations: Sequence[Sequence[int]],
+    pad_token_id: int,
+) -> torch.Tensor:
+    """Sum of the log-probabilities of each row's `continuation` tokens after its prompt (+ injected tokens).
+
+    Returns `[B]` float32. Every continuation must hold at least one token.
+    """
+    if any(len(extra) == 0 for extra in continuations):
+        raise ValueError("continuation_log_likelihoods: every continuation needs at least one token")
+    batch = build_batch(items, continuations, pad_token_id, _model_device(model))
+    logits = model(**batch).logits  # [B, S', V], text tokens last
+    scores = []
+    for row, extra in enumerate(continuations):
+        k = len(extra)
+        # tokens at the last k positions are predicted by the outputs one step earlier.
+        step_logits = logits[row, -k - 1 : -1].float()  # [k, V]
+        targets = torch.as_tensor(list(extra), device=step_logits.device)
+        scores.append(torch.log_softmax(step_logits, dim=-1).gather(1, targets[:, None]).sum())
+    return torch.stack(scores).cpu()
+
+
+def candidate_token_ids(tokenizer: Any, candidates: Mapping[int, str]) -> dict[int, list[int]]:
+    """Token ids of each candidate verdict, encoded like an answer (no special tokens, no EOS).
+
+    No EOS is appended: the trained answers continue after the verdict with a reason, so an EOS right after it
+    would penalise every candidate alike and only add noise.
+    """
+    encoded = {
+        label: tokenizer(text, add_special_tokens=False)["input_ids"] for label, text in candidates.items()
+    }
+    for label, ids in encoded.items():
+        if not ids:
+            raise ValueError(
+                f"candidate answer for label {label} encodes to no tokens: {candidates[label]!r}"
+            )
+    return encoded
+
+
+def _default_candidates() -> Mapping[str, Mapping[int, str]]:
+    from ..data.templates import CANDIDATE_ANSWERS
+
+    return CANDIDATE_ANSWERS
+
+
+def decode_by_likelihood(
+    model: nn.Module,
+    tokenizer: Any,
+    items: Sequence[Mapping[str, Any]],
+    candidates: Mapping[str, Mapping[int, str]] | None = None,
+    batch_size: int = 8,
+    progress: bool = True,
+) -> list[DecodedAnswer]:
+    """Pick, per item, the candidate verdict of its task with the highest summed log-likelihood.
+
+    Args:
+        model: a BEV-injected model (`attach(...)`), called as `model(**inputs).logits`.
+        tokenizer: the backbone's tokenizer (its `pad_token_id` pads the batch).
+        items: dataset items (see the module docstring); each needs `task` and `sample_id`.
+        candidates: `{task: {label: verdict text}}`; defaults to `bev_connector.data.templates.CANDIDATE_ANSWERS`.
+        batch_size: sequences per forward pass (each item contributes one sequence per candidate).
+        progress: show a tqdm bar.
+    """
+    candidates = candidates if candidates is not None else _default_candidates()
+    encoded: dict[str, dict[int, list[int]]] = {}
+    flat: list[tuple[int, int, list[int]]] = []  # (item index, label, continuation ids)
+    for index, item in enumerate(items):
+        task = item["task"]
+        if task not in candidates:
+            raise ValueError(f"item {item.get('sample_id', '?')}: no candidate answers for task {task!r}")
+        if task not in encoded:
+            encoded[task] = candidate_token_ids(tokenizer, candidates[task])
+        flat.extend((index, label, ids) for label, ids in encoded[task].items())
+    was_training = model.training
+    model.eval()
+    scores: list[dict[int, float]] = [{} for _ in items]
+    try:
+        for start in tqdm(range(0, len(flat), batch_size), desc="score candidates", disable=not progress):
+            chunk = flat[start : start + batch_size]
+            values = continuation_log_likelihoods(
+                model,
+                [items[index] for index, _, _ in chunk],
+                [ids for _, _, ids in chunk],
+                tokenizer.pad_token_id,
+            )
+            for (index, label, _), value in zip(chunk, values.tolist(), strict=True):
+                scores[index][label] = value
+    finally:
+        model.train(was_training)
+    answers = []
+    for item, item_scores in zip(items, scores, strict=True):
+        best = max(item_scores, key=lambda label: (item_scores[label], -label))
+        answers.append(
+            DecodedAnswer(str(item["sample_id"]), int(best), item_scores, candidates[item["task"]][best])
+        )
+    return answers
+
+
+def _default_parser() -> Callable[[str, str], int | None]:
+    from ..data.templates import parse_answer
+
+    return parse_answer
+
+
+@torch.no_grad()
+def decode_by_generation(
+    model: nn.Module,
+    tokenizer: Any,
+    items: Sequence[Mapping[str, Any]],
+    parse: Callable[[str, str], int | None] | None = None,
+    max_new_tokens: int = 24,
+    batch_size: int = 8,
+    progress: bool = True,
+) -> list[DecodedAnswer]:
+    """Greedy generation from each item's prompt, parsed with `parse(task, text)` (default: `parse_answer`)."""
+    parse = parse or _default_parser()
+    was_training = model.training
+    model.eval()
+    answers: list[DecodedAnswer] = []
+    try:
+        for start in tqdm(range(0, len(items), batch_size), desc="generate answers", disable=not progress):
+            chunk = items[start : start + batch_size]
+            texts = generate_texts(model, tokenizer, chunk, max_new_tokens=max_new_tokens)
+            for item, text in zip(chunk, texts, strict=True):
+                answers.append(DecodedAnswer(str(item["sample_id"]), parse(item["task"], text), {}, text))
+    finally:
+        model.train(was_training)
+    return answers
+
+
+@torch.no_grad()
+def generate_texts(
+    model: nn.Module, tokenizer: Any, items: Sequence[Mapping[str, Any]], max_new_tokens: int = 24
+) -> list[str]:
+    """Greedy continuations (decoded text, special tokens dropped) of a batch of items' prompts."""
+    batch = build_batch(items, [[] for _ in items], tokenizer.pad_token_id, _model_device(model))
+    output = model.generate(
+        **batch,
+        max_new_tokens=max_new_tokens,
+        do_sample=False,
+        pad_token_id=tokenizer.pad_token_id,
+        eos_token_id=tokenizer.eos_token_id,
+    )
+    prompt_width = batch["input_ids"].shape[1]
+    # generate() returns prompt + new tokens when it was given input_ids, only the new ones from inputs_embeds.
+    if output.shape[1] > prompt_width and torch.equal(
+        output[:, :prompt_width].cpu(), batch["input_ids"].cpu()
+    ):
+        output = output[:, prompt_width:]
+    return [text.strip() for text in tokenizer.batch_decode(output, skip_special_tokens=True)]
