@@ -1,0 +1,93 @@
+"""What the BEV injection needs to know about a frozen backbone, whatever its family.
+
+A backbone is any model loaded with `AutoModelForCausalLM` (Llama, GPT-2, Qwen2, ...) or
+`AutoModelForImageTextToText` (Llama-3.2-Vision / Mllama, Llava, ...), optionally wrapped by PEFT. The injection
+only needs three things from it, all reached through the generic transformers API rather than per-family
+attribute paths:
+
+- its input embedding table (`get_input_embeddings()`): the connector's tokens replace or extend its output, and
+  the Q-Former reads the instruction through it;
+- the hidden size of its language model (the embedding width; for Mllama `text_config.hidden_size`);
+- which extra forward arguments are aligned with the token sequence (they must be re-ordered with the tokens):
+  Mllama's `cross_attention_mask [B, S, num_images, num_tiles]`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import nn
+from transformers import PreTrainedModel
+
+# Forward keyword arguments whose dimension 1 runs over the text tokens, per argument name.
+TOKEN_ALIGNED_KWARGS = ("cross_attention_mask",)
+
+
+def is_peft_model(model: nn.Module) -> bool:
+    """Whether `model` is a `peft.PeftModel` (checked without importing peft when it is not installed)."""
+    try:
+        from peft import PeftModel
+    except ImportError:  # pragma: no cover - peft is a dependency, but keep the check import-light
+        return False
+    return isinstance(model, PeftModel)
+
+
+def base_model_of(model: nn.Module) -> PreTrainedModel:
+    """The transformers model under an optional PEFT wrapper."""
+    return model.get_base_model() if is_peft_model(model) else model
+
+
+def check_backbone(model: Any) -> PreTrainedModel:
+    """Raise a `ValueError` unless `model` is a transformers (or PEFT-wrapped) model that takes `inputs_embeds`."""
+    base = base_model_of(model) if isinstance(model, nn.Module) else model
+    if not isinstance(base, PreTrainedModel):
+        raise ValueError(
+            "attach(model=...) expects a transformers model loaded with AutoModelForCausalLM or "
+            f"AutoModelForImageTextToText (optionally wrapped by peft), got {type(model).__name__}"
+        )
+    if not hasattr(base, "generate"):
+        raise ValueError(f"attach(model=...): {type(base).__name__} is not a generative (causal LM) model")
+    if base.get_input_embeddings() is None:
+        raise ValueError(f"attach(model=...): {type(base).__name__} exposes no input embedding table")
+    return base
+
+
+def text_config_of(model: nn.Module) -> Any:
+    """The config of the backbone's language model (`text_config` for VLMs such as Mllama or Llava)."""
+    config = base_model_of(model).config
+    return config.get_text_config() if hasattr(config, "get_text_config") else config
+
+
+def language_hidden_size(model: nn.Module) -> int:
+    """Hidden size of the backbone's language model: the width `inputs_embeds` must have.
+
+    Read from the input embedding table, which is what the injected tokens extend (for Mllama this equals
+    `config.text_config.hidden_size`; for GPT-2 `config.n_embd`).
+    """
+    return int(base_model_of(model).get_input_embeddings().embedding_dim)
+
+
+def embedding_table_rows(model: nn.Module) -> int:
+    """Number of rows of the input embedding table (ids at or above it cannot be looked up)."""
+    return int(base_model_of(model).get_input_embeddings().num_embeddings)
+
+
+def backbone_name(model: nn.Module) -> str | None:
+    """The name or path the backbone was loaded from (`None` when it was built from a config)."""
+    base = base_model_of(model)
+    name = getattr(base, "name_or_path", None) or getattr(base.config, "name_or_path", None)
+    return name or None
+
+
+def embed_tokens(model: nn.Module, input_ids: torch.LongTensor) -> torch.Tensor:
+    """Look `input_ids [B, S]` up in the backbone's input embedding table -> `[B, S, D]`."""
+    table = base_model_of(model).get_input_embeddings()
+    return table(input_ids.to(table.weight.device))
+
+
+def freeze(model: nn.Module) -> None:
+    """Set `requires_grad=False` on every parameter of `model` and put it in eval mode."""
+    for parameter in model.parameters():
+        parameter.requires_grad_(False)
+    model.eval()

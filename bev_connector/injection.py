@@ -1,0 +1,571 @@
+"""`attach()`: give a frozen Hugging Face (M)LLM collaborative BEV perception through a trainable connector.
+
+    >>> from bev_connector import attach
+    >>> model = attach(llm, tokenizer=tokenizer, bev_channels=32, num_query_tokens=16)   # builds the connector
+    >>> out = model(input_ids=..., attention_mask=..., labels=..., bev=..., poses=..., agent_mask=...)
+    >>> out.loss.backward()                       # gradients reach the connector only
+    >>> model.save_pretrained("my-connector")     # connector weights + config naming the backbone; no LLM weight
+    >>> model = BevInjectedModel.from_pretrained("my-connector", backbone=llm, tokenizer=tokenizer)
+
+`BevInjectedModel` is a plain `torch.nn.Module`, not a `PreTrainedModel`: transformers' save/load machinery
+assumes a model owns (and saves, ties, re-initialises, dispatches) all of its weights, while here the backbone is
+loaded by the user, stays frozen and must never be written. The connector itself *is* a `PreTrainedModel`
+(registered with `AutoModel`), so a saved folder is an ordinary transformers model folder, and the wrapper's
+`save_pretrained` / `from_pretrained` / `push_to_hub` are thin functions around it. `generate()`,
+`activation_checkpointing_enable()` and `.config` are forwarded so the `Trainer` and `generate` work as usual.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import tempfile
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import nn
+from transformers import PreTrainedModel, PreTrainedTokenizerBase
+from transformers.modeling_layers import GradientCheckpointingLayer
+from transformers.modeling_outputs import CausalLMOutputWithPast
+
+from . import backbones
+from .configuration_bev_connector import BevConnectorConfig
+from .modeling_bev_connector import BevConnectorOutput, BevInjectionConnector
+from .prompting import PLACEHOLDER_TOKEN, add_placeholder_token
+from .sequence_assembly import AssembledInputs, assemble_inputs, select_instruction
+
+ADAPTER_SUBFOLDER = "adapter"  # where a LoRA adapter of the backbone is saved, beside the connector
+
+
+@dataclass
+class BevInjectedOutput(CausalLMOutputWithPast):
+    """`CausalLMOutputWithPast` of the backbone over the assembled sequence (`L_out` positions), plus:
+
+    Args:
+        attention_mask (`[B, L_out]`): attention mask of the assembled sequence.
+        labels (`[B, L_out]`): labels of the assembled sequence (`-100` on injected, instruction, prompt tokens).
+        injected_mask (`[B, L_out]` bool): where the connector's tokens sit.
+        connector_output (`BevConnectorOutput`): the connector's tokens before injection.
+    """
+
+    attention_mask: torch.LongTensor | None = None
+    labels: torch.LongTensor | None = None
+    injected_mask: torch.BoolTensor | None = None
+    connector_output: BevConnectorOutput | None = None
+
+
+_CAUSAL_LM_FIELDS = {f.name for f in dataclasses.fields(CausalLMOutputWithPast)}
+
+
+class BevInjectedModel(nn.Module):
+    """A frozen backbone LLM with a trainable `BevInjectionConnector` feeding it BEV tokens.
+
+    Build it with `attach()` or `BevInjectedModel.from_pretrained()`. Attributes: `backbone` (the frozen model,
+    possibly a `peft.PeftModel` with a LoRA adapter), `connector`, `config` (the connector's config).
+
+    Layouts (chosen per batch from `input_ids`):
+      - placeholder: `input_ids` hold the placeholder token (`config.placeholder_token`, default `<bev>`) exactly
+        `N_inj = config.num_injected_tokens` times per row (see `bev_connector.prompting.format_prompt`); those
+        positions are overwritten with `[F'_ego; F_bev]` (`masked_scatter`, as InstructBLIP does).
+      - prefix (no placeholder in `input_ids`): `[instruction_input_ids; F'_ego; F_bev; input_ids]`, the paper's
+        layout; `input_ids` then hold what follows (the answer when training; may be `None` when generating).
+
+    The Q-Former reads `instruction_input_ids` (through the backbone's own input embeddings, no grad) if given;
+    otherwise the prompt tokens of `input_ids`: attended, not placeholders, and label `-100` when labels are
+    given (so training and generation read the same prompt), at most the last `max_instruction_tokens`.
+    """
+
+    def __init__(self, backbone: nn.Module, connector: BevInjectionConnector) -> None:
+        super().__init__()
+        backbones.check_backbone(backbone)
+        _check_hidden_size(connector.config, backbones.language_hidden_size(backbone), "connector")
+        self.backbone = backbone
+        self.connector = connector
+        self._activation_checkpointing = False
+        if not backbones.is_peft_model(backbone):
+            backbones.freeze(backbone)
+        backbone.eval()
+
+    # ------------------------------------------------------------------------------------------ properties
+    @property
+    def config(self) -> BevConnectorConfig:
+        """The connector's config (also records the backbone and the placeholder token)."""
+        return self.connector.config
+
+    @property
+    def placeholder_token_id(self) -> int | None:
+        """Id of the placeholder token in `input_ids`, or `None` if only the prefix layout is available."""
+        return getattr(self.config, "placeholder_token_id", None)
+
+    @property
+    def device(self) -> torch.device:
+        """Device of the backbone's input embeddings (where `input_ids` go)."""
+        return backbones.base_model_of(self.backbone).get_input_embeddings().weight.device
+
+    def num_parameters(self, only_trainable: bool = False) -> int:
+        """Parameters of the whole model (backbone included) or only those that require grad."""
+        return sum(p.numel() for p in self.parameters() if p.requires_grad or not only_trainable)
+
+    # ------------------------------------------------------------------------------- modes / checkpointing
+    def train(self, mode: bool = True) -> BevInjectedModel:
+        """Set the connector's mode; the frozen backbone always stays in eval mode (no dropout).
+
+        With activation checkpointing on, only the backbone's checkpointed layer blocks get `training=mode`
+        (transformers checkpoints a layer only when it is in training mode); their dropout modules stay in eval.
+        """
+        super().train(mode)
+        self.backbone.eval()
+        if self._activation_checkpointing:
+            for module in self.backbone.modules():
+                if isinstance(module, GradientCheckpointingLayer):
+                    module.training = mode
+        return self
+
+    def activation_checkpointing_enable(
+        self, activation_checkpointing_kwargs: dict[str, Any] | None = None, **kwargs: Any
+    ) -> None:
+        """Turn on activation checkpointing in the backbone (what `Trainer(activation_checkpointing=True)` calls)."""
+        base = backbones.base_model_of(self.backbone)
+        base.activation_checkpointing_enable(
+            activation_checkpointing_kwargs=activation_checkpointing_kwargs, **kwargs
+        )
+        self._activation_checkpointing = True
+        self.train(self.training)
+
+    def gradient_checkpointing_enable(
+        self, gradient_checkpointing_kwargs: dict[str, Any] | None = None, **kwargs: Any
+    ):
+        """Alias of `activation_checkpointing_enable` (the name transformers < 5.x used)."""
+        self.activation_checkpointing_enable(gradient_checkpointing_kwargs, **kwargs)
+
+    def activation_checkpointing_disable(self) -> None:
+        """Turn activation checkpointing off again."""
+        base = backbones.base_model_of(self.backbone)
+        disable = (
+            getattr(base, "activation_checkpointing_disable", None) or base.gradient_checkpointing_disable
+        )
+        disable()
+        self._activation_checkpointing = False
+        self.train(self.training)
+
+    gradient_checkpointing_disable = activation_checkpointing_disable
+
+    @property
+    def is_gradient_checkpointing(self) -> bool:
+        """Whether activation checkpointing is on."""
+        return self._activation_checkpointing
+
+    # ------------------------------------------------------------------------------------------ assembly
+    def embed(self, input_ids: torch.LongTensor) -> torch.Tensor:
+        """The backbone's input embeddings of `input_ids [B, S]` -> `[B, S, D]`; placeholders embed as id 0.
+
+        The placeholder id may lie outside the embedding table (it is an added token): it is swapped for 0
+        before the lookup and its embedding is overwritten by the injection anyway.
+        """
+        if self.placeholder_token_id is not None:
+            input_ids = input_ids.masked_fill(input_ids == self.placeholder_token_id, 0)
+        return backbones.embed_tokens(self.backbone, input_ids)
+
+    def _instruction_for_qformer(
+        self,
+        input_ids: torch.LongTensor | None,
+        attention_mask: torch.Tensor | None,
+        placeholder_mask: torch.BoolTensor | None,
+        instruction_input_ids: torch.LongTensor | None,
+        instruction_attention_mask: torch.Tensor | None,
+        labels: torch.Tensor | None,
+    ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """`(instruction_embeds [B, L, D], instruction_mask [B, L])` for the connector (no grad), or `(None, None)`."""
+        if instruction_input_ids is not None:
+            ids = instruction_input_ids
+            mask = (
+                instruction_attention_mask if instruction_attention_mask is not None else torch.ones_like(ids)
+            )
+        elif input_ids is not None and input_ids.shape[1] > 0:
+            selected = select_instruction(
+                input_ids, attention_mask, placeholder_mask, labels, self.config.max_instruction_tokens
+            )
+            if selected is None:
+                return None, None
+            ids, mask = selected
+        else:
+            return None, None
+        with torch.no_grad():
+            embeds = self.embed(ids)
+        return embeds, mask
+
+    def build_inputs(
+        self,
+        input_ids: torch.LongTensor | None,
+        attention_mask: torch.Tensor | None,
+        bev: torch.Tensor,
+        poses: torch.Tensor,
+        agent_mask: torch.Tensor,
+        instruction_input_ids: torch.LongTensor | None = None,
+        instruction_attention_mask: torch.Tensor | None = None,
+        labels: torch.LongTensor | None = None,
+        token_aligned: dict[str, torch.Tensor] | None = None,
+    ) -> tuple[AssembledInputs, BevConnectorOutput]:
+        """Run the connector and assemble the backbone's `inputs_embeds`, masks, positions and labels.
+
+        Args:
+            input_ids: `[B, S]` prompt (+ answer) ids, or `None` (prefix layout, nothing after the tokens).
+            attention_mask: `[B, S]`; all ones when `None`.
+            bev, poses, agent_mask: `[B, A, T, C, H, W]`, `[B, A, T, 6]`, `[B, A]` (see `BevInjectionConnector`).
+            instruction_input_ids, instruction_attention_mask: `[B, L]` the instruction (tokenised for the backbone).
+            labels: `[B, S]` aligned with `input_ids` (`-100` where no loss is taken).
+            token_aligned: extra backbone inputs whose dim 1 runs over `input_ids` (Mllama's `cross_attention_mask`).
+        """
+        batch = bev.shape[0] if isinstance(bev, torch.Tensor) else None
+        device = self.device
+        if input_ids is None:
+            input_ids = torch.zeros(batch, 0, dtype=torch.long, device=device)
+            if labels is not None:
+                raise ValueError(
+                    "labels were given without input_ids: labels must be aligned with input_ids [B, S]"
+                )
+        if input_ids.ndim != 2:
+            raise ValueError(f"input_ids must have shape [B, S], got {list(input_ids.shape)}")
+        if batch is not None and input_ids.shape[0] != batch:
+            raise ValueError(f"input_ids has batch {input_ids.shape[0]}, bev has {batch}")
+        input_ids = input_ids.to(device)
+        if attention_mask is None:
+            attention_mask = torch.ones_like(input_ids)
+        elif attention_mask.shape != input_ids.shape:
+            raise ValueError(
+                f"attention_mask must have the shape of input_ids {list(input_ids.shape)}, got {list(attention_mask.shape)}"
+            )
+        attention_mask = attention_mask.to(device)
+        if labels is not None:
+            if labels.shape != input_ids.shape:
+                raise ValueError(
+                    f"labels must have the shape of input_ids {list(input_ids.shape)}, got {list(labels.shape)}"
+                )
+            labels = labels.to(device)
+        placeholder_mask = None
+        if self.placeholder_token_id is not None:
+            placeholder_mask = input_ids == self.placeholder_token_id
+        splice = placeholder_mask is not None and bool(placeholder_mask.any())
+        if instruction_input_ids is not None:
+            instruction_input_ids = instruction_input_ids.to(device)
+            if instruction_input_ids.ndim != 2 or instruction_input_ids.shape[0] != input_ids.shape[0]:
+                raise ValueError(
+                    f"instruction_input_ids must have shape [B={input_ids.shape[0]}, L], "
+                    f"got {list(instruction_input_ids.shape)}"
+                )
+            if instruction_attention_mask is None:
+                instruction_attention_mask = torch.ones_like(instruction_input_ids)
+            instruction_attention_mask = instruction_attention_mask.to(device)
+        elif instruction_attention_mask is not None:
+            raise ValueError("instruction_attention_mask was given without instruction_input_ids")
+
+        instruction_embeds, instruction_mask = self._instruction_for_qformer(
+            input_ids,
+            attention_mask,
+            placeholder_mask,
+            instruction_input_ids,
+            instruction_attention_mask,
+            labels,
+        )
+        connector_device = self.connector.device
+        connector_output = self.connector(
+            bev=bev.to(connector_device),
+            poses=poses.to(connector_device),
+            agent_mask=agent_mask.to(connector_device),
+            instruction_embeds=None
+            if instruction_embeds is None
+            else instruction_embeds.to(connector_device),
+            instruction_mask=None if instruction_mask is None else instruction_mask.to(connector_device),
+        )
+        injected = connector_output.inputs_embeds.to(device)
+        prefix_embeds = prefix_mask = None
+        if not splice and instruction_input_ids is not None:
+            prefix_embeds = instruction_embeds  # the instruction precedes the tokens (paper's layout)
+            prefix_mask = instruction_attention_mask
+        assembled = assemble_inputs(
+            token_embeds=self.embed(input_ids),
+            attention_mask=attention_mask,
+            injected=injected,
+            injected_attention=connector_output.attention_mask.to(device),
+            placeholder_mask=placeholder_mask if splice else None,
+            prefix_embeds=prefix_embeds,
+            prefix_mask=prefix_mask,
+            labels=labels,
+            token_aligned={k: v.to(device) for k, v in (token_aligned or {}).items()},
+        )
+        return assembled, connector_output
+
+    # ------------------------------------------------------------------------------------------ forward
+    def forward(
+        self,
+        input_ids: torch.LongTensor | None = None,
+        attention_mask: torch.Tensor | None = None,
+        bev: torch.Tensor | None = None,
+        poses: torch.Tensor | None = None,
+        agent_mask: torch.Tensor | None = None,
+        instruction_input_ids: torch.LongTensor | None = None,
+        instruction_attention_mask: torch.Tensor | None = None,
+        labels: torch.LongTensor | None = None,
+        **backbone_kwargs: Any,
+    ) -> BevInjectedOutput:
+        """Inject the connector's tokens and run the frozen backbone.
+
+        Args:
+            input_ids, attention_mask, labels: `[B, S]` (see the class docstring for the two layouts).
+            bev: `[B, A, T, C, H, W]`; poses: `[B, A, T, 6]`; agent_mask: `[B, A]` bool.
+            instruction_input_ids, instruction_attention_mask: `[B, L]`, optional.
+            **backbone_kwargs: passed to the backbone, e.g. a VLM's own image inputs (Mllama: `pixel_values`,
+                `aspect_ratio_ids`, `aspect_ratio_mask`, `cross_attention_mask` aligned with `input_ids`;
+                Llava: `pixel_values`), `logits_to_keep`, or the Trainer's `num_items_in_batch`.
+
+        Returns:
+            `BevInjectedOutput`: the backbone's loss and logits `[B, L_out, V]` over the assembled sequence, with
+            its attention mask, labels and the injected-token mask.
+        """
+        if bev is None or poses is None or agent_mask is None:
+            raise ValueError(
+                "BevInjectedModel.forward needs bev [B, A, T, C, H, W], poses [B, A, T, 6], agent_mask [B, A]"
+            )
+        token_aligned = {
+            k: backbone_kwargs.pop(k)
+            for k in backbones.TOKEN_ALIGNED_KWARGS
+            if backbone_kwargs.get(k) is not None
+        }
+        assembled, connector_output = self.build_inputs(
+            input_ids,
+            attention_mask,
+            bev,
+            poses,
+            agent_mask,
+            instruction_input_ids,
+            instruction_attention_mask,
+            labels,
+            token_aligned,
+        )
+        outputs = self.backbone(
+            inputs_embeds=assembled.inputs_embeds,
+            attention_mask=assembled.attention_mask,
+            position_ids=assembled.position_ids,
+            labels=assembled.labels,
+            **assembled.token_aligned,
+            **backbone_kwargs,
+        )
+        # Keep the backbone's own output fields (loss, logits, cache, ...) that a causal-LM output has.
+        shared = {k: v for k, v in outputs.items() if k in _CAUSAL_LM_FIELDS}
+        return BevInjectedOutput(
+            **shared,
+            attention_mask=assembled.attention_mask,
+            labels=assembled.labels,
+            injected_mask=assembled.injected_mask,
+            connector_output=connector_output,
+        )
+
+    @torch.no_grad()
+    def generate(
+        self,
+        input_ids: torch.LongTensor | None = None,
+        attention_mask: torch.Tensor | None = None,
+        bev: torch.Tensor | None = None,
+        poses: torch.Tensor | None = None,
+        agent_mask: torch.Tensor | None = None,
+        instruction_input_ids: torch.LongTensor | None = None,
+        instruction_attention_mask: torch.Tensor | None = None,
+        **generate_kwargs: Any,
+    ) -> torch.LongTensor:
+        """Generate an answer through the backbone's `generate()` from the assembled `inputs_embeds`.
+
+        Takes the inputs of `forward` (without labels) plus any `generate` keyword (`max_new_tokens`,
+        `do_sample`, a `GenerationConfig`, a VLM's image inputs, ...). `input_ids` must be left-padded (the last
+        position of every row attended). Returns the new tokens only, `[B, num_new_tokens]` (transformers'
+        behaviour for `inputs_embeds`): decode them with `tokenizer.batch_decode(..., skip_special_tokens=True)`.
+        """
+        if bev is None or poses is None or agent_mask is None:
+            raise ValueError("BevInjectedModel.generate needs bev, poses and agent_mask")
+        token_aligned = {
+            k: generate_kwargs.pop(k)
+            for k in backbones.TOKEN_ALIGNED_KWARGS
+            if generate_kwargs.get(k) is not None
+        }
+        if (
+            attention_mask is not None
+            and attention_mask.shape[1] > 0
+            and not bool(attention_mask[:, -1].all())
+        ):
+            raise ValueError(
+                "generate() needs left-padded input_ids: attention_mask[:, -1] must be 1 for every row "
+                "(tokenizer.padding_side = 'left')"
+            )
+        assembled, _ = self.build_inputs(
+            input_ids,
+            attention_mask,
+            bev,
+            poses,
+            agent_mask,
+            instruction_input_ids,
+            instruction_attention_mask,
+            None,
+            token_aligned,
+        )
+        return self.backbone.generate(
+            inputs_embeds=assembled.inputs_embeds,
+            attention_mask=assembled.attention_mask,
+            position_ids=assembled.position_ids,
+            **assembled.token_aligned,
+            **generate_kwargs,
+        )
+
+    # ------------------------------------------------------------------------------------- save / load
+    def save_pretrained(self, save_directory: str | os.PathLike[str], **kwargs: Any) -> None:
+        """Write the connector only: `config.json` (naming the backbone) + `model.safetensors`.
+
+        A LoRA adapter of the backbone (PEFT) goes to `save_directory/adapter/` (PEFT's own format). No weight
+        of the frozen backbone is written. `kwargs` go to the connector's `save_pretrained`.
+        """
+        os.makedirs(save_directory, exist_ok=True)
+        has_adapter = backbones.is_peft_model(self.backbone)
+        self.config.lora_adapter_subfolder = ADAPTER_SUBFOLDER if has_adapter else None
+        if self.config.backbone_name_or_path is None:
+            self.config.backbone_name_or_path = backbones.backbone_name(self.backbone)
+        self.connector.save_pretrained(save_directory, **kwargs)
+        if has_adapter:
+            self.backbone.save_pretrained(os.path.join(save_directory, ADAPTER_SUBFOLDER))
+
+    @classmethod
+    def from_pretrained(
+        cls,
+        pretrained_model_name_or_path: str | os.PathLike[str],
+        backbone: PreTrainedModel,
+        tokenizer: PreTrainedTokenizerBase | None = None,
+        *,
+        is_trainable: bool = False,
+        **hub_kwargs: Any,
+    ) -> BevInjectedModel:
+        """Restore a saved connector (local folder or Hub id, the same code path) onto `backbone`.
+
+        Args:
+            pretrained_model_name_or_path: a folder written by `save_pretrained` or a Hub repo id (fetched by
+                transformers' / PEFT's hub download; `hub_kwargs` such as `revision`, `token`, `cache_dir` go there).
+            backbone: the frozen LLM, loaded by the caller; its hidden size must match the connector's.
+            tokenizer: if given, the placeholder token is added to it and its id recorded.
+            is_trainable: keep the connector (and a LoRA adapter) trainable; otherwise everything is frozen and
+                the model is in eval mode (inference).
+        """
+        path = str(pretrained_model_name_or_path)
+        config = BevConnectorConfig.from_pretrained(path, **hub_kwargs)
+        _check_hidden_size(config, backbones.language_hidden_size(backbone), repr(path))
+        connector = BevInjectionConnector.from_pretrained(path, config=config, **hub_kwargs)
+        subfolder = getattr(config, "lora_adapter_subfolder", None)
+        if subfolder:
+            from peft import PeftModel
+
+            backbones.freeze(backbone)
+            backbone = PeftModel.from_pretrained(
+                backbone, path, subfolder=subfolder, is_trainable=is_trainable, **hub_kwargs
+            )
+        model = attach(backbone, connector=connector, tokenizer=tokenizer)
+        connector.requires_grad_(is_trainable)
+        return model.train(False) if not is_trainable else model
+
+    def push_to_hub(
+        self,
+        repo_id: str,
+        *,
+        private: bool | None = None,
+        token: str | None = None,
+        revision: str | None = None,
+        commit_message: str = "Upload BEV-injection connector",
+        model_card_kwargs: dict[str, Any] | None = None,
+    ) -> Any:
+        """Upload the connector (and a LoRA adapter, if any) to the Hub; the backbone is never uploaded.
+
+        The uploaded folder is exactly what `save_pretrained` writes, plus a model card (`README.md`, from
+        `bev_connector.hub`). Returns the `huggingface_hub.CommitInfo`.
+        """
+        from huggingface_hub import HfApi
+
+        from .hub import write_model_card
+
+        with tempfile.TemporaryDirectory() as folder:
+            self.save_pretrained(folder)
+            write_model_card(folder, self.config, **(model_card_kwargs or {}))
+            api = HfApi(token=token)
+            api.create_repo(repo_id, private=private, exist_ok=True, repo_type="model")
+            return api.upload_folder(
+                repo_id=repo_id, folder_path=folder, commit_message=commit_message, revision=revision
+            )
+
+
+def _check_hidden_size(config: BevConnectorConfig, backbone_hidden_size: int, source: str) -> None:
+    if config.llm_hidden_size != backbone_hidden_size:
+        raise ValueError(
+            f"hidden size mismatch: the {source} connector has llm_hidden_size={config.llm_hidden_size} but the "
+            f"backbone's hidden size is {backbone_hidden_size}; a connector only fits a backbone of its hidden size"
+        )
+
+
+def attach(
+    model: PreTrainedModel,
+    connector: BevInjectionConnector | None = None,
+    tokenizer: PreTrainedTokenizerBase | None = None,
+    *,
+    lora_config: Any | None = None,
+    placeholder_token: str = PLACEHOLDER_TOKEN,
+    **config_overrides: Any,
+) -> BevInjectedModel:
+    """Freeze `model` and put a BEV-injection connector in front of it.
+
+    Args:
+        model: a model loaded with `AutoModelForCausalLM` or `AutoModelForImageTextToText` (Llama, Mllama /
+            Llama-3.2-Vision, GPT-2, Qwen2, Llava, ...), or a `peft.PeftModel` around one (its adapter stays
+            trainable). Its parameters get `requires_grad=False`; it stays in eval mode.
+        connector: an existing connector; its `llm_hidden_size` must equal the backbone's hidden size. If
+            `None`, a fresh one is built from `BevConnectorConfig(**config_overrides)` with `llm_hidden_size`
+            and `backbone_name_or_path` taken from `model`.
+        tokenizer: the backbone's tokenizer; if given, `placeholder_token` is added to it (in place; the frozen
+            embedding table is not resized, see `bev_connector.prompting`) so prompts can use the placeholder
+            layout. Without it only the prefix layout works, unless `placeholder_token_id` is given.
+        lora_config: a `peft.LoraConfig`: wrap the frozen backbone with `get_peft_model` so a LoRA adapter trains
+            together with the connector (saved side by side by `save_pretrained`).
+        placeholder_token: the placeholder string.
+        **config_overrides: fields of `BevConnectorConfig` for a new connector (e.g. `bev_channels=32`).
+
+    Returns:
+        `BevInjectedModel` with `backbone`, `connector`, `config`.
+    """
+    backbones.check_backbone(model)
+    hidden = backbones.language_hidden_size(model)
+    if connector is None:
+        if "llm_hidden_size" in config_overrides and config_overrides["llm_hidden_size"] != hidden:
+            raise ValueError(
+                f"hidden size mismatch: llm_hidden_size={config_overrides['llm_hidden_size']} was asked for but the "
+                f"backbone's hidden size is {hidden}"
+            )
+        config_overrides.setdefault("backbone_name_or_path", backbones.backbone_name(model))
+        config = BevConnectorConfig(**{**config_overrides, "llm_hidden_size": hidden})
+        embed_weight = backbones.base_model_of(model).get_input_embeddings().weight
+        connector = BevInjectionConnector(config).to(embed_weight.device)
+    else:
+        if config_overrides:
+            raise ValueError(
+                f"attach(): config overrides {sorted(config_overrides)} apply only when attach() builds the "
+                "connector; pass connector=None or set them on the connector's config"
+            )
+        if not isinstance(connector, BevInjectionConnector):
+            raise ValueError(
+                f"attach(connector=...) expects a BevInjectionConnector, got {type(connector).__name__}"
+            )
+        _check_hidden_size(connector.config, hidden, "given")
+    if lora_config is not None:
+        if backbones.is_peft_model(model):
+            raise ValueError(
+                "attach(lora_config=...): the model is already a PeftModel; pass one or the other"
+            )
+        from peft import get_peft_model
+
+        backbones.freeze(model)
+        model = get_peft_model(model, lora_config)
+    if tokenizer is not None:
+        connector.config.placeholder_token = placeholder_token
+        connector.config.placeholder_token_id = add_placeholder_token(tokenizer, placeholder_token)
+    return BevInjectedModel(model, connector)
