@@ -11,9 +11,8 @@ Both take *items* of `BevInstructionDataset` (the dicts `BevDataCollator` collat
 `prompt_length`, `instruction_input_ids`, `bev [A, T, C, H, W]`, `poses [A, T, 6]`, `agent_mask [A]`, `task`, ...).
 Only the prompt part of `input_ids` is used; the stored answer is never shown to the model.
 
-Alignment: sequences are left-padded, and the wrapper keeps the text tokens last (both injection layouts,
-`bev_connector.sequence_assembly`), so the last `k` input tokens are predicted by the last `k+1 .. 2` outputs
-whatever the number of injected tokens.
+Batches are left-padded (what `generate()` needs); for the likelihood, the candidate tokens are the labels and the
+wrapper's assembled labels say which output position predicts which of them, whatever the injection layout.
 """
 
 from __future__ import annotations
@@ -26,15 +25,7 @@ import torch
 from torch import nn
 from tqdm.auto import tqdm
 
-MODEL_INPUT_KEYS = (
-    "input_ids",
-    "attention_mask",
-    "instruction_input_ids",
-    "instruction_attention_mask",
-    "bev",
-    "poses",
-    "agent_mask",
-)
+IGNORE_INDEX = -100  # label the loss (and the scoring) skips
 
 
 @dataclass
@@ -116,20 +107,36 @@ def continuation_log_likelihoods(
 ) -> torch.Tensor:
     """Sum of the log-probabilities of each row's `continuation` tokens after its prompt (+ injected tokens).
 
-    Returns `[B]` float32. Every continuation must hold at least one token.
+    The continuation is passed as `labels` (`-100` on the prompt), and the model's assembled labels
+    (`BevInjectedOutput.labels`, aligned with its logits) say which output predicts which token, whatever the
+    injection layout. Returns `[B]` float32. Every continuation must hold at least one token.
     """
     if any(len(extra) == 0 for extra in continuations):
         raise ValueError("continuation_log_likelihoods: every continuation needs at least one token")
     batch = build_batch(items, continuations, pad_token_id, _model_device(model))
-    logits = model(**batch).logits  # [B, S', V], text tokens last
-    scores = []
+    labels = torch.full_like(batch["input_ids"], IGNORE_INDEX)
     for row, extra in enumerate(continuations):
-        k = len(extra)
-        # tokens at the last k positions are predicted by the outputs one step earlier.
-        step_logits = logits[row, -k - 1 : -1].float()  # [k, V]
-        targets = torch.as_tensor(list(extra), device=step_logits.device)
-        scores.append(torch.log_softmax(step_logits, dim=-1).gather(1, targets[:, None]).sum())
-    return torch.stack(scores).cpu()
+        labels[row, labels.shape[1] - len(extra) :] = torch.as_tensor(list(extra))
+    output = model(**batch, labels=labels)
+    assembled = output.labels if getattr(output, "labels", None) is not None else labels
+    if assembled.shape[1] != output.logits.shape[1]:
+        raise ValueError(
+            f"the model's labels ({assembled.shape[1]} positions) do not align with its logits "
+            f"({output.logits.shape[1]}): it must return the assembled labels of BevInjectedOutput"
+        )
+    targets = assembled[:, 1:]  # the token at position p is predicted by the output at p - 1
+    rows, positions = torch.nonzero(targets != IGNORE_INDEX, as_tuple=True)
+    step_logits = output.logits[:, :-1][rows, positions].float()  # [K, V], only where a target is scored
+    token_scores = torch.log_softmax(step_logits, dim=-1).gather(1, targets[rows, positions][:, None])[:, 0]
+    scores = torch.zeros(labels.shape[0], dtype=torch.float32, device=token_scores.device)
+    scores.index_add_(0, rows, token_scores)
+    counted = torch.bincount(rows, minlength=labels.shape[0]).cpu()
+    expected = torch.as_tensor([len(extra) for extra in continuations])
+    if not torch.equal(counted, expected):
+        raise ValueError(
+            f"scored {counted.tolist()} continuation tokens per row, expected {expected.tolist()}"
+        )
+    return scores.cpu()
 
 
 def candidate_token_ids(tokenizer: Any, candidates: Mapping[int, str]) -> dict[int, list[int]]:

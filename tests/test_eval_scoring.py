@@ -1,0 +1,137 @@
+"""Candidate log-likelihoods and generation through a real BEV-injected tiny Llama."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from bev_connector.eval.scoring import (
+    build_batch,
+    candidate_token_ids,
+    continuation_log_likelihoods,
+    decode_by_generation,
+    decode_by_likelihood,
+    generate_texts,
+)
+from bev_connector.injection import attach
+from bev_connector.prompting import encode_examples
+from bev_connector.tiny_models import build_tiny_backbone
+
+CONNECTOR = dict(
+    bev_channels=8, bev_height=16, bev_width=16, bev_range_m=16.0, num_frames=2, max_agents=3,
+    aggregator_channels=8, temporal_num_heads=2, num_query_tokens=4, qformer_hidden_size=32,
+    qformer_num_hidden_layers=1, qformer_num_attention_heads=2, qformer_intermediate_size=32, ego_token_grid=2,
+)  # fmt: skip
+CANDIDATES = {
+    "los": {1: "Yes, the link is line-of-sight.", 0: "No, the link is non-line-of-sight."},
+    "blockage": {1: "Yes, the link will be blocked.", 0: "No, the link is expected to stay clear."},
+}
+INSTRUCTIONS = [
+    ("los", "Is there a line-of-sight path between the roadside unit and the ego vehicle?"),
+    ("blockage", "Will the link be blocked in the next 3 time steps?"),
+    ("los", "Is the link LoS?"),
+]
+
+
+@pytest.fixture(scope="module")
+def model_and_items():
+    backbone, tokenizer = build_tiny_backbone("llama", seed=0)
+    torch.manual_seed(0)
+    model = attach(backbone, tokenizer=tokenizer, **CONNECTOR)
+    model.eval()
+    config = model.config
+    encoding = encode_examples(
+        tokenizer, [text for _, text in INSTRUCTIONS], num_injected_tokens=config.num_injected_tokens
+    )
+    generator = torch.Generator().manual_seed(1)
+    items = []
+    for index, (task, text) in enumerate(INSTRUCTIONS):
+        ids = encoding["input_ids"][index][encoding["attention_mask"][index].bool()]
+        items.append(
+            {
+                "sample_id": f"0/{index}/{task}/0",
+                "task": task,
+                "input_ids": ids,
+                "prompt_length": len(ids),
+                "instruction_input_ids": torch.tensor(tokenizer(text)["input_ids"]),
+                "bev": torch.randn(3, 2, 8, 16, 16, generator=generator).half(),
+                "poses": torch.zeros(3, 2, 6),
+                "agent_mask": torch.tensor([True, True, index % 2 == 0]),
+            }
+        )
+    return model, tokenizer, items
+
+
+def _reference_score(model, tokenizer, item, continuation):
+    """Log-likelihood of `continuation` computed on one unpadded row straight from the logits."""
+    batch = build_batch([item], [continuation], tokenizer.pad_token_id)
+    with torch.no_grad():
+        logits = model(**batch).logits[0]  # text tokens are last in the assembled sequence
+    k = len(continuation)
+    log_probs = torch.log_softmax(logits[-k - 1 : -1].float(), dim=-1)
+    return log_probs[torch.arange(k), torch.tensor(continuation)].sum().item()
+
+
+def test_batched_left_padded_scores_equal_single_row_reference(model_and_items):
+    model, tokenizer, items = model_and_items
+    ids = candidate_token_ids(tokenizer, CANDIDATES["los"])
+    # rows of different prompt and continuation lengths in one batch (left padding inside)
+    rows = [(items[0], ids[1]), (items[2], ids[0]), (items[1], ids[1][:3])]
+    scores = continuation_log_likelihoods(
+        model, [r[0] for r in rows], [r[1] for r in rows], tokenizer.pad_token_id
+    )
+    assert scores.shape == (3,)
+    for (item, continuation), score in zip(rows, scores.tolist(), strict=True):
+        assert score == pytest.approx(_reference_score(model, tokenizer, item, continuation), abs=1e-4)
+    assert all(score < 0 for score in scores.tolist())
+
+
+def test_likelihood_decoding_picks_the_best_candidate(model_and_items):
+    model, tokenizer, items = model_and_items
+    answers = decode_by_likelihood(model, tokenizer, items, CANDIDATES, batch_size=4, progress=False)
+    assert [a.sample_id for a in answers] == [item["sample_id"] for item in items]
+    for item, answer in zip(items, answers, strict=True):
+        assert set(answer.scores) == {0, 1}
+        assert answer.prediction == max(answer.scores, key=answer.scores.get)
+        assert answer.text == CANDIDATES[item["task"]][answer.prediction]
+        reference = _reference_score(
+            model,
+            tokenizer,
+            item,
+            candidate_token_ids(tokenizer, CANDIDATES[item["task"]])[answer.prediction],
+        )
+        assert answer.scores[answer.prediction] == pytest.approx(reference, abs=1e-4)
+    # the batch size must not change anything
+    again = decode_by_likelihood(model, tokenizer, items, CANDIDATES, batch_size=1, progress=False)
+    for first, second in zip(answers, again, strict=True):
+        assert first.prediction == second.prediction
+        for label in (0, 1):
+            assert first.scores[label] == pytest.approx(second.scores[label], abs=1e-4)
+
+
+def test_generation_is_greedy_and_parsed(model_and_items):
+    model, tokenizer, items = model_and_items
+    texts = generate_texts(model, tokenizer, items, max_new_tokens=1)
+    # the first greedy token is the argmax of the next-token logits after the prompt
+    batch = build_batch(items, [[] for _ in items], tokenizer.pad_token_id)
+    with torch.no_grad():
+        first = model(**batch).logits[:, -1].argmax(-1)
+    assert texts == [t.strip() for t in tokenizer.batch_decode(first[:, None], skip_special_tokens=True)]
+
+    seen = []
+
+    def parse(task: str, text: str) -> int | None:
+        seen.append(task)
+        return 1 if text.lower().startswith("yes") else None
+
+    answers = decode_by_generation(model, tokenizer, items, parse=parse, max_new_tokens=4, progress=False)
+    assert seen == [item["task"] for item in items]
+    assert all(a.prediction in (None, 1) and a.scores == {} for a in answers)
+
+
+def test_bad_inputs_are_refused(model_and_items):
+    model, tokenizer, items = model_and_items
+    with pytest.raises(ValueError, match="at least one token"):
+        continuation_log_likelihoods(model, items[:1], [[]], tokenizer.pad_token_id)
+    with pytest.raises(ValueError, match="task"):
+        decode_by_likelihood(model, tokenizer, items, {"los": CANDIDATES["los"]}, progress=False)
