@@ -1,0 +1,259 @@
+"""Rotating LiDAR ray-cast on the same Mitsuba scene the radio uses (Sionna RT's `scene.mi_scene`).
+
+All `beams x azimuths` rays of one sweep are cast with ONE `mi_scene.ray_intersect` call (about 1 ms for 32 x 512
+on 2 cores). It runs in whatever Mitsuba variant the scene was built in (Sionna's `llvm_ad_mono_polarized`); no
+variant switch is needed.
+
+Object ids (docs/data_format.md): a vehicle id `0 <= id < 10000`, a static object id `>= 10000`, `-1` for the
+ground. A hit shape is mapped to our id through a `ShapeIdTable` built once per scene: the Dr.Jit registry index
+of each shape (what `reinterpret_array(UInt32, si.shape)` returns for a hit) -> object id. Shape names are turned
+into ids by `parse_object_id` (names carrying `obj_<id>`, ground names -> -1) or by a mapping given by the caller.
+The table must be rebuilt if shapes are added to or removed from the scene (moving vertices keeps it valid).
+
+Sensor geometry: the LiDAR sits `mount_height_m` above the agent origin (centre of the footprint, on the ground);
+the sensor frame is the agent frame shifted up, so points are returned in the AGENT frame (x forward, y left,
+z up). Returns of the vehicle carrying the sensor (`self_object_id`) are dropped, as a real sensor masks them.
+
+Intensity: `reflectivity(class) * |cos(incidence)| * min(1, (r_ref / r)^2)` times the weather's wet-surface
+scale, in [0, 1].
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from .weather import WeatherConfig, lidar_return_probability, weather_config
+
+GROUND_ID = -1
+STATIC_ID_START = 10000
+_GROUND_NAMES = re.compile(r"(^|[^a-z])(ground|road|floor|terrain|plane)([^a-z]|$)", re.IGNORECASE)
+_OBJ_ID = re.compile(r"obj_(-?\d+)")
+
+
+@dataclass(frozen=True)
+class LidarConfig:
+    """A rotating LiDAR (defaults: a 32-beam unit like the Velodyne VLP-32C).
+
+    Attributes:
+        beams: number of vertical channels.
+        azimuths: horizontal samples per sweep (360 degrees).
+        fov_down_deg, fov_up_deg: lowest and highest beam elevation (beams uniformly spaced in between).
+        max_range_m: rays beyond this give no return.
+        min_range_m: returns closer than this are discarded (the sensor's blind zone).
+        mount_height_m: sensor height above the ground (agent frame z); for a vehicle taller than
+            `mount_height_m - roof_clearance_m` use `sensor_height_for`.
+        roof_clearance_m: minimal distance of the sensor above the vehicle's roof.
+        range_noise_m: Gaussian range noise std (dry weather).
+        reference_range_m: below it the intensity does not fall with range.
+        reflectivity_vehicle, reflectivity_static, reflectivity_ground: diffuse reflectivity per object kind.
+    """
+
+    beams: int = 32
+    azimuths: int = 512
+    fov_down_deg: float = -25.0
+    fov_up_deg: float = 15.0
+    max_range_m: float = 100.0
+    min_range_m: float = 0.5
+    mount_height_m: float = 1.9
+    roof_clearance_m: float = 0.3
+    range_noise_m: float = 0.02
+    reference_range_m: float = 10.0
+    reflectivity_vehicle: float = 0.6
+    reflectivity_static: float = 0.35
+    reflectivity_ground: float = 0.15
+
+    def __post_init__(self) -> None:
+        if self.beams < 1 or self.azimuths < 1:
+            raise ValueError(
+                f"LidarConfig.beams and .azimuths must be >= 1, got {self.beams}, {self.azimuths}"
+            )
+        if not -90.0 <= self.fov_down_deg <= self.fov_up_deg <= 90.0:
+            raise ValueError(
+                "LidarConfig needs -90 <= fov_down_deg <= fov_up_deg <= 90, got "
+                f"{self.fov_down_deg}, {self.fov_up_deg}"
+            )
+        if not 0.0 <= self.min_range_m < self.max_range_m:
+            raise ValueError(
+                f"LidarConfig needs 0 <= min_range_m < max_range_m, got {self.min_range_m}, {self.max_range_m}"
+            )
+        for name in ("range_noise_m", "mount_height_m", "roof_clearance_m"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"LidarConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.reference_range_m <= 0:
+            raise ValueError(f"LidarConfig.reference_range_m must be > 0, got {self.reference_range_m}")
+
+    def directions(self) -> np.ndarray:
+        """Unit ray directions `[beams * azimuths, 3]` in the sensor frame, beam-major (row = beam)."""
+        elevation = np.radians(np.linspace(self.fov_down_deg, self.fov_up_deg, self.beams))
+        azimuth = np.arange(self.azimuths) * (2.0 * np.pi / self.azimuths)
+        el, az = np.meshgrid(elevation, azimuth, indexing="ij")
+        return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=-1).reshape(
+            -1, 3
+        )
+
+
+def sensor_height_for(vehicle_height_m: float, config: LidarConfig) -> float:
+    """Mount height for a vehicle: `config.mount_height_m`, raised above a taller vehicle's roof."""
+    return max(config.mount_height_m, float(vehicle_height_m) + config.roof_clearance_m)
+
+
+def parse_object_id(name: str) -> int:
+    """Our object id from a scene shape's name: `...obj_<id>...` -> id; ground / road / floor names -> -1.
+
+    Raises:
+        ValueError: a name that follows neither form.
+    """
+    match = _OBJ_ID.search(name)
+    if match:
+        return int(match.group(1))
+    if _GROUND_NAMES.search(name):
+        return GROUND_ID
+    raise ValueError(
+        f"cannot map scene shape {name!r} to an object id: name it 'obj_<id>' or 'ground', or pass a mapping"
+    )
+
+
+class ShapeIdTable:
+    """Maps the shape pointer of a Mitsuba hit to our object id and a LiDAR reflectivity; build once per scene.
+
+    Args:
+        mi_scene: the Mitsuba scene (e.g. `sionna_scene.mi_scene`).
+        object_id_of: shape name (Mitsuba id with Sionna's `mesh-` prefix removed) -> object id, as a mapping
+            (names missing from it fall back to `parse_object_id`) or a function; default `parse_object_id`.
+    """
+
+    def __init__(
+        self,
+        mi_scene: object,
+        object_id_of: Mapping[str, int] | Callable[[str], int] | None = None,
+        config: LidarConfig | None = None,
+    ) -> None:
+        import drjit as dr
+        import mitsuba as mi
+
+        config = config or LidarConfig()
+        if object_id_of is None:
+            lookup: Callable[[str], int] = parse_object_id
+        elif isinstance(object_id_of, Mapping):
+            mapping = dict(object_id_of)
+            lookup = lambda name: mapping[name] if name in mapping else parse_object_id(name)  # noqa: E731
+        else:
+            lookup = object_id_of
+        self.scene = mi_scene
+        self.names: list[str] = []
+        pointers, ids = [], []
+        for shape in mi_scene.shapes():
+            name = shape.id()
+            name = name[5:] if name.startswith("mesh-") else name
+            self.names.append(name)
+            pointers.append(int(dr.reinterpret_array(mi.UInt32, mi.ShapePtr(shape))[0]))
+            ids.append(int(lookup(name)))
+        size = max(pointers, default=0) + 1
+        # Index 0 is the null pointer (no hit); it is never looked up because misses are removed first.
+        self.object_ids = np.full(size, GROUND_ID, dtype=np.int32)
+        self.object_ids[pointers] = ids
+        ids_array = np.asarray(ids, dtype=np.int64)
+        reflectivity = np.where(
+            ids_array == GROUND_ID,
+            config.reflectivity_ground,
+            np.where(ids_array >= STATIC_ID_START, config.reflectivity_static, config.reflectivity_vehicle),
+        )
+        self.reflectivity = np.full(size, config.reflectivity_ground, dtype=np.float32)
+        self.reflectivity[pointers] = reflectivity
+
+    def lookup(self, pointers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`(object_ids int32 [N], reflectivity float32 [N])` for shape pointers `[N]` of valid hits."""
+        if pointers.size and pointers.max() >= len(self.object_ids):
+            raise ValueError("a hit shape is not in the ShapeIdTable: shapes were added; rebuild the table")
+        return self.object_ids[pointers], self.reflectivity[pointers]
+
+
+def cast_lidar(
+    mi_scene: object,
+    T_world_agent: np.ndarray,
+    shape_object_ids: ShapeIdTable,
+    config: LidarConfig | None = None,
+    weather: WeatherConfig | None = None,
+    rng: np.random.Generator | None = None,
+    mount_height_m: float | None = None,
+    self_object_id: int | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """One LiDAR sweep of an agent, cast with a single batched `ray_intersect`.
+
+    Args:
+        mi_scene: Mitsuba scene in its current state (vehicles already moved for this frame).
+        T_world_agent: `[4, 4]` pose of the agent (maps agent coordinates to world coordinates).
+        shape_object_ids: the scene's `ShapeIdTable`.
+        config: sensor; default `LidarConfig()`.
+        weather: default noon (no rain effects).
+        rng: noise and dropout source; default `np.random.default_rng(0)`.
+        mount_height_m: sensor height in the agent frame; default `config.mount_height_m`.
+        self_object_id: id of the vehicle carrying the sensor; its returns are dropped.
+
+    Returns:
+        `points float32 [N, 4]` (x, y, z, intensity) in the AGENT frame and `object_ids int32 [N]`; rays without a
+        return within range give no point.
+    """
+    import drjit as dr
+    import mitsuba as mi
+
+    if shape_object_ids.scene is not mi_scene:
+        raise ValueError("shape_object_ids was built for another scene: build ShapeIdTable(mi_scene)")
+    T = np.asarray(T_world_agent, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise ValueError(f"T_world_agent must be a 4x4 matrix, got shape {T.shape}")
+    config = config or LidarConfig()
+    weather = weather or weather_config("noon")
+    rng = rng if rng is not None else np.random.default_rng(0)
+    height = config.mount_height_m if mount_height_m is None else float(mount_height_m)
+
+    directions_agent = config.directions()  # sensor axes = agent axes
+    origin_world = T[:3, :3] @ np.array([0.0, 0.0, height]) + T[:3, 3]
+    directions_world = (directions_agent @ T[:3, :3].T).astype(np.float32)
+    n_rays = len(directions_world)
+    origins = np.broadcast_to(origin_world.astype(np.float32), (n_rays, 3))
+    ray = mi.Ray3f(
+        mi.Point3f(*(np.ascontiguousarray(origins[:, k]) for k in range(3))),
+        mi.Vector3f(*(np.ascontiguousarray(directions_world[:, k]) for k in range(3))),
+    )
+    ray.maxt = float(config.max_range_m)
+    si = mi_scene.ray_intersect(ray)
+    valid_mask, shape_index = si.is_valid(), dr.reinterpret_array(mi.UInt32, si.shape)
+    dr.eval(
+        valid_mask, si.t, shape_index, si.n
+    )  # one kernel: reading each array alone would re-trace the rays
+    valid = np.asarray(valid_mask, dtype=bool)
+    distance = np.asarray(si.t, dtype=np.float64)
+    pointers = np.asarray(shape_index, dtype=np.int64)
+    normals = np.stack([np.asarray(si.n[k], dtype=np.float64) for k in range(3)], axis=-1)
+
+    keep = valid & (distance >= config.min_range_m) & (distance <= config.max_range_m)
+    index = np.flatnonzero(keep)
+    object_ids, reflectivity = shape_object_ids.lookup(pointers[index])
+    if self_object_id is not None:
+        not_self = object_ids != self_object_id
+        index, object_ids, reflectivity = index[not_self], object_ids[not_self], reflectivity[not_self]
+    distance = distance[index]
+
+    # Weather: dropouts (random + two-way extinction), then range noise (sensor + rain).
+    survive = rng.random(len(index)) < lidar_return_probability(distance, weather)
+    index, object_ids, reflectivity, distance = (
+        index[survive],
+        object_ids[survive],
+        reflectivity[survive],
+        distance[survive],
+    )
+    noise_std = float(np.hypot(config.range_noise_m, weather.lidar_range_noise_m))
+    measured = distance + rng.normal(0.0, noise_std, len(index)) if noise_std > 0 else distance
+
+    cos_incidence = np.abs(np.sum(normals[index] @ T[:3, :3] * directions_agent[index], axis=-1))
+    falloff = np.minimum(1.0, (config.reference_range_m / np.maximum(distance, 1e-6)) ** 2)
+    intensity = np.clip(reflectivity * cos_incidence * falloff * weather.lidar_intensity_scale, 0.0, 1.0)
+
+    xyz = directions_agent[index] * measured[:, None] + np.array([0.0, 0.0, height])
+    points = np.concatenate([xyz, intensity[:, None]], axis=1).astype(np.float32)
+    return points, object_ids.astype(np.int32)
