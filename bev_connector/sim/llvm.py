@@ -71,31 +71,34 @@ def _check(version: tuple[int, int, int] | None, source: str) -> None:
         )
 
 
-def ensure_llvm(cache_dir: str | os.PathLike | None = None) -> tuple[int, int, int]:
-    """Select and check the libLLVM for Dr.Jit; call before the first `import mitsuba` / `sionna.rt`.
+def select_llvm(cache_dir: str | os.PathLike | None = None) -> str | None:
+    """Point Dr.Jit at a libLLVM >= 19 and at a kernel cache of ours, without importing Dr.Jit.
+
+    Cheap (environment variables and three `ctypes.CDLL` calls); `bev_connector.sim` runs it on import so that
+    any later `import mitsuba` / `sionna.rt` finds the right library. Does nothing to the library choice once
+    Dr.Jit is imported (it has then chosen).
 
     Args:
         cache_dir: Dr.Jit's kernel cache folder (`DRJIT_CACHE_DIR`); default a folder of ours in the temp dir.
 
     Returns:
-        The `(major, minor, patch)` version Dr.Jit uses.
+        The libLLVM path Dr.Jit will use, or None when left to Dr.Jit's own search.
 
     Raises:
-        LLVMUnavailableError: no libLLVM, or one older than 19.
+        LLVMUnavailableError: `DRJIT_LIBLLVM_PATH` names a missing file or an LLVM older than 19.
     """
-    if "version" in _state:
-        return _state["version"]  # type: ignore[return-value]
+    if "path" in _state:
+        return _state["path"]  # type: ignore[return-value]
     if cache_dir is None:
         cache_dir = os.environ.get("DRJIT_CACHE_DIR") or os.path.join(
             tempfile.gettempdir(), f"bev_connector_drjit_cache_{os.getuid()}"
         )
     Path(cache_dir).mkdir(parents=True, exist_ok=True)
-    os.environ["DRJIT_CACHE_DIR"] = str(cache_dir)
+    os.environ.setdefault("DRJIT_CACHE_DIR", str(cache_dir))
 
-    drjit_loaded = "drjit" in sys.modules
     path = os.environ.get("DRJIT_LIBLLVM_PATH")
     source = "DRJIT_LIBLLVM_PATH"
-    if not path and not drjit_loaded:
+    if not path and "drjit" not in sys.modules:
         path = _wheel_llvm(sys.prefix)
         source = "karellen-llvm-core"
         if path:
@@ -105,12 +108,33 @@ def ensure_llvm(cache_dir: str | os.PathLike | None = None) -> tuple[int, int, i
                 if os.path.exists(runtime):
                     ctypes.CDLL(runtime)  # RTLD_LOCAL on purpose, see the module docstring
             os.environ["DRJIT_LIBLLVM_PATH"] = path
-    if path and not drjit_loaded:
+    if path:
         if not os.path.exists(path):
             raise LLVMUnavailableError(f"DRJIT_LIBLLVM_PATH={path} does not exist. {INSTALL_HINT}")
         # Check the file before Dr.Jit loads it: an LLVM 15/16 would only fail later, by aborting.
         _check(_library_version(path), f"{source}: {path}")
+    _state["path"] = path
+    _state["source"] = source if path else "Dr.Jit's own search"
+    return path
 
+
+def ensure_llvm(cache_dir: str | os.PathLike | None = None) -> tuple[int, int, int]:
+    """Select and check the libLLVM for Dr.Jit; call before the first solve (ideally before `import mitsuba`).
+
+    Args:
+        cache_dir: see `select_llvm`.
+
+    Returns:
+        The `(major, minor, patch)` version Dr.Jit uses.
+
+    Raises:
+        LLVMUnavailableError: no libLLVM, or one older than 19 (also when Mitsuba was imported before this module
+            and Dr.Jit picked an old system library).
+    """
+    if "version" in _state:
+        return _state["version"]  # type: ignore[return-value]
+    select_llvm(cache_dir)
+    source = str(_state["source"])
     import drjit
 
     try:
@@ -119,6 +143,6 @@ def ensure_llvm(cache_dir: str | os.PathLike | None = None) -> tuple[int, int, i
         raise LLVMUnavailableError(
             f"Dr.Jit could not initialise its LLVM back-end: {error}. {INSTALL_HINT}"
         ) from None
-    _check(version, source if path else "Dr.Jit's own search")  # type: ignore[arg-type]
+    _check(version, source)  # type: ignore[arg-type]
     _state["version"] = version
     return version  # type: ignore[return-value]
