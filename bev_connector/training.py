@@ -14,6 +14,7 @@ evaluated labels as the reference a model must beat.
 
 from __future__ import annotations
 
+import inspect
 import os
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
@@ -21,12 +22,12 @@ from typing import Any
 import numpy as np
 import torch
 from torch import nn
+from torch.distributed.checkpoint.state_dict import StateDictOptions, set_model_state_dict
 from transformers import EvalPrediction, Trainer
+from transformers.trainer import SCHEDULER_NAME
 
-from .data.collator import IGNORE_INDEX
+from .data.collator import IGNORE_INDEX, METADATA_KEYS
 from .modeling_bev_connector import BevInjectionConnector
-
-METADATA_INPUTS = ("task_index", "class_label")  # collated for the metrics, never passed to the model
 
 
 def find_connector(model: nn.Module) -> tuple[BevInjectionConnector, str]:
@@ -40,16 +41,25 @@ def find_connector(model: nn.Module) -> tuple[BevInjectionConnector, str]:
 def load_connector_weights(model: nn.Module, folder: str | os.PathLike[str]) -> None:
     """Load the connector weights saved in `folder` (a connector-only checkpoint) into `model`'s connector.
 
-    Raises a `ValueError` naming both sizes when the checkpoint was trained for another LLM hidden size.
+    Goes through `torch.distributed.checkpoint.set_model_state_dict` with a full state dict, which fills plain,
+    DDP- and FSDP-wrapped modules alike. Raises a `ValueError` naming both sizes when the checkpoint was trained
+    for another LLM hidden size, and when it lacks some of the connector's weights.
     """
-    connector, _ = find_connector(model)
+    connector, prefix = find_connector(model)
     saved = BevInjectionConnector.from_pretrained(str(folder))
     if saved.config.llm_hidden_size != connector.config.llm_hidden_size:
         raise ValueError(
             f"checkpoint {str(folder)!r} has llm_hidden_size={saved.config.llm_hidden_size}, but the backbone's "
             f"hidden size is {connector.config.llm_hidden_size}"
         )
-    connector.load_state_dict(saved.state_dict(), strict=True)
+    state = {prefix + k: v for k, v in saved.state_dict().items()}
+    expected = {prefix + k for k in connector.state_dict()}
+    if set(state) != expected:
+        raise ValueError(
+            f"checkpoint {str(folder)!r} does not match the connector: missing {sorted(expected - set(state))[:5]}, "
+            f"unexpected {sorted(set(state) - expected)[:5]} (was it saved with other component switches?)"
+        )
+    set_model_state_dict(model, state, options=StateDictOptions(full_state_dict=True, strict=False))
 
 
 def trainable_parameter_names(model: nn.Module) -> list[str]:
@@ -129,24 +139,6 @@ class ConnectorTrainer(Trainer):
         self.candidate_token_ids = candidate_token_ids
         find_connector(self.model)  # fail early on a model that is not BEV-injected
 
-    # ---- the frozen backbone stays in eval mode ---------------------------------------------------------
-    def _frozen_modules(self, model: nn.Module) -> list[nn.Module]:
-        """Modules none of whose parameters (recursively) train: the frozen backbone's, computed once."""
-        if getattr(self, "_frozen_module_cache", None) is None:
-            unwrapped = self.accelerator.unwrap_model(model)
-            connector, _ = find_connector(unwrapped)
-            # The connector's parameter-free modules (its dropout) train with it.
-            keep = {id(m) for m in connector.modules()}
-            keep |= {id(m) for m in unwrapped.modules() if any(p.requires_grad for p in m.parameters())}
-            self._frozen_module_cache = [m for m in unwrapped.modules() if id(m) not in keep]
-        return self._frozen_module_cache
-
-    def _keep_backbone_in_eval(self, model: nn.Module) -> None:
-        """`model.train()` (called by the Trainer at every step) would switch the frozen backbone's dropout on."""
-        for module in self._frozen_modules(model):
-            if module.training:
-                module.eval()
-
     def compute_loss(
         self,
         model: nn.Module,
@@ -154,12 +146,16 @@ class ConnectorTrainer(Trainer):
         return_outputs: bool = False,
         num_items_in_batch: torch.Tensor | int | None = None,
     ) -> Any:
-        inputs = {k: v for k, v in inputs.items() if k not in METADATA_INPUTS}
-        if model.training:
-            self._keep_backbone_in_eval(model)
+        # BevInjectedModel.train() keeps the frozen backbone in eval mode whenever the Trainer calls it.
+        inputs = {k: v for k, v in inputs.items() if k not in METADATA_KEYS}
         return super().compute_loss(
             model, inputs, return_outputs=return_outputs, num_items_in_batch=num_items_in_batch
         )
+
+    def floating_point_ops(self, inputs: dict[str, Any]) -> int:
+        """Rough training FLOPs of a batch, `6 * tokens * parameters` (the Trainer's estimate, all parameters)."""
+        tokens = inputs["input_ids"].numel() if "input_ids" in inputs else 0
+        return 6 * tokens * sum(p.numel() for p in self.model.parameters())
 
     def prediction_step(
         self,
@@ -169,11 +165,11 @@ class ConnectorTrainer(Trainer):
         ignore_keys: list[str] | None = None,
     ) -> tuple[torch.Tensor | None, torch.Tensor | None, torch.Tensor | None]:
         inputs = self._prepare_inputs(inputs)
-        meta = {k: inputs.pop(k) for k in METADATA_INPUTS if k in inputs}
+        meta = {k: inputs.pop(k) for k in METADATA_KEYS if k in inputs}
         with torch.no_grad(), self.compute_loss_context_manager():
             outputs = model(**inputs)
         loss = outputs.loss.detach().mean()
-        if prediction_loss_only or self.candidate_token_ids is None or len(meta) != len(METADATA_INPUTS):
+        if prediction_loss_only or self.candidate_token_ids is None or "task_index" not in meta:
             return loss, None, None
         candidates = self.candidate_token_ids.to(meta["task_index"].device)[meta["task_index"]]
         scores = first_token_class_scores(outputs.logits, inputs["labels"], candidates)
@@ -196,6 +192,22 @@ class ConnectorTrainer(Trainer):
             if not connector_state:
                 connector_state = None
         connector.save_pretrained(output_dir, state_dict=connector_state)
+
+    def _save_optimizer_and_scheduler(self, output_dir: str) -> None:
+        """As the Trainer's, except that DeepSpeed's checkpoint leaves the frozen backbone's weights out.
+
+        (Without this, `deepspeed.save_checkpoint` writes the whole frozen LLM into every checkpoint.)
+        """
+        save_checkpoint = getattr(self.model_wrapped, "save_checkpoint", None)
+        if self.is_deepspeed_enabled and save_checkpoint is not None:
+            if "exclude_frozen_parameters" in inspect.signature(save_checkpoint).parameters:
+                from accelerate.utils import DeepSpeedSchedulerWrapper  # exists only with deepspeed installed
+
+                save_checkpoint(output_dir, exclude_frozen_parameters=True)
+                if self.args.should_save and not isinstance(self.lr_scheduler, DeepSpeedSchedulerWrapper):
+                    torch.save(self.lr_scheduler.state_dict(), os.path.join(output_dir, SCHEDULER_NAME))
+                return
+        super()._save_optimizer_and_scheduler(output_dir)
 
     def _load_from_checkpoint(self, resume_from_checkpoint: str, model: nn.Module | None = None) -> None:
         load_connector_weights(

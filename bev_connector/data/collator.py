@@ -9,7 +9,8 @@ from typing import Any
 import torch
 
 IGNORE_INDEX = -100  # label of positions the loss skips (prompt and padding)
-METADATA_KEYS = ("sample_id", "task", "weather", "label")
+# Returned with `keep_metadata=True` for metrics; `ConnectorTrainer` strips them before the model's forward.
+METADATA_KEYS = ("task_index", "class_label", "sample_id", "task", "weather")
 
 
 def _pad(sequences: Sequence[torch.Tensor], value: int, side: str) -> torch.Tensor:
@@ -30,14 +31,15 @@ class BevDataCollator:
 
     Each item holds `input_ids` `[L]` (prompt followed by answer), `prompt_length` (int), `instruction_input_ids`
     `[L_i]`, `bev` `[A, T, C, H, W]`, `poses` `[A, T, 6]`, `agent_mask` `[A]` and the metadata fields
-    `sample_id`, `task`, `weather`, `label`.
+    `task_index`, `class_label` (ints), `sample_id`, `task`, `weather` (str).
 
     Returns a dict with
         `input_ids` `[B, L]` and `attention_mask` `[B, L]` (padded on `padding_side`),
         `labels` `[B, L]`: the token ids of the answer, `-100` on prompt and padding positions,
         `instruction_input_ids` `[B, L_i]` and `instruction_attention_mask` `[B, L_i]` (right-padded),
         `bev` `[B, A, T, C, H, W]` (float32), `poses` `[B, A, T, 6]` (float32), `agent_mask` `[B, A]` (bool),
-        and, with `keep_metadata=True`, `sample_id`, `task`, `weather` (lists of str) and `label` `[B]` (long).
+        and, with `keep_metadata=True`, `task_index` `[B]` and `class_label` `[B]` (long) and `sample_id`, `task`,
+        `weather` (lists of str).
 
     Args:
         pad_token_id: token id written into padding positions (they are masked anyway).
@@ -84,7 +86,8 @@ class BevDataCollator:
             "agent_mask": torch.stack([torch.as_tensor(item["agent_mask"]).bool() for item in items]),
         }
         if self.keep_metadata:
+            for key in ("task_index", "class_label"):
+                batch[key] = torch.tensor([int(item[key]) for item in items], dtype=torch.long)
             for key in ("sample_id", "task", "weather"):
                 batch[key] = [item[key] for item in items]
-            batch["label"] = torch.tensor([int(item["label"]) for item in items], dtype=torch.long)
         return batch

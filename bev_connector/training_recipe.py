@@ -1,0 +1,237 @@
+"""The connector-training recipe behind `recipes/train.py`, callable from Python as `run_training(...)`.
+
+Steps: load the frozen backbone by name, attach a new connector sized for the feature cache (or load a trained
+one), build the train / evaluation datasets, train the connector with `ConnectorTrainer` (evaluating on the
+validation split during training, keeping the best checkpoint), evaluate at the end (validation, and test when
+asked), save the connector and write its model card; optionally push it to the Hub.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shlex
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from transformers import TrainingArguments, set_seed
+from transformers.trainer_utils import get_last_checkpoint
+
+from .backbone_loading import load_backbone
+from .data.collator import BevDataCollator
+from .data.dataset import TASKS, BevInstructionDataset, connector_fields_from_cache, open_feature_cache
+from .hub import push_connector_to_hub, write_model_card
+from .recipe_args import DataArguments, ModelArguments, parse_recipe_args
+from .training import ConnectorTrainer, build_compute_metrics, find_connector
+
+RESULTS_FILE = "all_results.json"
+
+
+@dataclass
+class TrainingResult:
+    """What `run_training` produced.
+
+    Attributes:
+        output_dir: the connector folder (weights, config, README.md card).
+        metrics: final evaluation, `{split: {metric: value}}`.
+        train_metrics: the Trainer's training summary (loss, runtime, steps).
+        num_trainable_parameters: parameters that were trained (the connector's).
+        best_checkpoint: the checkpoint kept by best-model selection, if any.
+    """
+
+    output_dir: str
+    metrics: dict[str, dict[str, float]]
+    train_metrics: dict[str, float]
+    num_trainable_parameters: int
+    best_checkpoint: str | None = None
+    log_history: list[dict[str, Any]] = field(default_factory=list)
+
+
+def build_model(
+    model_args: ModelArguments, connector_overrides: dict[str, Any], cache: Any
+) -> tuple[Any, Any]:
+    """Load the backbone and attach a new connector (sized for `cache`) or the trained one at `connector_path`."""
+    from .injection import BevInjectedModel, attach
+
+    backbone, tokenizer = load_backbone(
+        model_args.backbone,
+        dtype=model_args.backbone_dtype,
+        seed=model_args.backbone_seed,
+        attn_implementation=model_args.attn_implementation,
+        trust_remote_code=model_args.trust_remote_code,
+    )
+    if model_args.connector_path is not None:
+        model = BevInjectedModel.from_pretrained(model_args.connector_path, backbone)
+        model.tokenizer = getattr(model, "tokenizer", None) or tokenizer
+    else:
+        fields = {**connector_fields_from_cache(cache), **connector_overrides}
+        model = attach(backbone, tokenizer=tokenizer, **fields)
+        # attach() records the backbone's config path; keep the name that reloads it (e.g. "smollm2").
+        find_connector(model)[0].config.backbone_name_or_path = model_args.backbone
+    return model, tokenizer
+
+
+def build_datasets(
+    data_args: DataArguments, tokenizer: Any, config: Any, cache: Any, seed: int
+) -> dict[str, BevInstructionDataset]:
+    """`{"train", "eval"[, "test"]}` datasets for the recipe."""
+    common = {"cache": cache, "tasks": data_args.tasks, "num_helpers": data_args.num_helpers,
+              "system_prompt": data_args.system_prompt, "seed": seed}  # fmt: skip
+    if data_args.dataset_dir is None:
+        raise ValueError("dataset_dir is required: a folder written by `bev-connector simulate` (+ `encode`)")
+    datasets = {
+        "train": BevInstructionDataset(
+            data_args.dataset_dir, data_args.train_split, tokenizer, config, weathers=data_args.train_weathers,
+            max_samples=data_args.max_train_samples, **common,
+        ),
+        "eval": BevInstructionDataset(
+            data_args.dataset_dir, data_args.eval_split, tokenizer, config, weathers=data_args.eval_weathers,
+            max_samples=data_args.max_eval_samples, **common,
+        ),
+    }  # fmt: skip
+    if data_args.test_split is not None:
+        datasets["test"] = BevInstructionDataset(
+            data_args.dataset_dir, data_args.test_split, tokenizer, config, weathers=data_args.eval_weathers,
+            **common,
+        )  # fmt: skip
+    return datasets
+
+
+def _resume_checkpoint(training_args: TrainingArguments) -> str | None:
+    """`resume_from_checkpoint`: a folder, or `last` / `true` for the newest checkpoint of output_dir."""
+    value = training_args.resume_from_checkpoint
+    if value is None or str(value).lower() in ("", "false", "none"):
+        return None
+    if str(value).lower() in ("last", "true"):
+        last = (
+            get_last_checkpoint(training_args.output_dir) if Path(training_args.output_dir).is_dir() else None
+        )
+        if last is None:
+            raise ValueError(
+                f"resume_from_checkpoint={value!r}: no checkpoint-* folder in {training_args.output_dir}"
+            )
+        return last
+    if not Path(value).is_dir():
+        raise ValueError(f"resume_from_checkpoint={value!r} is not a checkpoint folder")
+    return str(value)
+
+
+def _split_metrics(metrics: dict[str, float], prefix: str) -> dict[str, float]:
+    """`{"eval_loss": .., "eval_runtime": ..}` -> `{"loss": ..}` (timings dropped)."""
+    drop = ("runtime", "samples_per_second", "steps_per_second", "epoch")
+    return {
+        key[len(prefix) + 1 :]: float(value)
+        for key, value in metrics.items()
+        if key.startswith(prefix + "_") and not key.endswith(drop) and isinstance(value, int | float)
+    }
+
+
+def _training_summary(training_args: TrainingArguments, datasets: dict[str, Any], steps: int) -> str:
+    return (
+        f"Only the connector was trained; the backbone stayed frozen in eval mode. Optimizer "
+        f"{training_args.optim}, learning rate {training_args.learning_rate:g}, weight decay "
+        f"{training_args.weight_decay:g}, {training_args.lr_scheduler_type} schedule with warm-up "
+        f"{training_args.warmup_steps:g}, batch {training_args.per_device_train_batch_size} per device x "
+        f"{training_args.gradient_accumulation_steps} accumulation x {training_args.world_size} processes, "
+        f"{steps} optimizer steps on {len(datasets['train'])} training samples; evaluation on "
+        f"{len(datasets['eval'])} samples of the `{datasets['eval'].split}` split."
+    )
+
+
+def run_training(
+    model_args: ModelArguments,
+    data_args: DataArguments,
+    connector_args: Any,
+    training_args: TrainingArguments,
+    command: str | None = None,
+) -> TrainingResult:
+    """Train a connector as configured (see the module docstring) and return what it produced.
+
+    Args:
+        model_args, data_args, connector_args, training_args: as parsed by `parse_recipe_args`.
+        command: the command line that reproduces this run, quoted in the model card.
+    """
+    if training_args.output_dir is None:
+        raise ValueError("output_dir is required (the connector folder to write)")
+    push_to_hub, training_args.push_to_hub = (
+        training_args.push_to_hub,
+        False,
+    )  # we push the connector ourselves
+    set_seed(training_args.seed)
+    if data_args.dataset_dir is None:
+        raise ValueError("dataset_dir is required: a folder written by `bev-connector simulate` (+ `encode`)")
+    cache = open_feature_cache(data_args.dataset_dir, data_args.cache_name)
+    model, tokenizer = build_model(model_args, connector_args.overrides(), cache)
+    config = find_connector(model)[0].config
+    datasets = build_datasets(data_args, tokenizer, config, cache, training_args.seed)
+    candidates = datasets["train"].class_first_tokens()
+    trainer = ConnectorTrainer(
+        model=model,
+        args=training_args,
+        train_dataset=datasets["train"],
+        eval_dataset=datasets["eval"],
+        data_collator=BevDataCollator(pad_token_id=int(tokenizer.pad_token_id), keep_metadata=True),
+        compute_metrics=build_compute_metrics(TASKS) if bool((candidates >= 0).any()) else None,
+        candidate_token_ids=candidates,
+    )
+    train_output = trainer.train(resume_from_checkpoint=_resume_checkpoint(training_args))
+    trainer.save_model()  # the best connector (load_best_model_at_end) into output_dir
+
+    metrics = {"validation" if data_args.eval_split == "validation" else data_args.eval_split: _split_metrics(
+        trainer.evaluate(datasets["eval"], metric_key_prefix="eval"), "eval"
+    )}  # fmt: skip
+    if "test" in datasets:
+        metrics[data_args.test_split] = _split_metrics(
+            trainer.evaluate(datasets["test"], metric_key_prefix="test"), "test"
+        )
+    num_trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
+    result = TrainingResult(
+        output_dir=str(training_args.output_dir),
+        metrics=metrics,
+        train_metrics={k: float(v) for k, v in train_output.metrics.items() if isinstance(v, int | float)},
+        num_trainable_parameters=num_trainable,
+        best_checkpoint=trainer.state.best_model_checkpoint,
+        log_history=list(trainer.state.log_history),
+    )
+    if trainer.is_world_process_zero():
+        out = Path(training_args.output_dir)
+        (out / RESULTS_FILE).write_text(
+            json.dumps(
+                {
+                    "metrics": metrics,
+                    "train": result.train_metrics,
+                    "best_checkpoint": result.best_checkpoint,
+                    "num_trainable_parameters": num_trainable,
+                },
+                indent=2,
+            )  # fmt: skip
+        )
+        write_model_card(
+            out,
+            config,
+            repo_id_or_path=training_args.hub_model_id or str(out),
+            metrics=metrics,
+            tasks=data_args.tasks or TASKS,
+            num_parameters=num_trainable,
+            training_summary=_training_summary(training_args, datasets, trainer.state.global_step),
+            train_command=command or "python recipes/train.py --config <config.yaml>",
+        )
+        if push_to_hub:
+            if not training_args.hub_model_id:
+                raise ValueError("push_to_hub needs hub_model_id (the connector's repository id)")
+            push_connector_to_hub(out, training_args.hub_model_id, private=training_args.hub_private_repo,
+                                  token=training_args.hub_token)  # fmt: skip
+    if not math.isfinite(result.train_metrics.get("train_loss", 0.0)):
+        raise ValueError(f"training diverged: train_loss={result.train_metrics.get('train_loss')}")
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of `recipes/train.py`: parse `--config` + flags, train, print the final metrics as JSON."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = " ".join(["python recipes/train.py", *map(shlex.quote, argv)])
+    result = run_training(*parse_recipe_args(argv), command=command)
+    print(json.dumps({"output_dir": result.output_dir, "metrics": result.metrics}, indent=2))
+    return 0
