@@ -1,1 +1,35 @@
-"""Frozen BEVFusion-style BEV encoder and its feature cache."""
+"""Frozen BEVFusion-style BEV encoder, its pre-training head and its feature cache."""
+
+from transformers import AutoConfig, AutoModel
+
+from .cache import BevFeatureCache, cache_dir, encode_agent_frames, encode_dataset
+from .configuration_bev_encoder import BevEncoderConfig
+from .modeling_bev_encoder import (
+    BevEncoder,
+    BevEncoderForSemanticMap,
+    BevEncoderOutput,
+    BevSemanticMapOutput,
+    load_frozen_encoder,
+)
+from .window import BevWindow, FramesMeta, gather_window, gather_windows, window_frames
+
+AutoConfig.register(BevEncoderConfig.model_type, BevEncoderConfig, exist_ok=True)
+AutoModel.register(BevEncoderConfig, BevEncoder, exist_ok=True)
+
+__all__ = [
+    "BevFeatureCache",
+    "BevWindow",
+    "FramesMeta",
+    "cache_dir",
+    "encode_agent_frames",
+    "encode_dataset",
+    "gather_window",
+    "gather_windows",
+    "window_frames",
+    "BevEncoder",
+    "BevEncoderConfig",
+    "BevEncoderForSemanticMap",
+    "BevEncoderOutput",
+    "BevSemanticMapOutput",
+    "load_frozen_encoder",
+]

@@ -1,0 +1,222 @@
+"""BEV feature cache: run the frozen encoder once over `agent_frames`, read features by key afterwards.
+
+Layout (docs/data_format.md), for a dataset folder `DIR` and a cache name `NAME`:
+
+```
+DIR/bev_cache/NAME/
+  features.npy   float16 [N_agent_frames, C, H, W], rows in agent_frames order (np.lib.format, memory-mapped)
+  index.json     {"<episode>/<frame>/<agent>": row}
+  meta.npz       episode_id, frame_index, agent_index, pose (measured), shared of every row
+  config.json    the encoder's BevEncoderConfig
+  cache.json     what was encoded with what: rows, modality, encoder folder, dataset fingerprint, shape
+```
+
+The cache is written into `NAME.partial/` and renamed to `NAME/` only when complete, so a folder named `NAME`
+is always whole. An interrupted run resumes from `NAME.partial/progress.json` when called again with the same
+encoder and dataset.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from .configuration_bev_encoder import BevEncoderConfig
+from .inputs import columns_for, encoder_inputs_from_rows, load_split_table
+from .modeling_bev_encoder import BevEncoder, load_frozen_encoder
+from .window import FramesMeta
+
+CACHE_FORMAT_VERSION = 1
+
+
+def cache_dir(dataset_dir: str | Path, name: str) -> Path:
+    """`DIR/bev_cache/NAME`."""
+    if not name or "/" in name or name.startswith(".") or name.endswith(".partial"):
+        raise ValueError(
+            f"cache name must be a plain folder name (no '/', not ending in .partial), got {name!r}"
+        )
+    return Path(dataset_dir) / "bev_cache" / name
+
+
+@torch.no_grad()
+def encode_agent_frames(
+    agent_frames, encoder: BevEncoder, out_dir: str | Path, *, modality: str | None = None, batch_size: int = 16,
+    encoder_source: str = "", overwrite: bool = False, progress: bool = True, flush_every: int = 8,
+) -> Path:  # fmt: skip
+    """Encode every row of `agent_frames` and write a complete cache folder at `out_dir`.
+
+    Args:
+        agent_frames: the `agent_frames` table (`datasets.Dataset`).
+        encoder: a frozen `BevEncoder` (put in eval mode here).
+        out_dir: the final cache folder (`DIR/bev_cache/NAME`).
+        modality: sensors fed to the encoder; defaults to the encoder's. A subset of the encoder's modality
+            (e.g. `"lidar"` for a camera+lidar encoder) runs it with the other branch switched off.
+        batch_size: agent frames per encoder call.
+        encoder_source: where the encoder came from, recorded in `cache.json`.
+        overwrite: replace an existing complete cache.
+        flush_every: batches between flushes of the memmap and of the resume point.
+
+    Returns:
+        `out_dir`.
+    """
+    out_dir = Path(out_dir)
+    modality = modality or encoder.config.modality
+    if out_dir.exists() and not overwrite:
+        raise FileExistsError(
+            f"{out_dir} already holds a cache; pass overwrite=True (--overwrite) to replace it"
+        )
+    encoder.eval()
+    partial = out_dir.with_name(out_dir.name + ".partial")
+    config = encoder.config
+    shape = (len(agent_frames), config.bev_channels, config.bev_height, config.bev_width)
+    identity = {
+        "format_version": CACHE_FORMAT_VERSION,
+        "rows": len(agent_frames),
+        "dataset_fingerprint": getattr(agent_frames, "_fingerprint", None),
+        "encoder_config": config.to_diff_dict(),
+        "modality": modality,
+        "shape": list(shape),
+    }
+    features, start = _open_partial(partial, identity, shape)
+    columns = columns_for(modality)
+    table = agent_frames.select_columns(columns)
+    device = next(encoder.parameters()).device
+    bar = tqdm(
+        total=len(agent_frames),
+        initial=start,
+        desc=f"encode {out_dir.name}",
+        disable=not progress,
+        unit="frame",
+    )
+    for batch_number, begin in enumerate(range(start, len(agent_frames), batch_size)):
+        end = min(begin + batch_size, len(agent_frames))
+        inputs = {k: v.to(device) for k, v in encoder_inputs_from_rows(table[begin:end], modality).items()}
+        out = encoder(**inputs, modality=modality).bev_features
+        features[begin:end] = out.to(torch.float16).cpu().numpy()
+        bar.update(end - begin)
+        if (batch_number + 1) % flush_every == 0:
+            _save_progress(partial, features, end)
+    bar.close()
+    features.flush()
+    del features
+    keys = agent_frames.select_columns(["key"])["key"]
+    (partial / "index.json").write_text(json.dumps({str(k): i for i, k in enumerate(keys)}))
+    np.savez(partial / "meta.npz", **FramesMeta.from_agent_frames(agent_frames).as_columns())
+    config.to_json_file(str(partial / "config.json"))
+    (partial / "cache.json").write_text(
+        json.dumps({**identity, "encoder": encoder_source, "dtype": "float16"}, indent=2)
+    )
+    (partial / "progress.json").unlink(missing_ok=True)
+    if out_dir.exists():  # overwrite: swap in the new cache, then drop the old one
+        old = out_dir.with_name(out_dir.name + ".old")
+        shutil.rmtree(old, ignore_errors=True)
+        os.replace(out_dir, old)
+        os.replace(partial, out_dir)
+        shutil.rmtree(old)
+    else:
+        os.replace(partial, out_dir)
+    return out_dir
+
+
+def _open_partial(partial: Path, identity: dict, shape: tuple[int, ...]) -> tuple[np.memmap, int]:
+    """The partial features memmap and the first row still to encode (0 unless a matching run was interrupted)."""
+    progress_file = partial / "progress.json"
+    if progress_file.exists():
+        progress = json.loads(progress_file.read_text())
+        if (
+            progress.get("identity") == json.loads(json.dumps(identity))
+            and (partial / "features.npy").exists()
+        ):
+            return np.lib.format.open_memmap(partial / "features.npy", mode="r+"), int(progress["rows_done"])
+    shutil.rmtree(partial, ignore_errors=True)
+    partial.mkdir(parents=True)
+    features = np.lib.format.open_memmap(partial / "features.npy", mode="w+", dtype=np.float16, shape=shape)
+    progress_file.write_text(json.dumps({"identity": identity, "rows_done": 0}))
+    return features, 0
+
+
+def _save_progress(partial: Path, features: np.memmap, rows_done: int) -> None:
+    features.flush()
+    progress_file = partial / "progress.json"
+    progress = json.loads(progress_file.read_text())
+    progress["rows_done"] = rows_done
+    tmp = progress_file.with_suffix(".tmp")
+    tmp.write_text(json.dumps(progress))
+    os.replace(tmp, progress_file)
+
+
+def encode_dataset(
+    dataset_dir: str | Path, encoder_dir: str | Path, name: str | None = None, *, modality: str | None = None,
+    batch_size: int = 16, device: str = "cpu", overwrite: bool = False, progress: bool = True,
+) -> Path:  # fmt: skip
+    """Load a frozen encoder and cache its features for a simulated dataset folder.
+
+    The cache name defaults to the modality (`"camera+lidar"`, `"camera"`, `"lidar"`). Returns the cache folder.
+    """
+    encoder = load_frozen_encoder(str(encoder_dir), device)
+    modality = modality or encoder.config.modality
+    out_dir = cache_dir(dataset_dir, name or modality)
+    return encode_agent_frames(
+        load_split_table(dataset_dir, "agent_frames"), encoder, out_dir, modality=modality, batch_size=batch_size,
+        encoder_source=str(encoder_dir), overwrite=overwrite, progress=progress,
+    )  # fmt: skip
+
+
+class BevFeatureCache:
+    """Read-only access to a complete cache folder.
+
+    Args:
+        path: `DIR/bev_cache/NAME`.
+
+    Attributes:
+        features: `[N, C, H, W]` float16 memmap, rows in agent_frames order.
+        index: key `"<episode>/<frame>/<agent>"` -> row.
+        config: the encoder's `BevEncoderConfig`.
+        frames_meta: `FramesMeta` (poses, shared flags, row tables) of the cached rows.
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        if not (self.path / "cache.json").is_file() or not (self.path / "features.npy").is_file():
+            partial = self.path.with_name(self.path.name + ".partial")
+            hint = (
+                f" ({partial} is an unfinished one: run the encode command again)" if partial.exists() else ""
+            )
+            raise ValueError(f"{self.path} is not a complete BEV feature cache{hint}")
+        self.info = json.loads((self.path / "cache.json").read_text())
+        self.features = np.load(self.path / "features.npy", mmap_mode="r")
+        self.index: dict[str, int] = json.loads((self.path / "index.json").read_text())
+        self.config = BevEncoderConfig.from_json_file(str(self.path / "config.json"))
+        with np.load(self.path / "meta.npz") as meta:
+            self.frames_meta = FramesMeta.from_columns({k: meta[k] for k in meta.files})
+
+    @classmethod
+    def open(cls, dataset_dir: str | Path, name: str) -> BevFeatureCache:
+        """The cache `NAME` of a dataset folder."""
+        return cls(cache_dir(dataset_dir, name))
+
+    def __len__(self) -> int:
+        return self.features.shape[0]
+
+    @property
+    def feature_shape(self) -> tuple[int, int, int]:
+        """`(C, H, W)`."""
+        return tuple(self.features.shape[1:])
+
+    def rows(self, keys: Sequence[str]) -> np.ndarray:
+        """Row of each key `"<episode>/<frame>/<agent>"`: `[K]` int64."""
+        try:
+            return np.fromiter((self.index[k] for k in keys), dtype=np.int64, count=len(keys))
+        except KeyError as error:
+            raise KeyError(f"agent frame {error.args[0]!r} is not in the cache {self.path}") from None
+
+    def get(self, keys: Sequence[str]) -> np.ndarray:
+        """Features of agent frames by key: `[K, C, H, W]` float16."""
+        return np.asarray(self.features[self.rows(keys)])
