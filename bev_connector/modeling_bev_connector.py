@@ -199,6 +199,7 @@ class InstructionAwareQFormer(nn.Module):
         self.qformer = InstructBlipQFormerModel(qformer_config)
         # The text stream takes projected LLM embeddings: the Q-Former's "input_ids" are those embeddings.
         self.qformer.set_input_embeddings(nn.Identity())
+        _drop_unreachable_text_feed_forward(self.qformer)
 
     def bev_states(self, aggregated: torch.Tensor) -> torch.Tensor:
         """`B_agg [B, C_agg, H, W]` -> BEV tokens `[B, (H/p)*(W/p), D_q]` (row-major patches)."""
@@ -236,6 +237,22 @@ class InstructionAwareQFormer(nn.Module):
             encoder_hidden_states=encoder_states,
         )
         return output.last_hidden_state[:, :num_queries]
+
+
+def _drop_unreachable_text_feed_forward(qformer: InstructBlipQFormerModel) -> None:
+    """Remove the last layer's text-stream feed-forward: only the first `N_q` (query) outputs are kept, so its
+    output never reaches the connector's output. Left in place it would be a block of parameters that never get
+    a gradient (dead weight in the budget, and an error under DistributedDataParallel without
+    `find_unused_parameters`). The layer's text tokens then leave the last layer as they left its attention;
+    `tests/test_connector.py` checks that the query outputs are unchanged."""
+    last = qformer.encoder.layer[-1]
+    del last.intermediate, last.output
+    # A plain function in the instance dict shadows the class's method (`self.feed_forward_chunk` in forward).
+    last.feed_forward_chunk = _text_passthrough
+
+
+def _text_passthrough(hidden_states: torch.Tensor) -> torch.Tensor:
+    return hidden_states
 
 
 class PooledBevTokens(nn.Module):
