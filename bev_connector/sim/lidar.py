@@ -31,7 +31,7 @@ from .weather import WeatherConfig, lidar_return_probability, weather_config
 GROUND_ID = -1
 STATIC_ID_START = 10000
 _GROUND_NAMES = re.compile(r"(^|[^a-z])(ground|road|floor|terrain|plane)([^a-z]|$)", re.IGNORECASE)
-_OBJ_ID = re.compile(r"obj_(-?\d+)")
+_OBJ_ID = re.compile(r"(?:obj_|static-|vehicle-)(\d+)")
 
 
 @dataclass(frozen=True)
@@ -102,7 +102,8 @@ def sensor_height_for(vehicle_height_m: float, config: LidarConfig) -> float:
 
 
 def parse_object_id(name: str) -> int:
-    """Our object id from a scene shape's name: `...obj_<id>...` -> id; ground / road / floor names -> -1.
+    """Our object id from a scene shape's name: `obj_<id>`, `static-<id>`, `vehicle-<id>` -> id (the names of
+    `scene.build_episode_scene` and of the tests); ground / road / floor names -> -1.
 
     Raises:
         ValueError: a name that follows neither form.
