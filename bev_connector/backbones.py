@@ -86,6 +86,18 @@ def embed_tokens(model: nn.Module, input_ids: torch.LongTensor) -> torch.Tensor:
     return table(input_ids.to(table.weight.device))
 
 
+def embedding_std(model: nn.Module, max_rows: int = 4096) -> float | None:
+    """Standard deviation of the backbone's input embedding weights (on at most `max_rows` evenly spaced rows).
+
+    `None` when the weights hold no data (a model built on the meta device).
+    """
+    weight = base_model_of(model).get_input_embeddings().weight
+    if weight.is_meta:
+        return None
+    rows = weight[:: max(1, weight.shape[0] // max_rows)]
+    return float(rows.detach().float().std())
+
+
 def freeze(model: nn.Module) -> None:
     """Set `requires_grad=False` on every parameter of `model` and put it in eval mode."""
     for parameter in model.parameters():

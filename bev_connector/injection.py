@@ -429,7 +429,10 @@ class BevInjectedModel(nn.Module):
             self.config.backbone_name_or_path = backbones.backbone_name(self.backbone)
         self.connector.save_pretrained(save_directory, **kwargs)
         if has_adapter:
-            self.backbone.save_pretrained(os.path.join(save_directory, ADAPTER_SUBFOLDER))
+            # The embedding table is never resized (see prompting.py), so PEFT need not check for it (a Hub look-up).
+            self.backbone.save_pretrained(
+                os.path.join(save_directory, ADAPTER_SUBFOLDER), save_embedding_layers=False
+            )
 
     @classmethod
     def from_pretrained(
@@ -529,6 +532,8 @@ def attach(
             together with the connector (saved side by side by `save_pretrained`).
         placeholder_token: the placeholder string.
         **config_overrides: fields of `BevConnectorConfig` for a new connector (e.g. `bev_channels=32`).
+            `target_embedding_std` defaults to the standard deviation of the backbone's input embeddings, so
+            the injected tokens start at the scale of the LLM's own token embeddings.
 
     Returns:
         `BevInjectedModel` with `backbone`, `connector`, `config`.
@@ -542,6 +547,10 @@ def attach(
                 f"backbone's hidden size is {hidden}"
             )
         config_overrides.setdefault("backbone_name_or_path", backbones.backbone_name(model))
+        if "target_embedding_std" not in config_overrides:
+            std = backbones.embedding_std(model)
+            if std is not None:
+                config_overrides["target_embedding_std"] = std
         config = BevConnectorConfig(**{**config_overrides, "llm_hidden_size": hidden})
         embed_weight = backbones.base_model_of(model).get_input_embeddings().weight
         connector = BevInjectionConnector(config).to(embed_weight.device)

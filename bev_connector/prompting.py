@@ -6,7 +6,8 @@ Two layouts put the connector's `N_inj` tokens (`[F'_ego; F_bev]`) into the LLM'
   `N_inj` times where the tokens go; `BevInjectedModel` replaces those positions with `masked_scatter`, the way
   InstructBLIP does in transformers.
 - `"prefix"` (the paper's `[L_inst; F'_ego; F_bev]`): the instruction goes in `instruction_input_ids`, the
-  tokens follow it, and `input_ids` hold what comes after (the answer when training; nothing when generating).
+  tokens follow it, and `input_ids` hold what comes after: a short answer cue (`PREFIX_ANSWER_PROMPT`) and,
+  when training, the answer.
 
 The placeholder is an *added special token* of the tokenizer. Its id may lie past the end of the frozen
 embedding table (it does for most tokenizers, whose vocabulary fills the table): that is fine, because the
@@ -24,6 +25,8 @@ from transformers import AddedToken, BatchEncoding, PreTrainedTokenizerBase
 PLACEHOLDER_TOKEN = "<bev>"
 LAYOUTS = ("placeholder", "prefix")
 IGNORE_INDEX = -100  # label value the loss skips
+# What follows the injected tokens in the prefix layout, before the answer.
+PREFIX_ANSWER_PROMPT = "\nAnswer:\n"
 # Used when the tokenizer has no chat template (e.g. GPT-2).
 PLAIN_PROMPT = "{placeholders}Question: {instruction}\nAnswer:"
 
@@ -102,7 +105,7 @@ def encode_examples(
       - placeholder layout: `input_ids`, `attention_mask` `[B, S]` = prompt (see `format_prompt`) + answer + EOS;
       - prefix layout: `instruction_input_ids`, `instruction_attention_mask` `[B, L]` (the raw instruction,
         with the tokenizer's own special tokens, e.g. BOS), and `input_ids`, `attention_mask` `[B, S]` holding
-        answer + EOS (`S = 0` without answers);
+        the answer cue `PREFIX_ANSWER_PROMPT` + answer + EOS (the cue alone without answers);
       - with answers, `labels` `[B, S]`: the answer and EOS ids, `-100` on the prompt and on padding.
     """
     if layout not in LAYOUTS:
@@ -128,7 +131,10 @@ def encode_examples(
         ]
         prompt_ids = tokenizer(prompts, add_special_tokens=False)["input_ids"]
     else:
-        prompt_ids = [[] for _ in instructions]
+        # The answer cue after the injected tokens: the frozen LLM sees where its answer starts.
+        prompt_ids = [
+            tokenizer(PREFIX_ANSWER_PROMPT, add_special_tokens=False)["input_ids"] for _ in instructions
+        ]
     eos = [tokenizer.eos_token_id] if tokenizer.eos_token_id is not None else []
     answer_ids = (
         [ids + eos for ids in tokenizer(list(answers), add_special_tokens=False)["input_ids"]]

@@ -83,7 +83,7 @@ def build_tiny_tokenizer(vocab_size: int = 320, with_image_token: bool = False) 
     return tokenizer
 
 
-def _build_model(family: str, tokenizer: PreTrainedTokenizerFast) -> PreTrainedModel:
+def _build_model(family: str, tokenizer: PreTrainedTokenizerFast, hidden_size: int) -> PreTrainedModel:
     """Instantiate the tiny model of one family with ids taken from `tokenizer` (weights from the global RNG)."""
     vocab = len(tokenizer)
     ids = {
@@ -91,7 +91,12 @@ def _build_model(family: str, tokenizer: PreTrainedTokenizerFast) -> PreTrainedM
         "bos_token_id": tokenizer.bos_token_id,
         "eos_token_id": tokenizer.eos_token_id,
     }
-    decoder = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 2, "num_attention_heads": 4}
+    decoder = {
+        "hidden_size": hidden_size,
+        "intermediate_size": 2 * hidden_size,
+        "num_hidden_layers": 2,
+        "num_attention_heads": 4,
+    }
     if family == "llama":
         from transformers import LlamaConfig, LlamaForCausalLM
 
@@ -110,7 +115,13 @@ def _build_model(family: str, tokenizer: PreTrainedTokenizerFast) -> PreTrainedM
         from transformers import GPT2Config, GPT2LMHeadModel
 
         config = GPT2Config(
-            vocab_size=vocab, n_positions=512, n_embd=32, n_layer=2, n_head=4, n_inner=64, **ids
+            vocab_size=vocab,
+            n_positions=512,
+            n_embd=hidden_size,
+            n_layer=2,
+            n_head=4,
+            n_inner=2 * hidden_size,
+            **ids,
         )
         return GPT2LMHeadModel(config)
     if family == "mllama":
@@ -148,7 +159,14 @@ def _build_model(family: str, tokenizer: PreTrainedTokenizerFast) -> PreTrainedM
             text_config=text,
             image_token_index=tokenizer.convert_tokens_to_ids(IMAGE_TOKEN),
         )
-        return MllamaForConditionalGeneration(config)
+        model = MllamaForConditionalGeneration(config)
+        # Mllama initialises its cross-attention gates (and the vision gates) at 0, which would hide the images
+        # from the text completely; a trained model's gates are open, so open them here too.
+        with torch.no_grad():
+            for name, parameter in model.named_parameters():
+                if name.endswith("gate") or name.endswith("_gate"):
+                    parameter.fill_(1.0)
+        return model
     if family == "llava":
         from transformers import CLIPVisionConfig, LlamaConfig, LlavaConfig, LlavaForConditionalGeneration
 
@@ -175,20 +193,26 @@ def _build_model(family: str, tokenizer: PreTrainedTokenizerFast) -> PreTrainedM
     raise ValueError(f"build_tiny_backbone: family must be one of {TINY_FAMILIES}, got {family!r}")
 
 
-def build_tiny_backbone(family: str, seed: int = 0) -> tuple[PreTrainedModel, PreTrainedTokenizerFast]:
+def build_tiny_backbone(
+    family: str, seed: int = 0, hidden_size: int = 32
+) -> tuple[PreTrainedModel, PreTrainedTokenizerFast]:
     """A tiny random model of `family` (one of `TINY_FAMILIES`) and its tokenizer, deterministic in `seed`.
 
-    Sizes: hidden 32, 2 decoder layers, a ~320-token vocabulary (roughly 0.03-0.1 M parameters). The Mllama and
+    Sizes: hidden `hidden_size` (a multiple of 8; default 32), 2 decoder layers, a ~320-token vocabulary (roughly 0.03-0.1 M parameters). The Mllama and
     Llava models take 16x16 images (one tile / one 2x2-patch image). The model is returned in eval mode; its
     `name_or_path` is `"tiny-random-<family>"`.
     """
     if family not in TINY_FAMILIES:
         raise ValueError(f"build_tiny_backbone: family must be one of {TINY_FAMILIES}, got {family!r}")
+    if not isinstance(hidden_size, int) or hidden_size <= 0 or hidden_size % 8:
+        raise ValueError(
+            f"build_tiny_backbone: hidden_size must be a positive multiple of 8, got {hidden_size!r}"
+        )
     tokenizer = build_tiny_tokenizer(with_image_token=family in ("mllama", "llava"))
     # Seed a private generator state so the caller's global RNG stays as it was.
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        model = _build_model(family, tokenizer)
+        model = _build_model(family, tokenizer, hidden_size)
     model.name_or_path = f"tiny-random-{family}"
     model.config.name_or_path = model.name_or_path
     return model.eval(), tokenizer

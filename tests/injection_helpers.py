@@ -1,0 +1,56 @@
+"""Shared pieces of the injection tests: a tiny connector config, BEV batches and checksums."""
+
+from __future__ import annotations
+
+import hashlib
+
+import torch
+from torch import nn
+
+# A connector small enough for milliseconds per step: 16x16 maps, 2 frames, 3 agents, 2*2 ego + 4 BEV tokens.
+TINY_CONNECTOR = dict(
+    bev_channels=8,
+    bev_height=16,
+    bev_width=16,
+    bev_range_m=32.0,
+    num_frames=2,
+    max_agents=3,
+    aggregator_channels=16,
+    bev_patch_size=4,
+    temporal_num_heads=2,
+    num_query_tokens=4,
+    qformer_hidden_size=32,
+    qformer_num_hidden_layers=1,
+    qformer_num_attention_heads=2,
+    qformer_intermediate_size=64,
+    ego_token_grid=2,
+    max_instruction_tokens=64,
+)
+
+INSTRUCTIONS = ["Is the link line-of-sight?", "Will the link be blocked in the next 3 time steps?"]
+ANSWERS = ["Yes, the link is line-of-sight.", "No."]
+
+
+def bev_batch(config, batch: int = 2, seed: int = 0) -> dict[str, torch.Tensor]:
+    """Random `bev`, `poses` (helpers a few metres away) and `agent_mask` (the last helper of row 0 absent)."""
+    generator = torch.Generator().manual_seed(seed)
+    a, t = config.max_agents, config.num_frames
+    bev = torch.randn(
+        batch, a, t, config.bev_channels, config.bev_height, config.bev_width, generator=generator
+    )
+    poses = torch.zeros(batch, a, t, 6)
+    poses[..., :2] = torch.randn(batch, a, 1, 2, generator=generator) * 5.0
+    poses[..., 5] = torch.randn(batch, a, 1, generator=generator)
+    poses[:, 0] = 0.0
+    agent_mask = torch.ones(batch, a, dtype=torch.bool)
+    agent_mask[0, -1] = False
+    return {"bev": bev, "poses": poses, "agent_mask": agent_mask}
+
+
+def checksum(module: nn.Module) -> str:
+    """SHA-256 over the raw bytes of every parameter and buffer (names included), in a fixed order."""
+    digest = hashlib.sha256()
+    for name, tensor in sorted({**dict(module.named_parameters()), **dict(module.named_buffers())}.items()):
+        digest.update(name.encode())
+        digest.update(tensor.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()

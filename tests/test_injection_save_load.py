@@ -1,0 +1,96 @@
+"""save_pretrained writes the connector only; from_pretrained restores it onto a backbone, exactly."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import pytest
+import torch
+from injection_helpers import ANSWERS, INSTRUCTIONS, TINY_CONNECTOR, bev_batch
+from safetensors import safe_open
+from transformers import AutoModel
+
+from bev_connector import BevInjectedModel, BevInjectionConnector, attach, encode_examples
+from bev_connector.tiny_models import build_tiny_backbone
+
+
+def trained_model(family: str):
+    """An attached tiny model after one optimizer step (so its weights differ from any fresh initialisation)."""
+    backbone, tokenizer = build_tiny_backbone(family)
+    torch.manual_seed(0)
+    model = attach(backbone, tokenizer=tokenizer, **TINY_CONNECTOR)
+    batch = {
+        **encode_examples(
+            tokenizer, INSTRUCTIONS, ANSWERS, num_injected_tokens=model.config.num_injected_tokens
+        ),
+        **bev_batch(model.config),
+    }
+    optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-2)
+    model.train()
+    model(**batch).loss.backward()
+    optimizer.step()
+    return model.eval(), tokenizer, batch
+
+
+@pytest.mark.parametrize("family", ["llama", "mllama", "gpt2", "qwen2"])
+def test_round_trip_reproduces_the_logits_and_writes_no_backbone_weight(family, tmp_path):
+    model, tokenizer, batch = trained_model(family)
+    with torch.no_grad():
+        expected = model(**batch).logits
+    model.save_pretrained(tmp_path)
+
+    assert sorted(os.listdir(tmp_path)) == ["config.json", "model.safetensors"]
+    with safe_open(str(tmp_path / "model.safetensors"), framework="pt") as weights:
+        keys = set(weights.keys())
+        stored = sum(weights.get_tensor(k).numel() for k in keys)
+    assert keys == set(model.connector.state_dict())
+    assert stored == sum(t.numel() for t in model.connector.state_dict().values())
+    embedding_rows = model.backbone.get_input_embeddings().num_embeddings
+    with safe_open(str(tmp_path / "model.safetensors"), framework="pt") as weights:
+        assert all(
+            embedding_rows not in weights.get_slice(k).get_shape() for k in keys
+        )  # no vocabulary table
+    config = json.loads((tmp_path / "config.json").read_text())
+    assert config["model_type"] == "bev_connector"
+    assert config["backbone_name_or_path"] == f"tiny-random-{family}"
+    assert config["llm_hidden_size"] == 32
+    assert config["placeholder_token_id"] == model.placeholder_token_id
+
+    fresh_backbone, fresh_tokenizer = build_tiny_backbone(family)
+    restored = BevInjectedModel.from_pretrained(tmp_path, backbone=fresh_backbone, tokenizer=fresh_tokenizer)
+    assert restored.placeholder_token_id == model.placeholder_token_id
+    assert not restored.training and not any(p.requires_grad for p in restored.parameters())
+    with torch.no_grad():
+        assert torch.equal(restored(**batch).logits, expected)
+
+
+def test_the_saved_folder_is_an_ordinary_automodel_folder(tmp_path):
+    model, _, _ = trained_model("llama")
+    model.save_pretrained(tmp_path)
+    loaded = AutoModel.from_pretrained(tmp_path)
+    assert isinstance(loaded, BevInjectionConnector)
+    saved = model.connector.state_dict()
+    assert all(torch.equal(saved[k], v) for k, v in loaded.state_dict().items())
+
+
+def test_loading_into_a_backbone_of_another_hidden_size_fails_clearly(tmp_path):
+    model, _, _ = trained_model("llama")
+    model.save_pretrained(tmp_path)
+    wide, _ = build_tiny_backbone("llama", hidden_size=48)
+    with pytest.raises(ValueError, match=r"llm_hidden_size=32 but the backbone's hidden size is 48"):
+        BevInjectedModel.from_pretrained(tmp_path, backbone=wide)
+
+
+def test_a_trainable_reload_trains_the_connector_only(tmp_path):
+    model, _, batch = trained_model("qwen2")
+    model.save_pretrained(tmp_path)
+    backbone, _ = build_tiny_backbone("qwen2")
+    restored = BevInjectedModel.from_pretrained(tmp_path, backbone=backbone, is_trainable=True)
+    trainable = {n for n, p in restored.named_parameters() if p.requires_grad}
+    assert trainable == {f"connector.{n}" for n, _ in restored.connector.named_parameters()}
+    # Without a tokenizer the recorded placeholder id is kept, so placeholder prompts still work.
+    assert restored.placeholder_token_id == model.placeholder_token_id
+    restored.train()
+    restored(**batch).loss.backward()
+    assert all(p.grad is None for p in restored.backbone.parameters())
