@@ -1,0 +1,75 @@
+"""`bev-connector ask`: answer one instruction for one sample with a trained connector, with its latency."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--connector", required=True, help="trained connector folder (or Hub id)")
+    parser.add_argument("--dataset", required=True, help="dataset folder written by `bev-connector simulate`")
+    parser.add_argument("--sample-id", required=True, help="sample to ask about: episode/frame/task/template")
+    parser.add_argument("--instruction", default=None, help="question to ask (default: the sample's own)")
+    parser.add_argument("--task", default=None, help="task to parse the answer for (default: the sample's)")
+    parser.add_argument(
+        "--backbone", default=None, help="backbone name (default: the one the connector names)"
+    )
+    parser.add_argument("--backbone-seed", type=int, default=0, help="seed of a tiny random backbone")
+    parser.add_argument("--cache", default=None, help="feature cache name under DATASET/bev_cache/")
+    parser.add_argument("--num-helpers", type=int, default=None, help="mask all helpers after the first N")
+    parser.add_argument("--max-new-tokens", type=int, default=32)
+    parser.add_argument("--repeat", type=int, default=1, help="ask N times and report the latency statistics")
+    parser.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+
+
+def run(args: argparse.Namespace) -> int:
+    from .predict import load_connector_model, load_sample, predict
+
+    if args.repeat < 1:
+        raise ValueError(f"--repeat must be >= 1, got {args.repeat}")
+    model, tokenizer = load_connector_model(args.connector, args.backbone, args.backbone_seed)
+    sample = load_sample(args.dataset, args.sample_id, model.config, args.cache, args.num_helpers)
+    predictions = [
+        predict(
+            model,
+            sample,
+            args.instruction,
+            tokenizer=tokenizer,
+            task=args.task,
+            max_new_tokens=args.max_new_tokens,
+        )
+        for _ in range(args.repeat)
+    ]
+    answer = predictions[0]
+    latencies = [p.latency_s for p in predictions]
+    result = {
+        "sample_id": args.sample_id,
+        "split": sample["split"],
+        "weather": sample["weather"],
+        "instruction": answer.instruction,
+        "answer": answer.text,
+        "label": answer.label,
+        "task": answer.task,
+        "truth": {"label": int(sample["label"]), "answer": sample["answer"]},
+        "latency_s": latencies[0],
+        "latency_median_s": statistics.median(latencies),
+        "num_queries": len(latencies),
+        "helpers_shared": int(sample["agent_mask"][1:].sum()),
+    }
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return 0
+    verdict = {None: "unparsed", 0: "no", 1: "yes"}[answer.label]
+    print(
+        f"sample      {args.sample_id} ({sample['split']}, {sample['weather']}, {result['helpers_shared']} helpers)"
+    )
+    print(f"instruction {answer.instruction}")
+    print(f"answer      {answer.text}")
+    print(f"verdict     {verdict} (truth: {'yes' if int(sample['label']) else 'no'}; {sample['answer']})")
+    timing = f"latency     {latencies[0]:.3f} s"
+    if len(latencies) > 1:
+        timing += f" first, {statistics.median(latencies):.3f} s median of {len(latencies)}"
+    print(timing)
+    return 0

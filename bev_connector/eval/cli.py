@@ -1,0 +1,44 @@
+"""`bev-connector experiments`: reproduce the paper's tables and figures at one preset (resumable)."""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    from .experiment_plan import FIG3_MODES, PRESETS
+
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="small", help="scale of the experiments")
+    parser.add_argument("--out", required=True, help="output folder; a rerun into the same folder resumes")
+    parser.add_argument(
+        "--dataset", default=None, help="reuse this simulated dataset instead of simulating one"
+    )
+    parser.add_argument(
+        "--backbone", default=None, help="frozen LLM (e.g. smollm2, tiny:llama, a Hub id or folder)"
+    )
+    parser.add_argument("--fig3-mode", choices=FIG3_MODES, default=None, help="how Fig. 3 varies the helpers")
+    parser.add_argument("--seed", type=int, default=None, help="seed of training, heads and bootstrap")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars or stage messages")
+
+
+def run(args: argparse.Namespace) -> int:
+    from .experiment_plan import get_preset
+    from .experiments import run_experiments, summary_line
+
+    preset = get_preset(args.preset)
+    changes = {}
+    if args.backbone is not None:
+        changes["backbone"] = args.backbone
+    if args.fig3_mode is not None:
+        changes["fig3_mode"] = args.fig3_mode
+    if args.seed is not None:
+        changes["seed"] = args.seed
+    if changes:
+        preset = preset.replace(**changes)
+    command = "bev-connector " + " ".join(map(shlex.quote, sys.argv[1:])) if sys.argv[1:] else None
+    results = run_experiments(preset, args.out, args.dataset, progress=not args.no_progress, command=command)
+    print(summary_line(results))
+    print(f"report: {args.out}/report.md")
+    return 0

@@ -1,0 +1,229 @@
+"""What the experiment runner trains and evaluates: presets and the connector runs behind each table and figure.
+
+A *run* is one connector trained with the training recipe (`bev_connector.training_recipe.run_training`) and
+evaluated on the test split. Table I's ego-only LLM baselines, the BEV-injection model, Table II's ablations and
+Fig. 4's noon-trained pair are runs; Fig. 3 re-evaluates the BEV-injection run with helpers masked; the non-LLM
+heads (`bev_connector.eval.baselines`) and the majority-class reference are trained apart.
+
+Presets:
+
+- `smoke`: seconds to a minute, the tests' preset: a few short simulated episodes, tiny random LLM (`tiny:llama`),
+  tiny encoders and connectors, a handful of optimizer steps. Its numbers mean nothing; it proves the pipeline.
+- `small`: the CPU preset (the demo's scale): SmolLM2-135M-Instruct (embedded GGUF), the simulator's `small`
+  preset, a few hundred connector steps per run. Its numbers are a real, small measurement.
+- `paper`: the paper's protocol (DESIGN.md §5): 50 episodes x 200 frames, 15 epochs, batch 16, AdamW with weight
+  decay 0.05, cosine from 1e-4 with 5 % warm-up. Meant for a GPU; the backbone can be switched to
+  Llama-3.2-11B-Vision with `--backbone`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from .baselines import EGO_LLM_BASELINES
+
+MODALITY_OF_CACHE = {"camera+lidar": "camera+lidar", "camera": "camera", "lidar": "lidar"}
+HEAD_KINDS = ("lstm", "gru", "transformer")
+FIG3_MODES = ("eval_mask", "train_per_count")
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One connector run.
+
+    Attributes:
+        name: the system's name in the results (e.g. `bev_injection`, `no_qformer`).
+        cache: feature cache (= encoder modality) it reads: `camera+lidar`, `camera` or `lidar`.
+        connector: `BevConnectorConfig` overrides of this run (on top of the preset's).
+        data: recipe data flags of this run (e.g. `{"train_weathers": ["noon"]}`).
+        eval_helpers: helper counts to evaluate at, besides all helpers (Fig. 3, eval-time masking).
+        purpose: which table or figure it serves.
+    """
+
+    name: str
+    cache: str
+    connector: dict[str, Any] = field(default_factory=dict)
+    data: dict[str, Any] = field(default_factory=dict)
+    eval_helpers: tuple[int, ...] = ()
+    purpose: str = ""
+
+
+@dataclass
+class ExperimentPreset:
+    """Everything the runner needs to know about one scale of the experiments.
+
+    Attributes:
+        name: preset name.
+        simulate_preset: the simulator preset generating the dataset.
+        simulate_overrides: simulator settings changed for this experiment preset (e.g. more, shorter episodes).
+        backbone: frozen LLM (`load_backbone` name: `tiny:<family>`, `smollm2`, a Hub id or folder).
+        recipe_config: YAML of the training recipe (under `recipes/configs/`), or `None` for its defaults.
+        training: recipe flags shared by every run (steps, batch size, evaluation cadence, ...).
+        connector: `BevConnectorConfig` overrides shared by every run (sizes of the connector).
+        encoder: settings of the encoder pre-training (one encoder per modality).
+        modalities: encoders / caches to build; the ego-only LLM baselines need all three.
+        head: `SequenceHeadConfig` fields of the non-LLM heads.
+        head_training: `HeadTrainingArguments` fields.
+        helper_counts: Fig. 3's x axis.
+        fig3_mode: `eval_mask` (mask helpers of the full model at evaluation) or `train_per_count` (also train one
+            connector per helper count, with the same count at training and evaluation).
+        generation_systems: systems also decoded by free generation (all others: likelihood only), `("*",)` = all.
+        max_new_tokens: generation budget.
+        eval_batch_size: sequences per forward pass at evaluation.
+        bootstrap_resamples: bootstrap replicates of every confidence interval.
+        seed: seed of training, heads and bootstrap.
+        system_prompt: system message for chat templates (the same at training and evaluation).
+    """
+
+    name: str
+    simulate_preset: str
+    simulate_overrides: dict[str, Any] = field(default_factory=dict)
+    backbone: str = "smollm2"
+    recipe_config: str | None = None
+    training: dict[str, Any] = field(default_factory=dict)
+    connector: dict[str, Any] = field(default_factory=dict)
+    encoder: dict[str, Any] = field(default_factory=dict)
+    modalities: tuple[str, ...] = ("camera+lidar", "camera", "lidar")
+    head: dict[str, Any] = field(default_factory=dict)
+    head_training: dict[str, Any] = field(default_factory=dict)
+    helper_counts: tuple[int, ...] = (0, 1, 2, 3, 4, 5)
+    fig3_mode: str = "eval_mask"
+    generation_systems: tuple[str, ...] = ("bev_injection", "ego_llm_img_lidar")
+    max_new_tokens: int = 24
+    eval_batch_size: int = 16
+    bootstrap_resamples: int = 1000
+    seed: int = 0
+    system_prompt: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.fig3_mode not in FIG3_MODES:
+            raise ValueError(f"fig3_mode must be one of {FIG3_MODES}, got {self.fig3_mode!r}")
+        unknown = [m for m in self.modalities if m not in MODALITY_OF_CACHE]
+        if unknown or "camera+lidar" not in self.modalities:
+            raise ValueError(
+                f"modalities must be a subset of {tuple(MODALITY_OF_CACHE)} holding 'camera+lidar', got {self.modalities}"
+            )
+        if any(not 0 <= k <= 5 for k in self.helper_counts):
+            raise ValueError(f"helper_counts must lie in 0..5, got {self.helper_counts}")
+
+    def replace(self, **changes: Any) -> ExperimentPreset:
+        return dataclasses.replace(self, **changes)
+
+    def decodes_by_generation(self, system: str) -> bool:
+        return "*" in self.generation_systems or system in self.generation_systems
+
+
+PRESETS: dict[str, ExperimentPreset] = {
+    "smoke": ExperimentPreset(
+        name="smoke",
+        simulate_preset="smoke",
+        backbone="tiny:llama",
+        recipe_config="recipes/configs/tiny.yaml",
+        training={
+            "max_steps": 4,
+            "per_device_train_batch_size": 4,
+            "per_device_eval_batch_size": 8,
+            "eval_strategy": "no",
+            "save_strategy": "no",
+            "load_best_model_at_end": False,
+            "logging_steps": 1,
+            "learning_rate": 1e-3,
+        },
+        connector={
+            "num_query_tokens": 4,
+            "ego_token_grid": 2,
+            "qformer_hidden_size": 32,
+            "qformer_num_hidden_layers": 1,
+            "qformer_num_attention_heads": 2,
+            "qformer_intermediate_size": 64,
+            "aggregator_channels": 16,
+        },
+        encoder={"max_steps": 4, "batch_size": 4},
+        head={"stem_channels": 8, "hidden_size": 16},
+        head_training={"max_epochs": 3, "patience": 2, "batch_size": 16},
+        generation_systems=("*",),
+        max_new_tokens=6,
+        eval_batch_size=16,
+        bootstrap_resamples=50,
+    ),
+    "small": ExperimentPreset(
+        name="small",
+        simulate_preset="small",
+        backbone="smollm2",
+        recipe_config="recipes/configs/smollm2.yaml",
+        training={"per_device_train_batch_size": 8, "logging_steps": 10},
+        encoder={},
+        head={},
+        head_training={"max_epochs": 40, "patience": 6},
+        max_new_tokens=24,
+        eval_batch_size=16,
+        bootstrap_resamples=1000,
+    ),
+    "paper": ExperimentPreset(
+        name="paper",
+        simulate_preset="paper",
+        backbone="smollm2",
+        recipe_config="recipes/configs/smollm2.yaml",
+        training={"num_train_epochs": 15, "per_device_train_batch_size": 16},
+        encoder={},
+        head_training={"max_epochs": 60, "patience": 8},
+        generation_systems=("*",),
+        max_new_tokens=32,
+        eval_batch_size=16,
+        bootstrap_resamples=2000,
+    ),
+}
+
+
+def get_preset(name: str) -> ExperimentPreset:
+    if name not in PRESETS:
+        raise ValueError(f"unknown experiment preset {name!r}: choose one of {sorted(PRESETS)}")
+    return PRESETS[name]
+
+
+def plan_runs(preset: ExperimentPreset) -> list[RunSpec]:
+    """The connector runs of a preset, in the order they are trained."""
+    full_eval = tuple(preset.helper_counts) if preset.fig3_mode == "eval_mask" else ()
+    runs = [
+        RunSpec("bev_injection", "camera+lidar", eval_helpers=full_eval, purpose="Table I, Table II, Fig. 3")
+    ]
+    for name, overrides in EGO_LLM_BASELINES.items():
+        modality = overrides["modality"]
+        if modality not in preset.modalities:
+            continue
+        connector = {k: v for k, v in overrides.items() if k != "modality"}
+        runs.append(
+            RunSpec(
+                name,
+                modality,
+                connector=connector,
+                purpose="Table I" + (", Table II" if modality == "camera+lidar" else ""),
+            )
+        )
+    ablations = {
+        "no_temporal_fusion": {"use_temporal_fusion": False},
+        "no_qformer": {"use_qformer": False},
+        "no_warp": {"use_multi_agent_warp": False},
+    }
+    runs += [RunSpec(name, "camera+lidar", connector=c, purpose="Table II") for name, c in ablations.items()]
+    noon = {"train_weathers": ["noon"], "eval_weathers": ["noon"]}
+    runs.append(RunSpec("fig4_bev_injection", "camera+lidar", data=noon, purpose="Fig. 4"))
+    runs.append(
+        RunSpec(
+            "fig4_ego_llm_img_lidar",
+            "camera+lidar",
+            connector={"use_helpers": False},
+            data=noon,
+            purpose="Fig. 4",
+        )
+    )
+    if preset.fig3_mode == "train_per_count":
+        runs += [
+            RunSpec(
+                f"helpers_{k}", "camera+lidar", data={"num_helpers": k}, purpose="Fig. 3 (trained per count)"
+            )
+            for k in preset.helper_counts
+        ]
+    return runs

@@ -1,0 +1,498 @@
+"""The experiment runner: simulate, encode, train every system, evaluate on held-out test episodes, report.
+
+    bev-connector experiments --preset small --out results/small
+    python examples/reproduce_paper.py --preset small --out results/small
+
+Stages (each caches its output under `OUT/`, so a rerun resumes where the last one stopped):
+
+1. **dataset** `OUT/dataset/` (or `--dataset DIR`): the simulator's preset, with the experiment preset's overrides.
+2. **encoders** `OUT/encoders/<modality>/`: one frozen BEV encoder pre-trained per modality (camera+lidar,
+   camera, lidar), then its feature cache `DATASET/bev_cache/<modality>/`. A complete cache already in the dataset
+   folder is reused as it is (its encoder is recorded in the results).
+3. **runs** `OUT/runs/<system>/connector/`: every connector of `plan_runs(preset)`, trained by the training recipe
+   (`run_training`, the function behind `recipes/train.py`), model selection on the validation split only.
+4. **evaluation** `OUT/runs/<system>/evaluation.json`: the test split, answers decoded by candidate likelihood
+   (every system) and by parsed generation (the preset's `generation_systems`); Fig. 3's helper counts.
+5. **heads** `OUT/heads/<kind>.json`: LSTM / GRU / Transformer heads, one per task, on the ego's cached windows.
+6. **report** `OUT/results.json` (every figure, seeds, commands, timings), `OUT/report.md`, `OUT/*.png`.
+
+The test split is touched only in stage 4-5's final predictions: no choice (checkpoint, epoch, threshold,
+hyper-parameter) is made on it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import platform
+import shlex
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from .experiment_plan import HEAD_KINDS, ExperimentPreset, RunSpec, get_preset, plan_runs
+from .metrics import (
+    TASKS,
+    EvalRecord,
+    evaluate_records,
+    metrics_by_task,
+    records_from_dicts,
+    records_to_dicts,
+)
+from .report import write_report
+
+RESULTS_FILE = "results.json"
+REPO_ROOT = Path(__file__).resolve().parents[2]
+
+
+def _write_json(path: Path, content: Any) -> None:
+    """Write atomically: a reader (or a resumed run) never sees half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(content, indent=2, default=_json_default))
+    tmp.replace(path)
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, tuple | set):
+        return list(value)
+    raise TypeError(f"cannot write {type(value).__name__} to JSON")
+
+
+def _flag(value: Any) -> list[str]:
+    if isinstance(value, list | tuple):
+        return [str(v) for v in value]
+    return [str(value)]
+
+
+class ExperimentRunner:
+    """Runs the stages of one experiment preset into `out_dir` (see the module docstring).
+
+    Args:
+        preset: an `ExperimentPreset` or its name (`smoke`, `small`, `paper`).
+        out_dir: where every stage writes.
+        dataset_dir: reuse this simulated dataset instead of simulating one into `OUT/dataset/`.
+        progress: tqdm bars and stage messages on stderr.
+        command: the command line that started the run (recorded in the results).
+    """
+
+    def __init__(
+        self,
+        preset: ExperimentPreset | str,
+        out_dir: str | Path,
+        dataset_dir: str | Path | None = None,
+        progress: bool = True,
+        command: str | None = None,
+    ) -> None:
+        self.preset = get_preset(preset) if isinstance(preset, str) else preset
+        self.out = Path(out_dir)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.dataset_dir = Path(dataset_dir) if dataset_dir is not None else self.out / "dataset"
+        self.progress = progress
+        self.command = command or f"bev-connector experiments --preset {self.preset.name} --out {self.out}"
+        self.commands: dict[str, Any] = {"experiments": self.command}
+        self.timings: dict[str, float] = {}
+        self.notes: list[str] = []
+        self.runs = plan_runs(self.preset)
+        self._backbone: tuple[Any, Any] | None = None
+
+    # ------------------------------------------------------------------------------------------- helpers
+    def log(self, message: str) -> None:
+        if self.progress:
+            print(f"[experiments] {message}", file=sys.stderr, flush=True)
+
+    def _timed(self, name: str, function: Callable[[], Any]) -> Any:
+        start = time.perf_counter()
+        result = function()
+        self.timings[name] = round(self.timings.get(name, 0.0) + time.perf_counter() - start, 3)
+        return result
+
+    # --------------------------------------------------------------------------------------- 1. dataset
+    def prepare_dataset(self) -> Path:
+        """Simulate the dataset (or check the given one); cached by the simulator's own completion marker."""
+        from .stages import dataset_is_complete, simulate_dataset
+
+        overrides = dict(self.preset.simulate_overrides)
+        command = f"bev-connector simulate --preset {self.preset.simulate_preset} --out {self.dataset_dir}"
+        if overrides:
+            command += "  # with SimulationConfig overrides " + json.dumps(overrides)
+        self.commands["simulate"] = command
+        if dataset_is_complete(self.dataset_dir):
+            self.log(f"dataset: reusing {self.dataset_dir}")
+            return self.dataset_dir
+        self.log(f"dataset: simulating preset {self.preset.simulate_preset!r} into {self.dataset_dir}")
+        self._timed(
+            "simulate",
+            lambda: simulate_dataset(self.preset.simulate_preset, self.dataset_dir, overrides, self.progress),
+        )
+        return self.dataset_dir
+
+    # -------------------------------------------------------------------------------------- 2. encoders
+    def prepare_caches(self) -> dict[str, str]:
+        """One frozen encoder + feature cache per modality; returns `{modality: cache name}`."""
+        from ..encoder.cache import cache_dir, encode_dataset
+        from .stages import cache_is_complete, pretrain_encoder
+
+        caches = {}
+        self.commands.setdefault("pretrain_encoder", {})
+        self.commands.setdefault("encode", {})
+        for modality in self.preset.modalities:
+            name = modality
+            folder = cache_dir(self.dataset_dir, name)
+            encoder_dir = self.out / "encoders" / modality
+            self.commands["encode"][modality] = (
+                f"bev-connector encode {self.dataset_dir} --encoder {encoder_dir} --name {name} --modality {modality}"
+            )
+            if cache_is_complete(folder):
+                self.log(f"encoders: reusing cache {folder}")
+                caches[modality] = name
+                continue
+            self.commands["pretrain_encoder"][modality] = self._timed(
+                f"pretrain_encoder/{modality}",
+                lambda m=modality, d=encoder_dir: pretrain_encoder(
+                    self.dataset_dir, d, m, self.preset.encoder, self.preset.seed, self.progress
+                ),
+            )
+            self.log(f"encoders: caching {modality} features into {folder}")
+            self._timed(
+                f"encode/{modality}",
+                lambda d=encoder_dir, m=modality, n=name: encode_dataset(
+                    self.dataset_dir, d, n, modality=m, progress=self.progress
+                ),
+            )
+            caches[modality] = name
+        return caches
+
+    # ------------------------------------------------------------------------------------------ 3. runs
+    def recipe_argv(self, run: RunSpec, cache_name: str) -> list[str]:
+        """The recipe's command-line flags for one run (also recorded as the command that reproduces it)."""
+        preset = self.preset
+        argv: list[str] = []
+        if preset.recipe_config is not None:
+            argv += ["--config", str(REPO_ROOT / preset.recipe_config)]
+        values: dict[str, Any] = {
+            "backbone": preset.backbone,
+            "dataset_dir": str(self.dataset_dir),
+            "cache_name": cache_name,
+            "output_dir": str(self.run_dir(run) / "connector"),
+            "seed": preset.seed,
+            **preset.training,
+            **preset.connector,
+            **run.connector,
+            **run.data,
+        }
+        if preset.system_prompt is not None:
+            values["system_prompt"] = preset.system_prompt
+        for key, value in values.items():
+            argv += [f"--{key}", *_flag(value)]
+        return argv
+
+    def run_dir(self, run: RunSpec) -> Path:
+        return self.out / "runs" / run.name
+
+    def train_runs(self, caches: dict[str, str]) -> None:
+        from ..recipe_args import parse_recipe_args
+        from ..training_recipe import RESULTS_FILE as TRAIN_RESULTS
+        from ..training_recipe import run_training
+
+        self.commands.setdefault("train", {})
+        for run in tqdm(self.runs, desc="train connectors", disable=not self.progress):
+            argv = self.recipe_argv(run, caches[run.cache])
+            self.commands["train"][run.name] = "python recipes/train.py " + " ".join(map(shlex.quote, argv))
+            connector_dir = self.run_dir(run) / "connector"
+            if (connector_dir / TRAIN_RESULTS).is_file():
+                self.log(f"runs: {run.name} already trained")
+                continue
+            if any(connector_dir.glob("checkpoint-*")):
+                argv += ["--resume_from_checkpoint", "last"]  # an interrupted run continues
+            self.log(f"runs: training {run.name} ({run.purpose})")
+            self._timed(f"train/{run.name}", lambda a=argv: run_training(*parse_recipe_args(a)))
+
+    # ------------------------------------------------------------------------------------ 4. evaluation
+    def backbone(self) -> tuple[Any, Any]:
+        """The frozen backbone and tokenizer, loaded once for every evaluation."""
+        if self._backbone is None:
+            from ..backbone_loading import load_backbone
+
+            self.log(f"evaluation: loading backbone {self.preset.backbone}")
+            self._backbone = load_backbone(self.preset.backbone, seed=self.preset.seed)
+        return self._backbone
+
+    def evaluate_runs(self, caches: dict[str, str]) -> dict[str, dict[str, Any]]:
+        """`{system: {"likelihood": [records], "generation": [...], "helpers": {k: [records]}}}` on the test split."""
+        evaluations = {}
+        for run in tqdm(self.runs, desc="evaluate connectors", disable=not self.progress):
+            path = self.run_dir(run) / "evaluation.json"
+            if not path.is_file():
+                start = time.perf_counter()
+                _write_json(path, self._evaluate_run(run, caches[run.cache]))
+                self.timings[f"evaluate/{run.name}"] = round(time.perf_counter() - start, 3)
+            evaluations[run.name] = _load_evaluation(path)
+        return evaluations
+
+    def _evaluate_run(self, run: RunSpec, cache_name: str) -> dict[str, Any]:
+        from .evaluate import evaluate_connector
+
+        backbone, tokenizer = self.backbone()
+        decodings = ["likelihood"] + (["generation"] if self.preset.decodes_by_generation(run.name) else [])
+        common = dict(
+            split="test",
+            cache_name=cache_name,
+            batch_size=self.preset.eval_batch_size,
+            max_new_tokens=self.preset.max_new_tokens,
+            system_prompt=self.preset.system_prompt,
+            progress=self.progress,
+        )
+        connector_dir = self.run_dir(run) / "connector"
+        self.log(f"evaluation: {run.name} on the test split ({', '.join(decodings)})")
+        # A run trained with fewer helpers is tested with the same count; weathers are never filtered at test.
+        result = evaluate_connector(
+            connector_dir, self.dataset_dir, backbone, tokenizer, num_helpers=run.data.get("num_helpers"),
+            decodings=decodings, **common,
+        )  # fmt: skip
+        content: dict[str, Any] = {
+            decoding: {"records": records_to_dicts(r["records"]), "texts": r["texts"]}
+            for decoding, r in result.items()
+        }
+        content["helpers"] = {}
+        for count in run.eval_helpers:
+            masked = evaluate_connector(
+                connector_dir, self.dataset_dir, backbone, tokenizer, num_helpers=count, decodings=["likelihood"],
+                **common,
+            )  # fmt: skip
+            content["helpers"][str(count)] = records_to_dicts(masked["likelihood"]["records"])
+        return content
+
+    # ----------------------------------------------------------------------------------------- 5. heads
+    def train_heads(self, caches: dict[str, str]) -> dict[str, dict[str, Any]]:
+        """Non-LLM heads (one per task) on the ego's camera+lidar windows: `{kind: {"records", "training"}}`."""
+        from .stages import run_sequence_heads
+
+        results = {}
+        for kind in HEAD_KINDS:
+            path = self.out / "heads" / f"{kind}.json"
+            if not path.is_file():
+                self.log(f"heads: training {kind} (one per task)")
+                content = self._timed(
+                    f"heads/{kind}",
+                    lambda k=kind: run_sequence_heads(
+                        k, self.dataset_dir, caches["camera+lidar"], self.preset, progress=self.progress
+                    ),
+                )
+                _write_json(path, content)
+            content = json.loads(path.read_text())
+            results[kind] = {
+                "records": records_from_dicts(content["records"]),
+                "training": content["training"],
+            }
+        return results
+
+    # ---------------------------------------------------------------------------------------- 6. report
+    def assemble(
+        self, evaluations: dict[str, dict[str, Any]], heads: dict[str, dict[str, Any]]
+    ) -> dict[str, Any]:
+        """Every figure of the experiment as one JSON-ready dict (see `bev_connector.eval.report`)."""
+        from .stages import dataset_summary, majority_records
+
+        preset = self.preset
+        evaluate = lambda records: evaluate_records(  # noqa: E731
+            records, num_resamples=preset.bootstrap_resamples, seed=preset.seed
+        )
+        systems: dict[str, Any] = {}
+        for run in self.runs:
+            result = evaluations[run.name]
+            systems[run.name] = {
+                "kind": "llm",
+                "purpose": run.purpose,
+                "cache": run.cache,
+                "connector_overrides": run.connector,
+                "data": run.data,
+                "evaluations": {d: evaluate(result[d]) for d in ("likelihood", "generation") if d in result},
+            }
+        for kind, head in heads.items():
+            systems[kind] = {
+                "kind": "head",
+                "purpose": "Table I",
+                "cache": "camera+lidar",
+                "training": head["training"],
+                "evaluations": {"head": evaluate(head["records"])},
+            }
+        systems["majority"] = {
+            "kind": "reference",
+            "purpose": "the training split's most frequent label per task",
+            "evaluations": {"reference": evaluate(majority_records(self.dataset_dir))},
+        }
+        return {
+            "preset": preset.name,
+            "decodings": ["likelihood", "generation"],
+            "setup": self._setup(),
+            "systems": systems,
+            "fig3": self._fig3(evaluations),
+            "fig4": self._fig4(evaluations),
+            "dataset": dataset_summary(self.dataset_dir),
+            "seeds": {
+                "experiment": preset.seed,
+                "training": preset.seed,
+                "heads": preset.seed,
+                "bootstrap": preset.seed,
+                "simulation": dataset_summary(self.dataset_dir).get("seed"),
+            },
+            "commands": self.commands,
+            "timings_s": self.timings,
+            "notes": self.notes,
+            "preset_config": _preset_dict(preset),
+            "environment": {"python": platform.python_version(), "platform": platform.platform()},
+        }
+
+    def _setup(self) -> dict[str, Any]:
+        preset = self.preset
+        return {
+            "backbone (frozen)": preset.backbone,
+            "test split": "held-out test episodes; model selection on the validation split only",
+            "LLM decodings": "likelihood = best-scoring candidate verdict; generation = greedy text parsed by "
+            "parse_answer (unparsed = wrong)",
+            "Fig. 3": "helpers masked at evaluation of the full model"
+            if preset.fig3_mode == "eval_mask"
+            else "one connector trained and tested per helper count",
+            "Fig. 4": "trained and validated on noon episodes only; tested on every test weather",
+            "bootstrap_resamples": preset.bootstrap_resamples,
+            "bootstrap unit": "episode",
+        }
+
+    def _fig3(self, evaluations: dict[str, dict[str, Any]]) -> dict[str, Any]:
+        preset = self.preset
+        points = []
+        for count in preset.helper_counts:
+            if preset.fig3_mode == "eval_mask":
+                records = evaluations["bev_injection"]["helpers"].get(str(count))
+            else:
+                records = evaluations[f"helpers_{count}"]["likelihood"]
+            if not records:
+                continue
+            points.append(_macro_point(records, preset, num_helpers=count))
+        mode = (
+            "helpers masked at evaluation" if preset.fig3_mode == "eval_mask" else "trained per helper count"
+        )
+        return {"mode": mode, "decoding": "likelihood", "points": points}
+
+    def _fig4(self, evaluations: dict[str, dict[str, Any]]) -> dict[str, Any]:
+        systems = {}
+        for name, run_name in (
+            ("bev_injection", "fig4_bev_injection"),
+            ("ego_llm_img_lidar", "fig4_ego_llm_img_lidar"),
+        ):
+            if run_name not in evaluations:
+                continue
+            records = evaluations[run_name]["likelihood"]
+            by_weather = {}
+            for weather in sorted({r.weather for r in records}):
+                subset = [r for r in records if r.weather == weather]
+                point = _macro_point(subset, self.preset)
+                point["num_episodes"] = len({r.episode_id for r in subset})
+                by_weather[weather] = point
+            systems[name] = by_weather
+        return {"decoding": "likelihood", "trained_on": ["noon"], "systems": systems}
+
+    # -------------------------------------------------------------------------------------------- all
+    def run(self) -> dict[str, Any]:
+        """Run (or resume) every stage and write `results.json`, `report.md` and the plots."""
+        start = time.perf_counter()
+        self.prepare_dataset()
+        caches = self.prepare_caches()
+        self._check_splits()
+        self.train_runs(caches)
+        evaluations = self.evaluate_runs(caches)
+        heads = self.train_heads(caches)
+        self.timings["total_this_invocation"] = round(time.perf_counter() - start, 3)
+        results = self.assemble(evaluations, heads)
+        _write_json(self.out / RESULTS_FILE, results)
+        paths = write_report(results, self.out)
+        self.log(f"wrote {self.out / RESULTS_FILE}, " + ", ".join(str(p) for p in paths.values()))
+        return results
+
+    def _check_splits(self) -> None:
+        from .stages import split_episodes
+
+        episodes = split_episodes(self.dataset_dir)
+        for split in ("train", "validation", "test"):
+            if not episodes.get(split):
+                raise ValueError(
+                    f"the dataset {self.dataset_dir} has no {split} episodes ({episodes}): the experiments need "
+                    "held-out validation and test episodes; simulate more episodes"
+                )
+        if len(episodes["test"]) < 5:
+            self.notes.append(
+                f"only {len(episodes['test'])} test episodes: the episode-bootstrap intervals are coarse and a "
+                "single episode can swing every figure"
+            )
+        weathers = split_episodes(self.dataset_dir, by="weather")
+        missing = sorted({"noon", "night", "rain"} - set(weathers.get("test", {})))
+        if missing:
+            self.notes.append(f"the test split has no {', '.join(missing)} episodes: Fig. 4 lacks those bars")
+
+
+def _macro_point(records: Sequence[EvalRecord], preset: ExperimentPreset, **extra: Any) -> dict[str, Any]:
+    report = evaluate_records(records, num_resamples=preset.bootstrap_resamples, seed=preset.seed)
+    metrics = report["metrics"]
+    interval = report["intervals"].get("overall", {}).get("macro_accuracy", [math.nan, math.nan])
+    return {
+        **extra,
+        "macro_accuracy": metrics["overall"]["macro_accuracy"],
+        "interval": list(interval),
+        "accuracy": {task: metrics[task]["accuracy"] for task in TASKS if task in metrics},
+        "num_samples": len(records),
+    }
+
+
+def _load_evaluation(path: Path) -> dict[str, Any]:
+    content = json.loads(path.read_text())
+    loaded: dict[str, Any] = {
+        "helpers": {k: records_from_dicts(v) for k, v in content.get("helpers", {}).items()}
+    }
+    for decoding in ("likelihood", "generation"):
+        if decoding in content:
+            loaded[decoding] = records_from_dicts(content[decoding]["records"])
+    return loaded
+
+
+def _preset_dict(preset: ExperimentPreset) -> dict[str, Any]:
+    import dataclasses
+
+    return json.loads(json.dumps(dataclasses.asdict(preset), default=_json_default))
+
+
+def run_experiments(
+    preset: ExperimentPreset | str,
+    out_dir: str | Path,
+    dataset_dir: str | Path | None = None,
+    progress: bool = True,
+    command: str | None = None,
+) -> dict[str, Any]:
+    """Run (or resume) the paper's experiments at one preset; see the module docstring. Returns the results."""
+    return ExperimentRunner(preset, out_dir, dataset_dir, progress, command).run()
+
+
+def summary_line(results: dict[str, Any], decoding: str = "likelihood") -> str:
+    """One line: macro-average accuracy of BEV injection vs the ego-only LLM, with intervals."""
+    parts = []
+    for name in ("bev_injection", "ego_llm_img_lidar", "transformer", "majority"):
+        entry = results["systems"].get(name)
+        if entry is None:
+            continue
+        evaluation = entry["evaluations"].get(decoding) or next(iter(entry["evaluations"].values()))
+        value = evaluation["metrics"]["overall"]["macro_accuracy"]
+        low, high = evaluation["intervals"].get("overall", {}).get("macro_accuracy", [math.nan, math.nan])
+        parts.append(f"{name} {100 * value:.1f} [{100 * low:.1f}, {100 * high:.1f}]")
+    return "macro-avg accuracy (test, 95% CI): " + "; ".join(parts)
+
+
+__all__ = ["ExperimentRunner", "run_experiments", "summary_line", "metrics_by_task"]

@@ -1,0 +1,296 @@
+"""Markdown tables and PNG plots of an experiment's results, with the paper's figures beside ours.
+
+Everything here reads the results dict the experiment runner writes to `results.json`:
+
+```
+{"systems": {name: {"kind": "llm" | "head" | "reference", "evaluations": {decoding: evaluate_records(...)}}},
+ "fig3": {"mode": str, "points": [{"num_helpers": k, "decoding": str, "macro_accuracy": v, "interval": [lo, hi],
+                                   "accuracy": {task: v}}]},
+ "fig4": {"decoding": str, "systems": {name: {weather: {"macro_accuracy": v, "interval": [lo, hi],
+                                                        "num_samples": n}}}},
+ ...}
+```
+
+Figures are fractions in the results and percent in the tables. A cell reads `ours [low, high] / paper`, where
+`[low, high]` is the 95 % bootstrap interval over test episodes; `-` marks a figure we did not measure.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from .metrics import PAPER_TASK_METRICS, TASKS
+from .paper_numbers import FIG4, SYSTEM_TITLES, TABLE1, TABLE1_SYSTEMS, TABLE2, TABLE2_COLUMNS, TABLE2_SYSTEMS
+
+TASK_TITLES = {
+    "los": "LoS/NLoS",
+    "availability": "availability",
+    "blockage": "blockage",
+    "overall": "macro-avg",
+}
+METRIC_TITLES = {
+    "accuracy": "acc",
+    "macro_f1": "macro-F1",
+    "f1": "F1",
+    "precision": "precision",
+    "recall": "recall",
+    "macro_accuracy": "acc",
+}
+
+
+def _percent(value: float | None) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "-"
+    return f"{100.0 * value:.1f}"
+
+
+def cell(evaluation: Mapping[str, Any] | None, task: str, metric: str, paper: float | None) -> str:
+    """`ours [low, high] / paper` for one figure of one system's evaluation (`evaluate_records` output)."""
+    ours = "-"
+    if evaluation is not None:
+        value = evaluation["metrics"].get(task, {}).get(metric)
+        ours = _percent(value)
+        bounds = evaluation.get("intervals", {}).get(task, {}).get(metric)
+        if ours != "-" and bounds is not None and not any(math.isnan(b) for b in bounds):
+            ours += f" [{_percent(bounds[0])}, {_percent(bounds[1])}]"
+    return f"{ours} / {paper:.1f}" if paper is not None else ours
+
+
+def system_evaluation(results: Mapping[str, Any], system: str, decoding: str) -> Mapping[str, Any] | None:
+    """The evaluation of `system` under `decoding`; heads and references have one decoding, used for all."""
+    entry = results.get("systems", {}).get(system)
+    if entry is None:
+        return None
+    evaluations = entry["evaluations"]
+    if entry.get("kind") == "llm":
+        return evaluations.get(decoding)
+    return next(iter(evaluations.values()), None)
+
+
+def _row(values: Sequence[str]) -> str:
+    return "| " + " | ".join(values) + " |"
+
+
+def format_table1(results: Mapping[str, Any], decoding: str = "likelihood") -> str:
+    """Table I: every baseline and BEV injection, the paper's metric per task, macro-average accuracy."""
+    # every column of the paper's table, measured or not (`- / paper`), and the majority-class reference if run
+    extra = [name for name in ("majority",) if name in results.get("systems", {})]
+    columns = list(TABLE1_SYSTEMS) + extra
+    lines = [
+        _row(["task", "metric", *(SYSTEM_TITLES.get(name, name) for name in columns)]),
+        _row(["---"] * (2 + len(columns))),
+    ]
+    for task in (*TASKS, "overall"):
+        metrics = PAPER_TASK_METRICS.get(task, ("macro_accuracy",))
+        for metric in metrics:
+            cells = []
+            for name in columns:
+                paper = TABLE1.get(name, {}).get(task, {}).get(metric)
+                cells.append(cell(system_evaluation(results, name, decoding), task, metric, paper))
+            lines.append(_row([TASK_TITLES[task], METRIC_TITLES[metric], *cells]))
+    return "\n".join(lines)
+
+
+def format_table2(results: Mapping[str, Any], decoding: str = "likelihood") -> str:
+    """Table II: the ablations (LoS acc, availability F1, blockage acc, macro-average accuracy)."""
+    header = [f"{TASK_TITLES[task]} {METRIC_TITLES[metric]}" for task, metric in TABLE2_COLUMNS]
+    lines = [_row(["variant", *header]), _row(["---"] * (1 + len(header)))]
+    for name in TABLE2_SYSTEMS:
+        evaluation = system_evaluation(results, name, decoding)
+        title = "ego-only" if name == "ego_llm_img_lidar" else ("full" if name == "bev_injection" else None)
+        cells = [
+            cell(evaluation, task, metric, TABLE2[name][column])
+            for column, (task, metric) in enumerate(TABLE2_COLUMNS)
+        ]
+        lines.append(_row([title or SYSTEM_TITLES[name], *cells]))
+    return "\n".join(lines)
+
+
+def format_fig3(results: Mapping[str, Any]) -> str:
+    """Fig. 3 as a table: macro-average accuracy (and per task) against the number of helpers."""
+    fig3 = results.get("fig3")
+    if not fig3:
+        return "(not run)"
+    lines = [
+        _row(["helpers", "macro-avg acc", *(f"{TASK_TITLES[task]} acc" for task in TASKS)]),
+        _row(["---"] * (2 + len(TASKS))),
+    ]
+    for point in fig3["points"]:
+        low, high = point["interval"]
+        macro = f"{_percent(point['macro_accuracy'])} [{_percent(low)}, {_percent(high)}]"
+        lines.append(
+            _row(
+                [str(point["num_helpers"]), macro, *(_percent(point["accuracy"].get(task)) for task in TASKS)]
+            )
+        )
+    return "\n".join(lines)
+
+
+def format_fig4(results: Mapping[str, Any]) -> str:
+    """Fig. 4 as a table: macro-average accuracy per test weather of the noon-trained systems."""
+    fig4 = results.get("fig4")
+    if not fig4:
+        return "(not run)"
+    weathers = sorted({weather for by_weather in fig4["systems"].values() for weather in by_weather})
+    lines = [_row(["system (trained on noon)", *weathers]), _row(["---"] * (1 + len(weathers)))]
+    for name, by_weather in fig4["systems"].items():
+        cells = []
+        for weather in weathers:
+            entry = by_weather.get(weather)
+            paper = FIG4.get(name, {}).get(weather)
+            if entry is None:
+                cells.append("-" if paper is None else f"- / {paper:.1f}")
+                continue
+            low, high = entry["interval"]
+            text = f"{_percent(entry['macro_accuracy'])} [{_percent(low)}, {_percent(high)}]"
+            cells.append(f"{text} / {paper:.1f}" if paper is not None else text)
+        lines.append(_row([SYSTEM_TITLES.get(name, name), *cells]))
+    return "\n".join(lines)
+
+
+def plot_fig3(results: Mapping[str, Any], path: str | Path) -> Path | None:
+    """Line plot of macro-average accuracy (with its interval) and per-task accuracy against helpers."""
+    fig3 = results.get("fig3")
+    if not fig3 or not fig3.get("points"):
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    points = fig3["points"]
+    counts = [point["num_helpers"] for point in points]
+    macro = [100 * point["macro_accuracy"] for point in points]
+    low = [100 * point["interval"][0] for point in points]
+    high = [100 * point["interval"][1] for point in points]
+    figure, axis = plt.subplots(figsize=(5.0, 3.4), dpi=120)
+    axis.fill_between(counts, low, high, alpha=0.2, color="C0", label="95% CI (episodes)")
+    axis.plot(counts, macro, "o-", color="C0", label="macro-avg acc")
+    for index, task in enumerate(TASKS):
+        values = [100 * point["accuracy"].get(task, math.nan) for point in points]
+        axis.plot(counts, values, ".--", color=f"C{index + 1}", alpha=0.8, label=f"{TASK_TITLES[task]} acc")
+    axis.set_xlabel("helpers sharing their BEV")
+    axis.set_ylabel("accuracy (%)")
+    axis.set_xticks(counts)
+    axis.set_title(f"Accuracy vs helpers ({fig3['mode']})", fontsize=9)
+    axis.grid(alpha=0.3)
+    axis.legend(fontsize=7)
+    figure.tight_layout()
+    path = Path(path)
+    figure.savefig(path)
+    plt.close(figure)
+    return path
+
+
+def plot_fig4(results: Mapping[str, Any], path: str | Path) -> Path | None:
+    """Grouped bars: macro-average accuracy per test weather, noon-trained systems, paper values as markers."""
+    fig4 = results.get("fig4")
+    if not fig4 or not fig4.get("systems"):
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    systems = list(fig4["systems"])
+    weathers = sorted({weather for by_weather in fig4["systems"].values() for weather in by_weather})
+    width = 0.8 / len(systems)
+    figure, axis = plt.subplots(figsize=(5.0, 3.4), dpi=120)
+    for index, name in enumerate(systems):
+        positions = [w + (index - (len(systems) - 1) / 2) * width for w in range(len(weathers))]
+        entries = [fig4["systems"][name].get(weather) for weather in weathers]
+        values = [100 * e["macro_accuracy"] if e else math.nan for e in entries]
+        errors = [
+            [100 * (e["macro_accuracy"] - e["interval"][0]) if e else 0 for e in entries],
+            [100 * (e["interval"][1] - e["macro_accuracy"]) if e else 0 for e in entries],
+        ]
+        axis.bar(
+            positions,
+            values,
+            width,
+            yerr=errors,
+            capsize=3,
+            color=f"C{index}",
+            label=SYSTEM_TITLES.get(name, name),
+        )
+        paper = [FIG4.get(name, {}).get(weather, math.nan) for weather in weathers]
+        axis.plot(positions, paper, "k_", markersize=14, markeredgewidth=2)
+    axis.plot([], [], "k_", markersize=10, markeredgewidth=2, label="paper")
+    axis.set_xticks(range(len(weathers)), weathers)
+    axis.set_ylabel("macro-avg accuracy (%)")
+    axis.set_ylim(0, 100)
+    axis.set_title("Trained on noon, tested zero-shot per weather", fontsize=9)
+    axis.legend(fontsize=7)
+    axis.grid(axis="y", alpha=0.3)
+    figure.tight_layout()
+    path = Path(path)
+    figure.savefig(path)
+    plt.close(figure)
+    return path
+
+
+def format_report(results: Mapping[str, Any]) -> str:
+    """The whole markdown report: set-up, Table I and II under each decoding, Fig. 3 and Fig. 4."""
+    setup = results.get("setup", {})
+    lines = [
+        f"# Experiments: preset `{results.get('preset', '?')}`",
+        "",
+        "Cells read `ours [95% CI] / paper` in percent. Ours are measured on the held-out test episodes of our "
+        "own simulated dataset; the intervals come from a bootstrap over test episodes "
+        f"({setup.get('bootstrap_resamples', '?')} resamples); the paper's numbers (Llama-3.2-11B-Vision, CARLA "
+        "Town10) are printed for the comparison's shape, not as targets.",
+        "",
+    ]
+    for key, value in setup.items():
+        lines.append(f"- {key}: {value}")
+    lines.append("")
+    decodings = results.get("decodings", ["likelihood"])
+    for decoding in decodings:
+        lines += [
+            f"## Table I ({decoding} decoding for the LLM systems)",
+            "",
+            format_table1(results, decoding),
+            "",
+            f"## Table II: ablations ({decoding} decoding)",
+            "",
+            format_table2(results, decoding),
+            "",
+        ]
+    fig3 = results.get("fig3") or {}
+    lines += [
+        f"## Fig. 3: accuracy against helpers ({fig3.get('mode', 'not run')}, "
+        f"{fig3.get('decoding', '-')} decoding)",
+        "",
+        format_fig3(results),
+        "",
+        "![Fig. 3](fig3_helpers.png)",
+        "",
+    ]
+    fig4 = results.get("fig4") or {}
+    lines += [
+        f"## Fig. 4: zero-shot weather shift ({fig4.get('decoding', '-')} decoding)",
+        "",
+        format_fig4(results),
+        "",
+        "![Fig. 4](fig4_weather.png)",
+        "",
+    ]
+    if results.get("notes"):
+        lines += ["## Notes", ""] + [f"- {note}" for note in results["notes"]] + [""]
+    return "\n".join(lines)
+
+
+def write_report(results: Mapping[str, Any], out_dir: str | Path) -> dict[str, Path]:
+    """Write `report.md`, `fig3_helpers.png` and `fig4_weather.png` into `out_dir`; return their paths."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = {"report": out_dir / "report.md"}
+    paths["report"].write_text(format_report(results))
+    for name, plot in (("fig3", plot_fig3), ("fig4", plot_fig4)):
+        written = plot(results, out_dir / ("fig3_helpers.png" if name == "fig3" else "fig4_weather.png"))
+        if written is not None:
+            paths[name] = written
+    return paths

@@ -1,0 +1,208 @@
+"""The experiment runner's stage functions that drive other parts of the package (simulator, encoder, heads).
+
+Each function does one stage's work for `bev_connector.eval.experiments.ExperimentRunner`; they call the
+components' Python entry points in-process (no subprocesses), so progress bars and errors surface directly.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from .baselines import (
+    HeadTrainingArguments,
+    SequenceHeadConfig,
+    majority_label,
+    predict_labels,
+    train_sequence_head,
+)
+from .metrics import TASKS, EvalRecord, records_to_dicts
+
+SPLITS = ("train", "validation", "test")
+
+
+# ------------------------------------------------------------------------------------------------ dataset
+def dataset_is_complete(dataset_dir: str | Path) -> bool:
+    """A finished `bev-connector simulate` folder: its summary and its samples are written."""
+    folder = Path(dataset_dir)
+    return (folder / "simulation.json").is_file() and (folder / "samples").is_dir()
+
+
+def simulate_dataset(
+    preset: str, out_dir: str | Path, overrides: Mapping[str, Any] | None = None, progress: bool = True
+) -> Path:
+    """Simulate a dataset of the simulator's `preset` (with `SimulationConfig` overrides) into `out_dir`."""
+    from ..sim.config import preset_config
+    from ..sim.writer import simulate_dataset as write_dataset
+
+    config = preset_config(preset, **dict(overrides or {}))
+    write_dataset(config, out_dir, progress=progress)
+    if not dataset_is_complete(out_dir):
+        raise ValueError(
+            f"the simulator finished but {out_dir} is not a complete dataset (no simulation.json)"
+        )
+    return Path(out_dir)
+
+
+def _samples(dataset_dir: str | Path):
+    from datasets import load_from_disk
+
+    return load_from_disk(str(Path(dataset_dir) / "samples"))
+
+
+def split_episodes(dataset_dir: str | Path, by: str | None = None) -> dict[str, Any]:
+    """Episodes of each sample split: `{split: [episode ids]}`, or with `by="weather"` `{split: {weather: [ids]}}`."""
+    samples = _samples(dataset_dir)
+    result: dict[str, Any] = {}
+    for split in samples:
+        columns = samples[split].select_columns(["episode_id", "weather"])[:]
+        pairs = sorted(set(zip(columns["episode_id"], columns["weather"], strict=True)))
+        if by == "weather":
+            grouped: dict[str, list[int]] = {}
+            for episode, weather in pairs:
+                grouped.setdefault(weather, []).append(int(episode))
+            result[split] = grouped
+        else:
+            result[split] = sorted({int(episode) for episode, _ in pairs})
+    return result
+
+
+def dataset_summary(dataset_dir: str | Path) -> dict[str, Any]:
+    """Samples per split / task / label and episodes per split / weather, plus the simulation's seed."""
+    samples = _samples(dataset_dir)
+    summary: dict[str, Any] = {"path": str(dataset_dir), "splits": {}}
+    info_path = Path(dataset_dir) / "simulation.json"
+    if info_path.is_file():
+        info = json.loads(info_path.read_text())
+        config = info.get("config", info)
+        summary["seed"] = config.get("seed")
+        summary["simulation_preset"] = config.get("preset", info.get("preset"))
+    episodes = split_episodes(dataset_dir, by="weather")
+    for split in samples:
+        columns = samples[split].select_columns(["task", "label"])[:]
+        counts: dict[str, dict[str, int]] = {}
+        for task, label in zip(columns["task"], columns["label"], strict=True):
+            counts.setdefault(task, {"0": 0, "1": 0})[str(int(label))] += 1
+        summary["splits"][split] = {
+            "samples": len(samples[split]),
+            "labels": counts,
+            "episodes_by_weather": episodes.get(split, {}),
+        }
+    return summary
+
+
+def majority_records(dataset_dir: str | Path, split: str = "test") -> list[EvalRecord]:
+    """The reference every learned system must beat: the training split's most frequent label per task."""
+    samples = _samples(dataset_dir)
+    train = samples["train"].select_columns(["task", "label"])[:]
+    majority = {
+        task: majority_label(
+            [label for t, label in zip(train["task"], train["label"], strict=True) if t == task]
+        )
+        for task in TASKS
+    }
+    rows = samples[split].select_columns(["sample_id", "episode_id", "task", "weather", "label"])[:]
+    return [
+        EvalRecord(sample_id, int(episode), task, weather, int(label), majority[task])
+        for sample_id, episode, task, weather, label in zip(
+            rows["sample_id"], rows["episode_id"], rows["task"], rows["weather"], rows["label"], strict=True
+        )
+    ]
+
+
+# ------------------------------------------------------------------------------------------------ encoder
+def cache_is_complete(folder: str | Path) -> bool:
+    """A complete feature cache folder (the cache writer renames `.partial` only when done)."""
+    folder = Path(folder)
+    return (folder / "cache.json").is_file() and (folder / "features.npy").is_file()
+
+
+def pretrain_encoder(
+    dataset_dir: str | Path,
+    encoder_dir: str | Path,
+    modality: str,
+    settings: Mapping[str, Any],
+    seed: int,
+    progress: bool = True,
+) -> str:
+    """Pre-train (or reuse) the frozen BEV encoder of one modality; returns the command that reproduces it."""
+    from ..encoder.pretraining import pretrain_encoder as pretrain
+
+    encoder_dir = Path(encoder_dir)
+    flags = " ".join(f"--{key} {value}" for key, value in settings.items())
+    command = (
+        f"python recipes/pretrain_encoder.py --dataset_dir {dataset_dir} --output_dir {encoder_dir} "
+        f"--modality {modality} --seed {seed} {flags}"
+    ).strip()
+    if (encoder_dir / "config.json").is_file():
+        return command
+    pretrain(
+        dataset_dir=str(dataset_dir), output_dir=str(encoder_dir), modality=modality, seed=seed, **settings
+    )
+    return command
+
+
+# -------------------------------------------------------------------------------------------------- heads
+def run_sequence_heads(
+    kind: str, dataset_dir: str | Path, cache_name: str, preset: Any, progress: bool = True
+) -> dict[str, Any]:
+    """Train one `kind` head per task on the ego's windows (train split), early-stopped on validation, and
+    predict the test split. Returns `{"records": [...], "training": {task: summary}}` (JSON-ready)."""
+    from ..data.dataset import load_samples, open_feature_cache
+    from .ego_inputs import ego_windows
+
+    cache = open_feature_cache(dataset_dir, cache_name)
+    # the heads see the same window as the connectors
+    num_frames = int(recipe_value(preset, "num_frames"))
+    window = str(recipe_value(preset, "temporal_window"))
+    splits = {
+        split: ego_windows(cache, load_samples(dataset_dir, split), num_frames, window) for split in SPLITS
+    }
+    channels = int(cache.feature_shape[0])
+    head_fields = dict(preset.head)
+    records: list[EvalRecord] = []
+    training: dict[str, Any] = {}
+    for task_index, task in enumerate(TASKS):
+        train, validation, test = (splits[s].of_task(task) for s in SPLITS)
+        if len(train) == 0 or len(validation) == 0 or len(test) == 0:
+            training[task] = {"skipped": f"no {task} samples in one of the splits"}
+            continue
+        config = SequenceHeadConfig(kind=kind, in_channels=channels, num_frames=num_frames, **head_fields)
+        arguments = HeadTrainingArguments(seed=preset.seed + task_index, **preset.head_training)
+        train_bev, train_labels = train.distinct()
+        validation_bev, validation_labels = validation.distinct()
+        trained = train_sequence_head(
+            config, train_bev, train_labels, validation_bev, validation_labels, arguments, f"{kind}/{task}"
+        )
+        predictions = predict_labels(trained.model, test.inputs())
+        samples = test.samples
+        records += [
+            EvalRecord(samples["sample_id"][i], int(samples["episode_id"][i]), task, samples["weather"][i],
+                       int(samples["label"][i]), int(predictions[i]))
+            for i in range(len(test))
+        ]  # fmt: skip
+        training[task] = {
+            **trained.summary(),
+            "train_rows": int(train_labels.numel()),
+            "seed": arguments.seed,
+        }
+    return {"records": records_to_dicts(records), "training": training}
+
+
+def recipe_value(preset: Any, key: str) -> Any:
+    """A connector field as the runs see it: the preset's override, else the recipe YAML's, else the default."""
+    from ..configuration_bev_connector import BevConnectorConfig
+
+    if key in preset.connector:
+        return preset.connector[key]
+    if preset.recipe_config is not None:
+        import yaml
+
+        from .experiments import REPO_ROOT
+
+        content = yaml.safe_load((REPO_ROOT / preset.recipe_config).read_text()) or {}
+        if key in content:
+            return content[key]
+    return getattr(BevConnectorConfig(), key)

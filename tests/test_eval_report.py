@@ -1,0 +1,106 @@
+"""Report tables and plots from a results dict; the experiment plan's runs are valid connector configs."""
+
+from __future__ import annotations
+
+import pytest
+
+from bev_connector.configuration_bev_connector import BevConnectorConfig
+from bev_connector.eval.experiment_plan import PRESETS, get_preset, plan_runs
+from bev_connector.eval.metrics import EvalRecord, evaluate_records
+from bev_connector.eval.report import cell, format_table1, format_table2, write_report
+
+
+def _records(correct_every: int) -> list[EvalRecord]:
+    """Every task in 4 episodes of two weathers; one answer in `correct_every` is wrong."""
+    records = []
+    for index in range(48):
+        task = ("los", "availability", "blockage")[index % 3]
+        label = (index // 3) % 2
+        wrong = index % correct_every == 0
+        records.append(
+            EvalRecord(f"{index % 4}/{index}/{task}/0", index % 4, task, ("noon", "rain")[index % 2], label,
+                       1 - label if wrong else label)
+        )  # fmt: skip
+    return records
+
+
+def _results():
+    systems = {}
+    for name, every in (("bev_injection", 6), ("ego_llm_img_lidar", 3), ("no_qformer", 4)):
+        systems[name] = {
+            "kind": "llm",
+            "evaluations": {"likelihood": evaluate_records(_records(every), num_resamples=30)},
+        }
+    systems["gru"] = {
+        "kind": "head",
+        "evaluations": {"head": evaluate_records(_records(2), num_resamples=30)},
+    }
+    point = {"macro_accuracy": 0.7, "interval": [0.6, 0.8], "accuracy": {"los": 0.7, "availability": 0.6}}
+    return {
+        "preset": "unit",
+        "decodings": ["likelihood"],
+        "systems": systems,
+        "fig3": {"mode": "helpers masked at evaluation", "decoding": "likelihood",
+                 "points": [{**point, "num_helpers": k} for k in range(3)]},
+        "fig4": {"decoding": "likelihood", "systems": {
+            "bev_injection": {"noon": {"macro_accuracy": 0.8, "interval": [0.7, 0.9]},
+                              "rain": {"macro_accuracy": 0.6, "interval": [0.5, 0.7]}}}},
+    }  # fmt: skip
+
+
+def test_cell_shows_ours_interval_and_paper():
+    evaluation = evaluate_records(_records(4), num_resamples=30)
+    accuracy = evaluation["metrics"]["los"]["accuracy"]
+    low, high = evaluation["intervals"]["los"]["accuracy"]
+    assert cell(evaluation, "los", "accuracy", 83.1) == (
+        f"{100 * accuracy:.1f} [{100 * low:.1f}, {100 * high:.1f}] / 83.1"
+    )
+    assert cell(None, "los", "accuracy", 83.1) == "- / 83.1"
+    assert cell(evaluation, "los", "accuracy", None).startswith(f"{100 * accuracy:.1f} [")
+
+
+def test_tables_hold_every_system_and_the_papers_numbers():
+    results = _results()
+    table1 = format_table1(results)
+    lines = table1.splitlines()
+    # header + separator + LoS (2) + availability (2) + blockage (3) + macro-avg (1)
+    assert len(lines) == 10
+    assert "BEV injection" in lines[0] and "GRU" in lines[0] and "ego LLM Image" in lines[0]
+    assert "83.1" in table1 and "87.2" in table1 and "71.8" in table1  # paper's BEV, macro, GRU LoS
+    bev_macro = results["systems"]["bev_injection"]["evaluations"]["likelihood"]["metrics"]["overall"]
+    assert f"{100 * bev_macro['macro_accuracy']:.1f} [" in lines[-1]
+    table2 = format_table2(results)
+    assert table2.splitlines()[2].startswith("| ego-only")
+    assert "w/o Q-Former" in table2 and "84.0" in table2
+    # an ablation that was not run shows only the paper's figure
+    assert "| w/o temporal fusion | - / 78.0 |" in table2
+
+
+def test_write_report_writes_markdown_and_plots(tmp_path):
+    paths = write_report(_results(), tmp_path)
+    assert set(paths) == {"report", "fig3", "fig4"}
+    text = paths["report"].read_text()
+    assert "## Table I" in text and "## Fig. 4" in text and "fig3_helpers.png" in text
+    for name in ("fig3", "fig4"):
+        assert paths[name].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_every_planned_run_is_a_valid_connector_config():
+    for name in PRESETS:
+        preset = get_preset(name)
+        runs = plan_runs(preset)
+        names = [run.name for run in runs]
+        assert len(names) == len(set(names))
+        for run in runs:
+            BevConnectorConfig(**{**preset.connector, **run.connector})
+    names = {run.name for run in plan_runs(get_preset("small"))}
+    assert {"bev_injection", "ego_llm_img_lidar", "ego_llm_lidar", "ego_llm_image", "no_temporal_fusion",
+            "no_qformer", "no_warp", "fig4_bev_injection", "fig4_ego_llm_img_lidar"} == names  # fmt: skip
+    per_count = plan_runs(get_preset("small").replace(fig3_mode="train_per_count"))
+    assert {run.data.get("num_helpers") for run in per_count if run.name.startswith("helpers_")} == set(
+        range(6)
+    )
+    with pytest.raises(ValueError, match="preset"):
+        get_preset("huge")
+    with pytest.raises(ValueError, match="fig3_mode"):
+        get_preset("small").replace(fig3_mode="both")
