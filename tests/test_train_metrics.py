@@ -1,0 +1,44 @@
+"""Evaluation-time scoring of ConnectorTrainer on hand-built logits and predictions."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from transformers import EvalPrediction
+
+from bev_connector.training import build_compute_metrics, first_token_class_scores
+
+M = -100
+
+
+def test_first_token_scores_read_the_position_before_the_first_answer_token():
+    vocab, offset = 5, 2  # two injected tokens sit before the text in the model's output
+    labels = torch.tensor([[M, M, 3, 4], [M, 2, M, M]])
+    logits = torch.zeros(2, labels.shape[1] + offset, vocab)
+    # Row 0: the first answer token (text position 2) is predicted by output position 2 + offset - 1 = 3.
+    logits[0, 3] = torch.tensor([0.0, 2.0, 0.0, 1.0, 0.0])
+    logits[0, 2] = torch.tensor([9.0, 0.0, 0.0, 0.0, 0.0])  # a neighbour that must not be read
+    logits[1, 2] = torch.tensor([0.0, 0.0, 5.0, 0.0, 0.0])
+    candidates = torch.tensor([[1, 3], [-1, -1]])
+    scores = first_token_class_scores(logits, labels, candidates)
+    log_z = math.log(math.exp(2.0) + math.exp(1.0) + 3.0)
+    assert scores[0].tolist() == pytest.approx([2.0 - log_z, 1.0 - log_z])
+    assert torch.isnan(scores[1]).all()
+
+
+def test_first_token_scores_refuse_short_logits():
+    with pytest.raises(ValueError, match="fewer than"):
+        first_token_class_scores(torch.zeros(1, 2, 4), torch.tensor([[M, 1, 2]]), torch.tensor([[0, 1]]))
+
+
+def test_compute_metrics_per_task_accuracy_and_majority_rate():
+    predictions = np.array([[-1.0, -2.0], [-3.0, -0.5], [-1.0, -2.0], [np.nan, np.nan], [-2.0, -1.0]])
+    meta = np.array([[0, 0], [0, 0], [2, 1], [1, 1], [2, 1]])  # (task index, class label)
+    metrics = build_compute_metrics(("los", "availability", "blockage"))(EvalPrediction(predictions, meta))
+    assert metrics["accuracy_los"] == 0.5 and metrics["majority_los"] == 1.0 and metrics["n_los"] == 2
+    assert metrics["accuracy_blockage"] == 0.5 and metrics["n_blockage"] == 2
+    assert "accuracy_availability" not in metrics  # its only row could not be scored
+    assert metrics["macro_accuracy"] == 0.5
