@@ -196,11 +196,12 @@ def test_absent_agent_contributes_nothing():
     assert relative_change(changed_present.aggregated_bev[0], reference.aggregated_bev[0]) > 0.05
 
 
-def test_missing_agent_slots_equal_absent_agents():
+@pytest.mark.parametrize("kept", [1, 2])
+def test_missing_agent_slots_equal_absent_agents(kept):
     model = build(tiny_config())
     inputs = make_inputs()
-    inputs["agent_mask"][:, 2] = False
-    fewer = {k: (v[:, :2] if k in ("bev", "poses", "agent_mask") else v) for k, v in inputs.items()}
+    inputs["agent_mask"][:, kept:] = False
+    fewer = {k: (v[:, :kept] if k in ("bev", "poses", "agent_mask") else v) for k, v in inputs.items()}
     torch.testing.assert_close(
         run(model, fewer).inputs_embeds, run(model, inputs).inputs_embeds, atol=0, rtol=0
     )
