@@ -416,11 +416,20 @@ class BevInjectedModel(nn.Module):
         )
 
     # ------------------------------------------------------------------------------------- save / load
-    def save_pretrained(self, save_directory: str | os.PathLike[str], **kwargs: Any) -> None:
+    def save_pretrained(
+        self,
+        save_directory: str | os.PathLike[str],
+        *,
+        model_card: bool = False,
+        model_card_kwargs: dict[str, Any] | None = None,
+        **kwargs: Any,
+    ) -> None:
         """Write the connector only: `config.json` (naming the backbone) + `model.safetensors`.
 
         A LoRA adapter of the backbone (PEFT) goes to `save_directory/adapter/` (PEFT's own format). No weight
-        of the frozen backbone is written. `kwargs` go to the connector's `save_pretrained`.
+        of the frozen backbone is written. With `model_card`, also a `README.md` card rendered by
+        `bev_connector.hub.write_model_card(**model_card_kwargs)` (what `push_to_hub` uploads). `kwargs` go to
+        the connector's `save_pretrained`.
         """
         os.makedirs(save_directory, exist_ok=True)
         has_adapter = backbones.is_peft_model(self.backbone)
@@ -433,6 +442,14 @@ class BevInjectedModel(nn.Module):
             self.backbone.save_pretrained(
                 os.path.join(save_directory, ADAPTER_SUBFOLDER), save_embedding_layers=False
             )
+        if model_card:
+            from .hub import write_model_card
+
+            card_kwargs = {
+                "num_parameters": self.num_parameters(only_trainable=True),
+                **(model_card_kwargs or {}),
+            }
+            write_model_card(save_directory, self.config, **card_kwargs)
 
     @classmethod
     def from_pretrained(
@@ -482,16 +499,14 @@ class BevInjectedModel(nn.Module):
     ) -> Any:
         """Upload the connector (and a LoRA adapter, if any) to the Hub; the backbone is never uploaded.
 
-        The uploaded folder is exactly what `save_pretrained` writes, plus a model card (`README.md`, from
-        `bev_connector.hub`). Returns the `huggingface_hub.CommitInfo`.
+        The uploaded folder is exactly what `save_pretrained(folder, model_card=True)` writes: the connector, a
+        LoRA adapter if any, and the model card. Returns the `huggingface_hub.CommitInfo`.
         """
         from huggingface_hub import HfApi
 
-        from .hub import write_model_card
-
         with tempfile.TemporaryDirectory() as folder:
-            self.save_pretrained(folder)
-            write_model_card(folder, self.config, **(model_card_kwargs or {}))
+            card_kwargs = {"repo_id_or_path": repo_id, **(model_card_kwargs or {})}
+            self.save_pretrained(folder, model_card=True, model_card_kwargs=card_kwargs)
             api = HfApi(token=token)
             api.create_repo(repo_id, private=private, exist_ok=True, repo_type="model")
             return api.upload_folder(

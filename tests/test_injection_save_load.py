@@ -94,3 +94,12 @@ def test_a_trainable_reload_trains_the_connector_only(tmp_path):
     restored.train()
     restored(**batch).loss.backward()
     assert all(p.grad is None for p in restored.backbone.parameters())
+
+
+def test_the_hub_upload_folder_is_the_saved_folder_plus_a_model_card(tmp_path):
+    """push_to_hub uploads what save_pretrained(model_card=True) writes (the upload itself needs a network)."""
+    model, _, _ = trained_model("mllama")
+    model.save_pretrained(tmp_path, model_card=True, model_card_kwargs={"repo_id_or_path": "user/connector"})
+    assert sorted(os.listdir(tmp_path)) == ["README.md", "config.json", "model.safetensors"]
+    card = (tmp_path / "README.md").read_text()
+    assert "tiny-random-mllama" in card and "user/connector" in card
