@@ -52,6 +52,7 @@ class EpisodeScene:
     Attributes:
         scene: the `sionna.rt.Scene`.
         vehicle_ids: `[M]` ids of the vehicle shapes, in the order `move_vehicles` expects boxes.
+        object_id_of_name: Mitsuba shape id -> object id (for `lidar.ShapeIdTable`).
         shape_object_ids: `[R]` int32 lookup table: registry index of a Mitsuba shape -> object id (vehicle id,
             static id, -1 for the ground, `NO_HIT` for index 0 = no shape and for indices that are not ours).
     """
@@ -59,6 +60,7 @@ class EpisodeScene:
     scene: object
     vehicle_ids: np.ndarray
     shape_object_ids: np.ndarray
+    object_id_of_name: dict[str, int]
     _vertex_keys: list[str]
 
     @property
@@ -160,4 +162,37 @@ def build_episode_scene(
                 f"the radio scene has no parameter {key}: was it loaded with merge_shapes=False?"
             )
         vertex_keys.append(key)
-    return EpisodeScene(scene, np.asarray(vehicle_ids, dtype=np.int32), shape_object_ids, vertex_keys)
+    return EpisodeScene(
+        scene, np.asarray(vehicle_ids, dtype=np.int32), shape_object_ids, id_of_name, vertex_keys
+    )
+
+
+def segment_obstructions(
+    episode_scene: EpisodeScene, start: np.ndarray, end: np.ndarray, max_hits: int = 8
+) -> list[int]:
+    """Object ids met along the segment `start -> end` (`[3]` each), in order from `start` (ground excluded).
+
+    Casts one ray at a time in the radio scene's current geometry and continues just behind each hit.
+    """
+    import mitsuba as mi
+
+    start = np.asarray(start, dtype=np.float64)
+    direction = np.asarray(end, dtype=np.float64) - start
+    length = float(np.linalg.norm(direction))
+    direction /= max(length, 1e-9)
+    hits: list[int] = []
+    travelled = 0.0
+    for _ in range(max_hits):
+        origin = start + direction * travelled
+        ray = mi.Ray3f(mi.Point3f(*map(float, origin)), mi.Vector3f(*map(float, direction)))
+        ray.maxt = float(length - travelled)
+        si = episode_scene.mi_scene.ray_intersect(ray)
+        if not bool(np.asarray(si.is_valid())[0]):
+            break
+        object_id = int(episode_scene.object_ids(si)[0])
+        if object_id != -1 and object_id not in hits:
+            hits.append(object_id)
+        travelled += float(np.asarray(si.t)[0]) + 1e-3
+        if travelled >= length:
+            break
+    return hits

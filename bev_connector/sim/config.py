@@ -1,0 +1,187 @@
+"""Simulation configuration and presets (`smoke`, `small`, `paper`).
+
+A `SimulationConfig` fixes everything a dataset depends on; with the same config (including `seed`) the simulator
+produces the same dataset, in any number of processes or machines. Per-episode seeds are derived with
+`numpy.random.SeedSequence([seed, episode_index, stream])` (never Python's `hash()`, which changes per process).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .cameras import CameraConfig
+from .lidar import LidarConfig
+from .radio import RadioConfig
+from .town import TownConfig
+from .traffic import TrafficConfig
+from .weather import WEATHERS
+
+# Independent random streams of one episode (an index each, so adding one never shifts the others).
+STREAMS = {"town": 0, "traffic": 1, "lidar": 2, "pose": 3, "share": 4, "cameras": 5, "samples": 6}
+
+
+@dataclass(frozen=True)
+class SensorNoiseConfig:
+    """GPS/IMU pose noise (Gaussian std) and the helpers' V2I sharing.
+
+    Args:
+        position_std_m: horizontal position noise (x and y each).
+        height_std_m: vertical position noise.
+        yaw_std_deg: heading noise.
+        roll_pitch_std_deg: roll and pitch noise.
+        share_range_m: a helper shares its data when within this distance of the RSU.
+        packet_drop: probability that a helper's frame does not reach the RSU.
+    """
+
+    position_std_m: float = 0.2
+    height_std_m: float = 0.05
+    yaw_std_deg: float = 0.3
+    roll_pitch_std_deg: float = 0.1
+    share_range_m: float = 150.0
+    packet_drop: float = 0.05
+
+    def __post_init__(self) -> None:
+        for name in ("position_std_m", "height_std_m", "yaw_std_deg", "roll_pitch_std_deg"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"noise.{name} must be >= 0, got {getattr(self, name)}")
+        if self.share_range_m <= 0:
+            raise ValueError(f"noise.share_range_m must be > 0, got {self.share_range_m}")
+        if not 0 <= self.packet_drop < 1:
+            raise ValueError(f"noise.packet_drop must be in [0, 1), got {self.packet_drop}")
+
+
+@dataclass(frozen=True)
+class SimulationConfig:
+    """Everything a simulated dataset depends on.
+
+    Args:
+        preset: name of the preset this config came from (recorded only).
+        seed: master seed.
+        num_episodes: episodes in the dataset.
+        num_frames: frames per episode (10 Hz; 1..200... any >= 8).
+        weather_counts: episodes per weather, e.g. `{"noon": 30, "night": 10, "rain": 10}`; must sum to
+            `num_episodes`. Episode `e`'s weather is fixed by a seeded shuffle of this list.
+        blockage_horizon: a frame clear at t is a positive blockage sample when blocked at some t+1..t+horizon.
+        bev_range_m: half extent of the BEV grid, to report whether the RSU stays in range of the ego.
+        image_format: how camera images are stored (`png` is lossless and deterministic).
+        templates_per_sample: paraphrase templates used per (frame, task): 1 = one seeded random template.
+        town, traffic, radio, lidar, cameras, noise: component settings.
+    """
+
+    preset: str = "custom"
+    seed: int = 0
+    num_episodes: int = 1
+    num_frames: int = 20
+    weather_counts: dict[str, int] = field(default_factory=lambda: {"noon": 1})
+    blockage_horizon: int = 3
+    bev_range_m: float = 64.0
+    image_format: str = "png"
+    templates_per_sample: int = 1
+    town: TownConfig = field(default_factory=TownConfig)
+    traffic: TrafficConfig = field(default_factory=TrafficConfig)
+    radio: RadioConfig = field(default_factory=RadioConfig)
+    lidar: LidarConfig = field(default_factory=LidarConfig)
+    cameras: CameraConfig = field(default_factory=CameraConfig)
+    noise: SensorNoiseConfig = field(default_factory=SensorNoiseConfig)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed must be an int >= 0, got {self.seed!r}")
+        if not isinstance(self.num_episodes, int) or self.num_episodes < 1:
+            raise ValueError(f"num_episodes must be an int >= 1, got {self.num_episodes!r}")
+        if not isinstance(self.num_frames, int) or not 1 <= self.num_frames <= 10_000:
+            raise ValueError(f"num_frames must be an int in 1..10000, got {self.num_frames!r}")
+        unknown = set(self.weather_counts) - set(WEATHERS)
+        if unknown:
+            raise ValueError(f"weather_counts keys must be among {WEATHERS}, got {sorted(unknown)}")
+        if any((not isinstance(v, int)) or v < 0 for v in self.weather_counts.values()):
+            raise ValueError(f"weather_counts values must be ints >= 0, got {self.weather_counts}")
+        if sum(self.weather_counts.values()) != self.num_episodes:
+            raise ValueError(
+                f"weather_counts must sum to num_episodes={self.num_episodes}, got {self.weather_counts} "
+                f"(sum {sum(self.weather_counts.values())})"
+            )
+        if not isinstance(self.blockage_horizon, int) or self.blockage_horizon < 1:
+            raise ValueError(f"blockage_horizon must be an int >= 1, got {self.blockage_horizon!r}")
+        if self.bev_range_m <= 0:
+            raise ValueError(f"bev_range_m must be > 0, got {self.bev_range_m}")
+        if self.image_format not in ("png",):
+            raise ValueError(f"image_format must be 'png', got {self.image_format!r}")
+        if not isinstance(self.templates_per_sample, int) or self.templates_per_sample < 1:
+            raise ValueError(f"templates_per_sample must be an int >= 1, got {self.templates_per_sample!r}")
+
+    # -- derived -----------------------------------------------------------------------------------------
+    def episode_weathers(self) -> list[str]:
+        """Weather of every episode: the `weather_counts` list shuffled by the master seed."""
+        names = [name for name in WEATHERS for _ in range(self.weather_counts.get(name, 0))]
+        order = np.random.default_rng(np.random.SeedSequence([self.seed, 0xE0])).permutation(len(names))
+        return [names[k] for k in order]
+
+    def rng(self, episode_index: int, stream: str, *extra: int) -> np.random.Generator:
+        """The generator of one random stream of one episode (plus optional sub-indices, e.g. frame, agent)."""
+        return np.random.default_rng(
+            np.random.SeedSequence([self.seed, int(episode_index), STREAMS[stream], *extra])
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-able dict of every field (nested configs included)."""
+        return json.loads(json.dumps(dataclasses.asdict(self), default=list))
+
+    def fingerprint(self) -> str:
+        """sha256 of the config, minus the fields that do not change the data (the preset's name)."""
+        content = self.to_dict()
+        content.pop("preset")
+        return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _small_sensors() -> dict[str, Any]:
+    """Reduced sensor fidelity for the smoke preset (seconds, not minutes)."""
+    return {
+        "lidar": LidarConfig(beams=16, azimuths=256),
+        "cameras": CameraConfig(width=64, height=64, spp=4),
+        "radio": RadioConfig(samples_per_src=20_000),
+    }
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "smoke": {"num_episodes": 1, "num_frames": 20, "weather_counts": {"noon": 1}, **_small_sensors()},
+    "small": {"num_episodes": 8, "num_frames": 60, "weather_counts": {"noon": 4, "night": 2, "rain": 2}},
+    "paper": {"num_episodes": 50, "num_frames": 200, "weather_counts": {"noon": 30, "night": 10, "rain": 10}},
+}
+
+
+def preset_config(name: str, **overrides: Any) -> SimulationConfig:
+    """The config of a preset with optional field overrides.
+
+    `num_episodes` overrides rescale `weather_counts` proportionally (largest remainders) unless it is given too.
+
+    Raises:
+        ValueError: unknown preset or invalid value.
+    """
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
+    fields = {**PRESETS[name], "preset": name}
+    if "num_episodes" in overrides and "weather_counts" not in overrides:
+        overrides["weather_counts"] = _rescale(fields["weather_counts"], int(overrides["num_episodes"]))
+    unknown = set(overrides) - {f.name for f in dataclasses.fields(SimulationConfig)}
+    if unknown:
+        raise ValueError(f"unknown SimulationConfig fields {sorted(unknown)}")
+    fields.update(overrides)
+    return SimulationConfig(**fields)
+
+
+def _rescale(counts: dict[str, int], total: int) -> dict[str, int]:
+    if total < 1:
+        raise ValueError(f"num_episodes must be >= 1, got {total}")
+    base = sum(counts.values())
+    exact = {k: v * total / base for k, v in counts.items()}
+    out = {k: int(np.floor(x)) for k, x in exact.items()}
+    for k in sorted(exact, key=lambda k: -(exact[k] - out[k]))[: total - sum(out.values())]:
+        out[k] += 1
+    return out
