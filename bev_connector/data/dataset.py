@@ -22,18 +22,29 @@ from ..configuration_bev_connector import BevConnectorConfig
 from ..encoder.cache import BevFeatureCache
 from ..encoder.window import gather_window
 from ..prompting import IGNORE_INDEX, LAYOUTS, encode_examples
+from ..sim.weather import WEATHERS
+from .templates import TASKS
 
-TASKS = ("los", "availability", "blockage")
-WEATHERS = ("noon", "night", "rain")
 CACHE_FOLDER = "bev_cache"
-SAMPLE_COLUMNS = ("sample_id", "episode_id", "frame_index", "task", "weather", "instruction", "answer", "label")
+SAMPLE_COLUMNS = (
+    "sample_id",
+    "episode_id",
+    "frame_index",
+    "task",
+    "weather",
+    "instruction",
+    "answer",
+    "label",
+)
 
 
 def load_samples(dataset_dir: str | os.PathLike[str], split: str) -> Any:
     """`DIR/samples[split]` as a `datasets.Dataset`; a `ValueError` names the missing folder or split."""
     folder = Path(dataset_dir) / "samples"
     if not folder.is_dir():
-        raise ValueError(f"dataset_dir {str(dataset_dir)!r} has no samples/ folder: is it a `bev-connector simulate` output?")
+        raise ValueError(
+            f"dataset_dir {str(dataset_dir)!r} has no samples/ folder: is it a `bev-connector simulate` output?"
+        )
     samples = load_from_disk(str(folder))
     if not isinstance(samples, DatasetDict):
         raise ValueError(f"{folder} must hold a DatasetDict of splits, got {type(samples).__name__}")
@@ -138,8 +149,12 @@ class BevInstructionDataset(Dataset):
     ) -> None:
         tasks = _check_subset("tasks", tasks, TASKS)
         weathers = _check_subset("weathers", weathers, WEATHERS)
-        if num_helpers is not None and not (isinstance(num_helpers, int) and 0 <= num_helpers < config.max_agents):
-            raise ValueError(f"num_helpers must be an integer in 0..{config.max_agents - 1}, got {num_helpers!r}")
+        if num_helpers is not None and not (
+            isinstance(num_helpers, int) and 0 <= num_helpers < config.max_agents
+        ):
+            raise ValueError(
+                f"num_helpers must be an integer in 0..{config.max_agents - 1}, got {num_helpers!r}"
+            )
         if max_samples is not None and (not isinstance(max_samples, int) or max_samples < 1):
             raise ValueError(f"max_samples must be a positive integer, got {max_samples!r}")
         if layout not in LAYOUTS:
@@ -175,7 +190,12 @@ class BevInstructionDataset(Dataset):
         self._tokenise(tokenizer, columns["instruction"], columns["answer"], system_prompt, layout)
 
     def _tokenise(
-        self, tokenizer: Any, instructions: list[str], answers: list[str], system_prompt: str | None, layout: str
+        self,
+        tokenizer: Any,
+        instructions: list[str],
+        answers: list[str],
+        system_prompt: str | None,
+        layout: str,
     ) -> None:
         """Prompt + answer ids, prompt lengths and instruction ids of every sample, unpadded."""
         self.input_ids: list[list[int]] = []
