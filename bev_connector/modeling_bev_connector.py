@@ -458,7 +458,8 @@ class BevInjectionConnector(BevInjectionConnectorPreTrainedModel):
                     f"instruction_embeds has hidden size {instruction_embeds.shape[2]}; the connector's "
                     f"llm_hidden_size is {cfg.llm_hidden_size}"
                 )
-            if instruction_embeds.shape[1] > cfg.max_instruction_tokens:
+            # Without the Q-Former the instruction is not read, so its length does not matter.
+            if cfg.use_qformer and instruction_embeds.shape[1] > cfg.max_instruction_tokens:
                 raise ValueError(
                     f"instruction_embeds has {instruction_embeds.shape[1]} tokens, more than "
                     f"max_instruction_tokens={cfg.max_instruction_tokens} (the Q-Former's position table)"
@@ -557,7 +558,8 @@ class BevInjectionConnector(BevInjectionConnectorPreTrainedModel):
             agent_mask: `[B, A]` bool, True where the agent's data is present; `agent_mask[:, 0]` must be True.
                 Absent agents contribute nothing: their `bev` and `poses` entries are never read.
             instruction_embeds: `[B, L, llm_hidden_size]`, the frozen LLM's input embeddings of the instruction
-                tokens (`L <= max_instruction_tokens`), read by the Q-Former. Optional.
+                tokens (`L <= max_instruction_tokens`), read by the Q-Former (ignored when `use_qformer` is
+                off). Optional.
             instruction_mask: `[B, L]`, 1 for real instruction tokens, 0 for padding.
             return_dict: return a `BevConnectorOutput` (default) or a tuple.
 

@@ -237,6 +237,8 @@ def test_instruction_shapes_bev_tokens_only_with_the_qformer():
     assert relative_change(run(with_qformer, other).bev_tokens, run(with_qformer, inputs).bev_tokens) > 1e-4
     pooled = build(tiny_config(use_qformer=False))
     torch.testing.assert_close(run(pooled, inputs).bev_tokens, run(pooled, other).bev_tokens, atol=0, rtol=0)
+    long_instruction = dict(inputs, instruction_embeds=torch.randn(B, 20, LLM))  # > max_instruction_tokens
+    torch.testing.assert_close(run(pooled, long_instruction).bev_tokens, run(pooled, inputs).bev_tokens)
     no_instruction = dict(inputs, instruction_embeds=None)
     assert run(with_qformer, no_instruction).bev_tokens.shape == (B, 4, LLM)
 
