@@ -36,6 +36,14 @@ from .prompting import PLACEHOLDER_TOKEN, add_placeholder_token
 from .sequence_assembly import AssembledInputs, assemble_inputs, select_instruction
 
 ADAPTER_SUBFOLDER = "adapter"  # where a LoRA adapter of the backbone is saved, beside the connector
+# What a saved connector folder holds (the files fetched for a Hub id): never a backbone weight.
+CONNECTOR_FILES = (
+    "config.json",
+    "*.safetensors",
+    "*.safetensors.index.json",
+    "README.md",
+    f"{ADAPTER_SUBFOLDER}/*",
+)
 
 
 @dataclass
@@ -459,29 +467,42 @@ class BevInjectedModel(nn.Module):
         tokenizer: PreTrainedTokenizerBase | None = None,
         *,
         is_trainable: bool = False,
-        **hub_kwargs: Any,
+        revision: str | None = None,
+        cache_dir: str | os.PathLike[str] | None = None,
+        token: str | bool | None = None,
+        local_files_only: bool = False,
     ) -> BevInjectedModel:
-        """Restore a saved connector (local folder or Hub id, the same code path) onto `backbone`.
+        """Restore a saved connector (local folder or Hub id) onto `backbone`.
 
         Args:
-            pretrained_model_name_or_path: a folder written by `save_pretrained` or a Hub repo id (fetched by
-                transformers' / PEFT's hub download; `hub_kwargs` such as `revision`, `token`, `cache_dir` go there).
+            pretrained_model_name_or_path: a folder written by `save_pretrained`, or a Hub repo id. A Hub id is
+                resolved to a local snapshot of the connector files (`resolve_connector_folder`), then both are
+                loaded by the same code.
             backbone: the frozen LLM, loaded by the caller; its hidden size must match the connector's.
             tokenizer: if given, the placeholder token is added to it and its id recorded.
             is_trainable: keep the connector (and a LoRA adapter) trainable; otherwise everything is frozen and
                 the model is in eval mode (inference).
+            revision, cache_dir, token, local_files_only: for the Hub download (`huggingface_hub.snapshot_download`).
         """
-        path = str(pretrained_model_name_or_path)
-        config = BevConnectorConfig.from_pretrained(path, **hub_kwargs)
-        _check_hidden_size(config, backbones.language_hidden_size(backbone), repr(path))
-        connector = BevInjectionConnector.from_pretrained(path, config=config, **hub_kwargs)
+        folder = resolve_connector_folder(
+            pretrained_model_name_or_path,
+            revision=revision,
+            cache_dir=cache_dir,
+            token=token,
+            local_files_only=local_files_only,
+        )
+        config = BevConnectorConfig.from_pretrained(folder)
+        _check_hidden_size(
+            config, backbones.language_hidden_size(backbone), repr(str(pretrained_model_name_or_path))
+        )
+        connector = BevInjectionConnector.from_pretrained(folder, config=config)
         subfolder = getattr(config, "lora_adapter_subfolder", None)
         if subfolder:
             from peft import PeftModel
 
             backbones.freeze(backbone)
             backbone = PeftModel.from_pretrained(
-                backbone, path, subfolder=subfolder, is_trainable=is_trainable, **hub_kwargs
+                backbone, os.path.join(folder, subfolder), is_trainable=is_trainable
             )
         model = attach(backbone, connector=connector, tokenizer=tokenizer)
         connector.requires_grad_(is_trainable)
@@ -512,6 +533,40 @@ class BevInjectedModel(nn.Module):
             return api.upload_folder(
                 repo_id=repo_id, folder_path=folder, commit_message=commit_message, revision=revision
             )
+
+
+def resolve_connector_folder(
+    path_or_repo_id: str | os.PathLike[str],
+    *,
+    revision: str | None = None,
+    cache_dir: str | os.PathLike[str] | None = None,
+    token: str | bool | None = None,
+    local_files_only: bool = False,
+) -> str:
+    """A local folder holding a saved connector: `path_or_repo_id` itself if it is a folder, else a snapshot of
+    the Hub repo `path_or_repo_id` with the connector's files only (config, safetensors, adapter, card).
+
+    Raises a `ValueError` when it is neither a folder nor a repo that can be fetched (e.g. offline and not cached).
+    """
+    path = os.fspath(path_or_repo_id)
+    if os.path.isdir(path):
+        return path
+    from huggingface_hub import snapshot_download
+
+    try:
+        return snapshot_download(
+            repo_id=path,
+            revision=revision,
+            cache_dir=cache_dir,
+            token=token,
+            local_files_only=local_files_only,
+            allow_patterns=list(CONNECTOR_FILES),
+        )
+    except Exception as error:  # invalid id, offline, missing repo: one clear message with the cause
+        raise ValueError(
+            f"{path!r} is neither a folder written by BevInjectedModel.save_pretrained nor a Hub repo that could be "
+            f"fetched ({type(error).__name__}: {error})"
+        ) from error
 
 
 def _check_hidden_size(config: BevConnectorConfig, backbone_hidden_size: int, source: str) -> None:

@@ -103,3 +103,23 @@ def test_the_hub_upload_folder_is_the_saved_folder_plus_a_model_card(tmp_path):
     assert sorted(os.listdir(tmp_path)) == ["README.md", "config.json", "model.safetensors"]
     card = (tmp_path / "README.md").read_text()
     assert "tiny-random-mllama" in card and "user/connector" in card
+
+
+def test_a_hub_id_resolves_through_the_hub_cache_to_the_same_loading_code(tmp_path):
+    """A Hub id goes through huggingface_hub's snapshot resolution (here from a pre-filled cache, offline)."""
+    model, _, batch = trained_model("gpt2")
+    commit = "0123456789abcdef0123456789abcdef01234567"
+    repo = tmp_path / "cache" / "models--user--bev-connector"
+    model.save_pretrained(repo / "snapshots" / commit)
+    (repo / "refs").mkdir()
+    (repo / "refs" / "main").write_text(commit)
+    backbone, _ = build_tiny_backbone("gpt2")
+    restored = BevInjectedModel.from_pretrained(
+        "user/bev-connector", backbone=backbone, cache_dir=tmp_path / "cache", local_files_only=True
+    )
+    with torch.no_grad():
+        assert torch.equal(restored(**batch).logits, model(**batch).logits)
+    with pytest.raises(ValueError, match="neither a folder .* nor a Hub repo"):
+        BevInjectedModel.from_pretrained(
+            "user/missing", backbone=backbone, cache_dir=tmp_path / "cache", local_files_only=True
+        )
