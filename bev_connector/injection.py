@@ -84,6 +84,8 @@ class BevInjectedModel(nn.Module):
     given (so training and generation read the same prompt), at most the last `max_instruction_tokens`.
     """
 
+    main_input_name = "input_ids"  # what the Trainer reads to count tokens
+
     def __init__(self, backbone: nn.Module, connector: BevInjectionConnector) -> None:
         super().__init__()
         backbones.check_backbone(backbone)
@@ -111,9 +113,18 @@ class BevInjectedModel(nn.Module):
         """Device of the backbone's input embeddings (where `input_ids` go)."""
         return backbones.base_model_of(self.backbone).get_input_embeddings().weight.device
 
-    def num_parameters(self, only_trainable: bool = False) -> int:
-        """Parameters of the whole model (backbone included) or only those that require grad."""
-        return sum(p.numel() for p in self.parameters() if p.requires_grad or not only_trainable)
+    def num_parameters(self, only_trainable: bool = False, exclude_embeddings: bool = False) -> int:
+        """Parameters of the whole model (backbone included), or only those that require grad; with
+        `exclude_embeddings`, without the weights of embedding tables (the signature of `PreTrainedModel`'s,
+        which the `Trainer` calls to count FLOPs)."""
+        skipped = set()
+        if exclude_embeddings:
+            skipped = {id(p) for m in self.modules() if isinstance(m, nn.Embedding) for p in m.parameters()}
+        return sum(
+            p.numel()
+            for p in self.parameters()
+            if (p.requires_grad or not only_trainable) and id(p) not in skipped
+        )
 
     # ------------------------------------------------------------------------------- modes / checkpointing
     def train(self, mode: bool = True) -> BevInjectedModel:
@@ -135,9 +146,14 @@ class BevInjectedModel(nn.Module):
     ) -> None:
         """Turn on activation checkpointing in the backbone (what `Trainer(activation_checkpointing=True)` calls)."""
         base = backbones.base_model_of(self.backbone)
-        base.activation_checkpointing_enable(
-            activation_checkpointing_kwargs=activation_checkpointing_kwargs, **kwargs
-        )
+        if hasattr(base, "activation_checkpointing_enable"):
+            base.activation_checkpointing_enable(
+                activation_checkpointing_kwargs=activation_checkpointing_kwargs, **kwargs
+            )
+        else:  # transformers releases before the rename
+            base.gradient_checkpointing_enable(
+                gradient_checkpointing_kwargs=activation_checkpointing_kwargs, **kwargs
+            )
         self._activation_checkpointing = True
         self.train(self.training)
 
