@@ -6,7 +6,7 @@ import pytest
 import torch
 from injection_helpers import ANSWERS, INSTRUCTIONS, TINY_CONNECTOR, bev_batch, checksum
 
-from bev_connector import BevInjectedModel, attach, encode_examples
+from bev_connector import BevInjectedModel, attach, encode_examples, format_prompt
 from bev_connector.tiny_models import build_tiny_backbone
 
 FAMILIES = ("llama", "mllama", "gpt2", "qwen2", "llava")
@@ -306,3 +306,25 @@ def test_clear_errors_on_bad_input():
     right = {k: v.flip(1) for k, v in right.items()}  # right-padded: the last column holds padding
     with pytest.raises(ValueError, match="left-padded"):
         model.generate(**right, **bev, max_new_tokens=1)
+
+
+def test_llava_also_sees_the_ego_cameras_natively():
+    """Llava finds its image tokens in inputs_embeds by their embedding; the injection leaves them intact."""
+    model, tokenizer = attached("llava")
+    n = model.config.num_injected_tokens
+    image_tokens = "<|image|>" * model.backbone.config.image_seq_length  # what LlavaProcessor expands to
+    prompts = [
+        format_prompt(tokenizer, text, n, num_images=1).replace("<|image|>", image_tokens)
+        for text in INSTRUCTIONS
+    ]
+    prompt = tokenizer(prompts, add_special_tokens=False, padding=True, return_tensors="pt")
+    bev = bev_batch(model.config)
+    pixel_values = torch.randn(2, 3, 16, 16, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        with_images = model(**prompt, **bev, pixel_values=pixel_values).logits
+        without_images = model(**prompt, **bev).logits
+    assert not torch.allclose(with_images, without_images)
+    generated = model.generate(
+        **prompt, **bev, pixel_values=pixel_values, max_new_tokens=2, min_new_tokens=2, do_sample=False
+    )
+    assert torch.equal(generated[:, 0], with_images[:, -1].argmax(-1))
