@@ -105,19 +105,28 @@ def _group_count(channels: int) -> int:
 class TemporalSelfAttention(nn.Module):
     """Per-cell temporal self-attention over the aligned window (BEVFormer TSA generalised to `T` frames).
 
-    Each cell of the current frame (query) attends to the same cell of every frame of the window (keys/values),
-    frames told apart by a learned frame embedding. Cells that fell outside a past map after alignment
-    (valid < 0.5) are not attended to; the current frame is always attended to. Output: `LayerNorm(current +
-    attention)` per cell.
+    Each cell of the current frame (the query) attends, with `temporal_num_heads` heads, to the same cell of every
+    frame of the window (keys/values), frames told apart by a learned frame embedding. Cells that fell outside a
+    past map after alignment (valid < 0.5) are not attended to; the current frame always is. Output:
+    `LayerNorm(current + attention)` per cell.
+
+    Per cell rather than deformable: at 10 Hz and 2 m cells a vehicle moves less than a cell between frames, and
+    the ConvFuser and Q-Former that follow see neighbourhoods. Written out on the channel-first maps rather than
+    with `nn.MultiheadAttention` over `N*H*W` length-`T` sequences: the same function (checked in the tests), about
+    half the forward time on CPU, without copying the window into a sequence layout.
     """
 
     def __init__(self, config: BevConnectorConfig) -> None:
         super().__init__()
-        self.frame_embedding = nn.Parameter(torch.zeros(config.num_frames, config.bev_channels))
-        self.attention = nn.MultiheadAttention(
-            config.bev_channels, config.temporal_num_heads, dropout=config.dropout, batch_first=True
-        )
-        self.norm = nn.LayerNorm(config.bev_channels)
+        channels = config.bev_channels
+        self.num_heads = config.temporal_num_heads
+        self.frame_embedding = nn.Parameter(torch.zeros(config.num_frames, channels))
+        self.query = nn.Linear(channels, channels)
+        self.key = nn.Linear(channels, channels)
+        self.value = nn.Linear(channels, channels)
+        self.output = nn.Linear(channels, channels)
+        self.attention_dropout = nn.Dropout(config.dropout)
+        self.norm = nn.LayerNorm(channels)
 
     def forward(self, frames: torch.Tensor, valid: torch.Tensor, current: int) -> torch.Tensor:
         """Fuse a window of aligned maps.
@@ -131,14 +140,27 @@ class TemporalSelfAttention(nn.Module):
             `[N, C, H, W]`, the fused current map.
         """
         n, t, c, h, w = frames.shape
-        cells = frames.permute(0, 3, 4, 1, 2).reshape(n * h * w, t, c)  # one length-T sequence per cell
-        keys = cells + self.frame_embedding.to(cells.dtype)
-        query = keys[:, current : current + 1]
-        ignore = (valid.permute(0, 3, 4, 1, 2).reshape(n * h * w, t) < 0.5).clone()
+        heads, head_dim = self.num_heads, c // self.num_heads
+        # Channel-first throughout (the maps' own layout): the linear maps are batched matmuls over the cells,
+        # so no [N*H*W, T, C] copy of the window is made.
+        cells = frames.reshape(n, t, c, h * w)
+        tokens = cells + self.frame_embedding.to(cells.dtype)[None, :, :, None]
+
+        def project(linear: nn.Linear, x: torch.Tensor) -> torch.Tensor:
+            return torch.matmul(linear.weight.to(x.dtype), x) + linear.bias.to(x.dtype)[:, None]
+
+        query = project(self.query, tokens[:, current]).view(n, 1, heads, head_dim, h * w)
+        key = project(self.key, tokens).view(n, t, heads, head_dim, h * w)
+        value = project(self.value, tokens).view(n, t, heads, head_dim, h * w)
+        logits = (query * key).sum(3) * head_dim**-0.5  # [N, T, heads, H*W]
+        ignore = valid.reshape(n, t, 1, h * w) < 0.5
         ignore[:, current] = False
-        attended, _ = self.attention(query, keys, keys, key_padding_mask=ignore, need_weights=False)
-        fused = self.norm(cells[:, current : current + 1] + attended)
-        return fused.reshape(n, h, w, c).permute(0, 3, 1, 2)
+        weights = self.attention_dropout(logits.masked_fill(ignore, float("-inf")).softmax(dim=1))
+        attended = (weights.unsqueeze(3) * value).sum(1).reshape(n, c, h * w)
+        fused = cells[:, current] + project(self.output, attended)  # [N, C, H*W]
+        # LayerNorm over the channels of each cell.
+        normed = F.layer_norm(fused.transpose(1, 2), (c,), self.norm.weight, self.norm.bias, self.norm.eps)
+        return normed.transpose(1, 2).reshape(n, c, h, w)
 
 
 class ConvFuser(nn.Module):

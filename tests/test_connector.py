@@ -417,3 +417,30 @@ def test_dropping_the_last_text_feed_forward_leaves_the_query_outputs_unchanged(
             :, :4
         ]
     torch.testing.assert_close(kept, full, atol=0, rtol=0)
+
+
+def test_temporal_attention_equals_torch_multihead_attention_per_cell():
+    fusion = build(tiny_config()).temporal_fusion
+    reference = torch.nn.MultiheadAttention(C, 2, batch_first=True)
+    with torch.no_grad():
+        reference.in_proj_weight.copy_(
+            torch.cat([fusion.query.weight, fusion.key.weight, fusion.value.weight])
+        )
+        reference.in_proj_bias.copy_(torch.cat([fusion.query.bias, fusion.key.bias, fusion.value.bias]))
+        reference.out_proj.weight.copy_(fusion.output.weight)
+        reference.out_proj.bias.copy_(fusion.output.bias)
+    generator = torch.Generator().manual_seed(4)
+    frames = torch.randn(2, T, C, HW, HW, generator=generator)
+    valid = (torch.rand(2, T, 1, HW, HW, generator=generator) > 0.3).float()
+    current = 1
+    cells = frames.permute(0, 3, 4, 1, 2).reshape(-1, T, C)  # one sequence per cell
+    tokens = cells + fusion.frame_embedding
+    ignore = valid.permute(0, 3, 4, 1, 2).reshape(-1, T) < 0.5
+    ignore[:, current] = False
+    with torch.no_grad():
+        attended, _ = reference(tokens[:, current : current + 1], tokens, tokens, key_padding_mask=ignore)
+        expected = (
+            fusion.norm(cells[:, current : current + 1] + attended).reshape(2, HW, HW, C).permute(0, 3, 1, 2)
+        )
+        got = fusion(frames, valid, current)
+    torch.testing.assert_close(got, expected, atol=1e-5, rtol=1e-5)
