@@ -77,7 +77,11 @@ class BevInjectedModel(nn.Module):
         `N_inj = config.num_injected_tokens` times per row (see `bev_connector.prompting.format_prompt`); those
         positions are overwritten with `[F'_ego; F_bev]` (`masked_scatter`, as InstructBLIP does).
       - prefix (no placeholder in `input_ids`): `[instruction_input_ids; F'_ego; F_bev; input_ids]`, the paper's
-        layout; `input_ids` then hold what follows (the answer when training; may be `None` when generating).
+        layout; `input_ids` then hold what follows (`encode_examples`: an answer cue, and the answer when
+        training; `None` is allowed).
+
+    Either way `input_ids` keep their order at the end of the assembled sequence: text position `p` is output
+    position `p + L_out - L` of the logits.
 
     The Q-Former reads `instruction_input_ids` (through the backbone's own input embeddings, no grad) if given;
     otherwise the prompt tokens of `input_ids`: attended, not placeholders, and label `-100` when labels are
@@ -89,7 +93,7 @@ class BevInjectedModel(nn.Module):
     def __init__(self, backbone: nn.Module, connector: BevInjectionConnector) -> None:
         super().__init__()
         backbones.check_backbone(backbone)
-        _check_hidden_size(connector.config, backbones.language_hidden_size(backbone), "connector")
+        _check_hidden_size(connector.config, backbones.language_hidden_size(backbone))
         self.backbone = backbone
         self.connector = connector
         self._activation_checkpointing = False
@@ -509,7 +513,7 @@ class BevInjectedModel(nn.Module):
         )
         config = BevConnectorConfig.from_pretrained(folder)
         _check_hidden_size(
-            config, backbones.language_hidden_size(backbone), repr(str(pretrained_model_name_or_path))
+            config, backbones.language_hidden_size(backbone), str(pretrained_model_name_or_path)
         )
         connector = BevInjectionConnector.from_pretrained(folder, config=config)
         subfolder = getattr(config, "lora_adapter_subfolder", None)
@@ -585,10 +589,14 @@ def resolve_connector_folder(
         ) from error
 
 
-def _check_hidden_size(config: BevConnectorConfig, backbone_hidden_size: int, source: str) -> None:
+def _check_hidden_size(
+    config: BevConnectorConfig, backbone_hidden_size: int, source: str | None = None
+) -> None:
+    """Raise a `ValueError` naming both sizes when a connector does not fit the backbone."""
     if config.llm_hidden_size != backbone_hidden_size:
+        origin = f" loaded from {source!r}" if source else ""
         raise ValueError(
-            f"hidden size mismatch: the {source} connector has llm_hidden_size={config.llm_hidden_size} but the "
+            f"hidden size mismatch: the connector{origin} has llm_hidden_size={config.llm_hidden_size} but the "
             f"backbone's hidden size is {backbone_hidden_size}; a connector only fits a backbone of its hidden size"
         )
 
@@ -650,7 +658,7 @@ def attach(
             raise ValueError(
                 f"attach(connector=...) expects a BevInjectionConnector, got {type(connector).__name__}"
             )
-        _check_hidden_size(connector.config, hidden, "given")
+        _check_hidden_size(connector.config, hidden)
     if lora_config is not None:
         if backbones.is_peft_model(model):
             raise ValueError(
