@@ -109,9 +109,9 @@ def test_prefix_layout_is_instruction_then_tokens_then_text():
 
 
 @pytest.mark.parametrize("layout", LAYOUTS)
-def test_padding_leaves_every_rows_logits_unchanged(layout):
+def test_padding_leaves_every_rows_logits_unchanged(family_model, layout):
     """Masks and position ids are right: a row padded inside a batch gives the logits it gives alone."""
-    model, tokenizer = attached("llama")
+    _, model, tokenizer = family_model
     bev = bev_batch(model.config)
     batch = encode(model, tokenizer, layout)
     if layout == "prefix":  # a right-padded instruction puts padding in the middle of the sequence
@@ -128,7 +128,7 @@ def test_padding_leaves_every_rows_logits_unchanged(layout):
             kept = together.attention_mask[row].bool()
             assert kept.sum() == alone.logits.shape[1]
             torch.testing.assert_close(together.logits[row, kept], alone.logits[0], rtol=1e-4, atol=1e-5)
-            torch.testing.assert_close(together.loss, together.loss)  # finite, not NaN
+        assert torch.isfinite(together.loss)
 
 
 @pytest.mark.parametrize("layout", LAYOUTS)
