@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import shlex
 import sys
 from dataclasses import dataclass, field
@@ -39,6 +40,8 @@ class TrainingResult:
         train_metrics: the Trainer's training summary (loss, runtime, steps).
         num_trainable_parameters: parameters that were trained (the connector's).
         best_checkpoint: the checkpoint kept by best-model selection, if any.
+        log_history: the Trainer's log (losses, evaluations) step by step.
+        model: the trained `BevInjectedModel` (the best connector when `load_best_model_at_end`).
     """
 
     output_dir: str
@@ -47,6 +50,7 @@ class TrainingResult:
     num_trainable_parameters: int
     best_checkpoint: str | None = None
     log_history: list[dict[str, Any]] = field(default_factory=list)
+    model: Any = field(default=None, repr=False)
 
 
 def build_model(
@@ -194,6 +198,7 @@ def run_training(
         num_trainable_parameters=num_trainable,
         best_checkpoint=trainer.state.best_model_checkpoint,
         log_history=list(trainer.state.log_history),
+        model=model,
     )
     if trainer.is_world_process_zero():
         out = Path(training_args.output_dir)
@@ -233,5 +238,6 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     command = " ".join(["python recipes/train.py", *map(shlex.quote, argv)])
     result = run_training(*parse_recipe_args(argv), command=command)
-    print(json.dumps({"output_dir": result.output_dir, "metrics": result.metrics}, indent=2))
+    if int(os.environ.get("RANK", "0")) == 0:  # one summary, not one per process
+        print(json.dumps({"output_dir": result.output_dir, "metrics": result.metrics}, indent=2))
     return 0

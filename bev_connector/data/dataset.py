@@ -8,14 +8,15 @@ dataset folder. Features are read from the memory-mapped cache per item; nothing
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import datasets
 import numpy as np
 import torch
-from datasets import DatasetDict, load_from_disk
 from torch.utils.data import Dataset
 
 from ..configuration_bev_connector import BevConnectorConfig
@@ -23,7 +24,7 @@ from ..encoder.cache import BevFeatureCache
 from ..encoder.window import gather_window
 from ..prompting import IGNORE_INDEX, LAYOUTS, encode_examples
 from ..sim.weather import WEATHERS
-from .templates import TASKS
+from .templates import TASKS, answer_for
 
 CACHE_FOLDER = "bev_cache"
 SAMPLE_COLUMNS = (
@@ -39,21 +40,27 @@ SAMPLE_COLUMNS = (
 
 
 def load_samples(dataset_dir: str | os.PathLike[str], split: str) -> Any:
-    """`DIR/samples[split]` as a `datasets.Dataset`; a `ValueError` names the missing folder or split."""
+    """`DIR/samples[split]` as a `datasets.Dataset`; a `ValueError` names a missing folder, split or columns.
+
+    Only the requested split is read (`datasets` cannot load a `DatasetDict` folder with an empty split).
+    """
     folder = Path(dataset_dir) / "samples"
-    if not folder.is_dir():
+    index = folder / "dataset_dict.json"
+    if not index.is_file():
         raise ValueError(
-            f"dataset_dir {str(dataset_dir)!r} has no samples/ folder: is it a `bev-connector simulate` output?"
+            f"dataset_dir {str(dataset_dir)!r} has no samples/ DatasetDict: is it a `bev-connector simulate` output?"
         )
-    samples = load_from_disk(str(folder))
-    if not isinstance(samples, DatasetDict):
-        raise ValueError(f"{folder} must hold a DatasetDict of splits, got {type(samples).__name__}")
-    if split not in samples:
-        raise ValueError(f"split {split!r} is not in {folder}: available splits are {sorted(samples)}")
-    missing = [c for c in SAMPLE_COLUMNS if c not in samples[split].column_names]
+    splits = json.loads(index.read_text()).get("splits", [])
+    if split not in splits:
+        raise ValueError(f"split {split!r} is not in {folder}: available splits are {sorted(splits)}")
+    state = json.loads((folder / split / "state.json").read_text())
+    if not state.get("_data_files"):
+        raise ValueError(f"split {split!r} of {folder} is empty (the dataset has no episode in it)")
+    samples = datasets.Dataset.load_from_disk(str(folder / split))
+    missing = [c for c in SAMPLE_COLUMNS if c not in samples.column_names]
     if missing:
         raise ValueError(f"{folder}[{split!r}] lacks the columns {missing} of docs/data_format.md")
-    return samples[split]
+    return samples
 
 
 def open_feature_cache(dataset_dir: str | os.PathLike[str], cache_name: str | None = None) -> BevFeatureCache:
@@ -198,6 +205,7 @@ class BevInstructionDataset(Dataset):
         layout: str,
     ) -> None:
         """Prompt + answer ids, prompt lengths and instruction ids of every sample, unpadded."""
+        self._tokenizer = tokenizer
         self.input_ids: list[list[int]] = []
         self.prompt_length: list[int] = []
         chunk = 512
@@ -260,17 +268,28 @@ class BevInstructionDataset(Dataset):
     def class_first_tokens(self) -> torch.Tensor:
         """`[len(TASKS), 2]` the first answer token of class 0 and class 1 of each task, `-1` where not unique.
 
-        With yes/no answers these are the "No"/"Yes" tokens: scoring the two at the first answer position is the
-        log-likelihood choice between the two answers. A task whose classes do not each start with one distinct
-        token (or that lacks a class here) gets `-1` and is left out of that accuracy.
+        Answers start with the verdict word of their label (`bev_connector.data.templates.answer_for`: "No" /
+        "Yes"), so scoring the two first tokens at the first answer position is the log-likelihood choice between
+        the two verdicts. The tokens come from the templates' canonical answers, checked against the first answer
+        token of every kept sample; a task whose classes do not start with one distinct token each gets `-1`.
         """
         table = torch.full((len(TASKS), 2), -1, dtype=torch.long)
+        tasks = np.asarray(self.task)
         for task_index, task in enumerate(TASKS):
-            first: dict[int, set[int]] = {0: set(), 1: set()}
-            for i in np.flatnonzero(np.asarray(self.task) == task):
-                first[int(self.label[i])].add(self.input_ids[i][self.prompt_length[i]])
-            if all(len(tokens) == 1 for tokens in first.values()) and first[0] != first[1]:
-                table[task_index] = torch.tensor([next(iter(first[0])), next(iter(first[1]))])
+            first = [
+                self._tokenizer(answer_for(task, label), add_special_tokens=False)["input_ids"][0]
+                for label in (0, 1)
+            ]
+            observed = {
+                label: {
+                    self.input_ids[i][self.prompt_length[i]]
+                    for i in np.flatnonzero((tasks == task) & (self.label == label))
+                }
+                for label in (0, 1)
+            }
+            consistent = all(observed[label] <= {first[label]} for label in (0, 1))
+            if first[0] != first[1] and consistent:
+                table[task_index] = torch.tensor(first)
         return table
 
     def label_counts(self) -> dict[str, dict[int, int]]:
