@@ -245,7 +245,11 @@ class BevInjectedModel(nn.Module):
             labels: `[B, S]` aligned with `input_ids` (`-100` where no loss is taken).
             token_aligned: extra backbone inputs whose dim 1 runs over `input_ids` (Mllama's `cross_attention_mask`).
         """
-        batch = bev.shape[0] if isinstance(bev, torch.Tensor) else None
+        if not isinstance(bev, torch.Tensor) or bev.ndim != 6:
+            raise ValueError(
+                f"bev must be a tensor of shape [B, A, T, C, H, W], got {getattr(bev, 'shape', bev)!r}"
+            )
+        batch = bev.shape[0]
         device = self.device
         if input_ids is None:
             input_ids = torch.zeros(batch, 0, dtype=torch.long, device=device)
@@ -255,7 +259,7 @@ class BevInjectedModel(nn.Module):
                 )
         if input_ids.ndim != 2:
             raise ValueError(f"input_ids must have shape [B, S], got {list(input_ids.shape)}")
-        if batch is not None and input_ids.shape[0] != batch:
+        if input_ids.shape[0] != batch:
             raise ValueError(f"input_ids has batch {input_ids.shape[0]}, bev has {batch}")
         input_ids = input_ids.to(device)
         if attention_mask is None:
@@ -284,6 +288,11 @@ class BevInjectedModel(nn.Module):
                 )
             if instruction_attention_mask is None:
                 instruction_attention_mask = torch.ones_like(instruction_input_ids)
+            elif instruction_attention_mask.shape != instruction_input_ids.shape:
+                raise ValueError(
+                    f"instruction_attention_mask must have the shape of instruction_input_ids "
+                    f"{list(instruction_input_ids.shape)}, got {list(instruction_attention_mask.shape)}"
+                )
             instruction_attention_mask = instruction_attention_mask.to(device)
         elif instruction_attention_mask is not None:
             raise ValueError("instruction_attention_mask was given without instruction_input_ids")

@@ -302,6 +302,13 @@ def test_clear_errors_on_bad_input():
         model(**{**batch, "labels": batch["labels"][:, 1:]}, **bev)
     with pytest.raises(ValueError, match="bev"):
         model(**batch)
+    with pytest.raises(ValueError, match=r"bev must be a tensor of shape \[B, A, T, C, H, W\]"):
+        model(**{**batch, **bev, "bev": bev["bev"][0]})
+    with pytest.raises(ValueError, match="input_ids has batch 2, bev has 1"):
+        model(**batch, **{k: v[:1] for k, v in bev.items()})
+    with pytest.raises(ValueError, match="instruction_attention_mask must have the shape"):
+        ids = torch.ones(2, 3, dtype=torch.long)
+        model(**batch, **bev, instruction_input_ids=ids, instruction_attention_mask=ids[:, :2])
     right = encode(model, tokenizer, "placeholder", answers=None)
     right = {k: v.flip(1) for k, v in right.items()}  # right-padded: the last column holds padding
     with pytest.raises(ValueError, match="left-padded"):
