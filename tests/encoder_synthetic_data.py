@@ -1,5 +1,7 @@
 """A tiny dataset folder with the tables and Features of docs/data_format.md, for the encoder's tests.
 
+The sensor columns use the simulator's declared feature types (`bev_connector.sim.writer.features`).
+
 Geometry is consistent (boxes, poses, LiDAR points sampled on the boxes in each agent's frame); images are
 seeded noise (the tests check plumbing and geometry, not what a camera learns).
 """
@@ -11,7 +13,7 @@ from pathlib import Path
 import datasets
 import numpy as np
 import PIL.Image
-from datasets import Features, Image, List, Value
+from datasets import Array2D, Array3D, Features, Image, Sequence, Value
 
 from bev_connector.encoder.grid import pose_to_matrix
 
@@ -26,15 +28,15 @@ AGENT_FRAME_FEATURES = Features(
         "agent_index": Value("int32"),
         "vehicle_id": Value("int32"),
         "weather": Value("string"),
-        "pose": List(Value("float32"), length=6),
-        "pose_true": List(Value("float32"), length=6),
+        "pose": Sequence(Value("float32"), length=6),
+        "pose_true": Sequence(Value("float32"), length=6),
         "shared": Value("bool"),
-        "images": List(Image()),
-        "camera_names": List(Value("string")),
-        "intrinsics": List(List(List(Value("float32"), length=3), length=3)),
-        "extrinsics": List(List(List(Value("float32"), length=4), length=4)),
-        "lidar_points": List(List(Value("float32"), length=4)),
-        "lidar_object_ids": List(Value("int32")),
+        "images": Sequence(Image()),
+        "camera_names": Sequence(Value("string")),
+        "intrinsics": Array3D(shape=(None, 3, 3), dtype="float32"),
+        "extrinsics": Array3D(shape=(None, 4, 4), dtype="float32"),
+        "lidar_points": Array2D(shape=(None, 4), dtype="float32"),
+        "lidar_object_ids": Sequence(Value("int32")),
     }
 )
 
@@ -134,6 +136,10 @@ def build_dataset(
     datasets.Dataset.from_list(agent_rows, features=AGENT_FRAME_FEATURES).save_to_disk(
         str(root / "agent_frames")
     )
-    datasets.Dataset.from_list(frame_rows).save_to_disk(str(root / "frames"))
-    datasets.Dataset.from_list(episode_rows).save_to_disk(str(root / "episodes"))
+    boxes = {"vehicle_boxes": Array2D(shape=(None, 7), dtype="float32")}
+    frames = datasets.Dataset.from_list(frame_rows)
+    frames.cast(Features({**frames.features, **boxes})).save_to_disk(str(root / "frames"))
+    episodes = datasets.Dataset.from_list(episode_rows)
+    static = {"static_boxes": Array2D(shape=(None, 7), dtype="float32")}
+    episodes.cast(Features({**episodes.features, **static})).save_to_disk(str(root / "episodes"))
     return root

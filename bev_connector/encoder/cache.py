@@ -86,7 +86,7 @@ def encode_agent_frames(
     }
     features, start = _open_partial(partial, identity, shape)
     columns = columns_for(modality)
-    table = agent_frames.select_columns(columns)
+    table = agent_frames.select_columns(columns).with_format("numpy")  # ~10x faster than Python lists
     device = next(encoder.parameters()).device
     bar = tqdm(
         total=len(agent_frames),

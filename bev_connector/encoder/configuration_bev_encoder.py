@@ -79,7 +79,7 @@ class BevEncoderConfig(PretrainedConfig):
             Hidden channels of the pre-training segmentation head.
         class_weights (`list[float]`, *optional*):
             Cross-entropy weight per semantic class during pre-training (rare small vehicles need more weight
-            than the background). Defaults to `[0.2, 1.0, 3.0, 3.0]` for the default classes, ones otherwise.
+            than the background). Defaults to `[1.0, 1.0, 4.0, 4.0]` for the default classes, ones otherwise.
     """
 
     model_type = "bev_encoder"
@@ -139,7 +139,7 @@ class BevEncoderConfig(PretrainedConfig):
         self.head_channels = head_channels
         if class_weights is None:
             default = tuple(self.semantic_classes) == DEFAULT_SEMANTIC_CLASSES
-            class_weights = [0.2, 1.0, 3.0, 3.0] if default else [1.0] * len(self.semantic_classes)
+            class_weights = [1.0, 1.0, 4.0, 4.0] if default else [1.0] * len(self.semantic_classes)
         self.class_weights = [float(w) for w in class_weights]
         super().__init__(**kwargs)
         self.validate()

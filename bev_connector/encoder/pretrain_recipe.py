@@ -40,7 +40,7 @@ ENCODER_FIELDS = (
 
 # the recipe's own training defaults (any YAML field or flag overrides them)
 RECIPE_DEFAULTS: dict[str, Any] = {
-    "learning_rate": 2e-3, "weight_decay": 1e-4, "lr_scheduler_type": "cosine", "warmup_ratio": 0.05,
+    "learning_rate": 2e-3, "weight_decay": 1e-4, "lr_scheduler_type": "cosine", "warmup_steps": 0.05,
     "per_device_train_batch_size": 16, "num_train_epochs": 3, "logging_steps": 10, "save_strategy": "no",
     "eval_strategy": "no", "report_to": "none", "remove_unused_columns": False, "dataloader_num_workers": 0,
     "use_cpu": True, "seed": 0,

@@ -61,7 +61,7 @@ class SemanticMapDataset(torch.utils.data.Dataset):
             raise ValueError(f"{dataset_dir} has no agent frames in the splits {list(splits)}")
         self.table = agent_frames.select_columns(
             columns_for(config.modality) + ["episode_id", "frame_index", "pose_true", "weather"]
-        )
+        ).with_format("numpy")  # arrays decode ~10x faster than nested Python lists
         self.ground_truth = GroundTruthMaps(load_split_table(dataset_dir, "frames"), episodes, config)
         self._where = agent_frames.select_columns(["episode_id", "frame_index", "pose_true"]).with_format(
             "numpy"
@@ -108,7 +108,9 @@ def evaluate_bev_iou(
         batch = collate(items)
         labels = batch.pop("labels")
         logits = model(**{k: v.to(device) for k, v in batch.items()}).logits
-        metric.update(logits.argmax(1).cpu().numpy(), labels.numpy(), [item["weather"] for item in items])
+        metric.update(
+            logits.argmax(1).cpu().numpy(), labels.numpy(), [str(item["weather"]) for item in items]
+        )
     return metric.compute()
 
 

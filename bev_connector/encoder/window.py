@@ -118,6 +118,45 @@ class BevWindow(NamedTuple):
     agent_mask: np.ndarray
 
 
+def window_rows(
+    frames_meta: FramesMeta, episode_id: int, frame_index: int, num_frames: int, temporal_window: str,
+    num_agents: int,
+) -> np.ndarray:  # fmt: skip
+    """`[A, T]` cache rows of one sample's window: agent-major, -1 where an agent has no row."""
+    if num_agents < 1:
+        raise ValueError(f"num_agents must be >= 1, got {num_agents}")
+    table = frames_meta.table(episode_id)
+    frames = window_frames(int(frame_index), int(num_frames), temporal_window, table.shape[0])
+    rows = np.full((num_agents, len(frames)), -1, dtype=np.int64)
+    present = min(num_agents, table.shape[1])
+    rows[:present] = table[frames, :present].T
+    return rows
+
+
+def gather_rows(features, rows: np.ndarray, frames_meta: FramesMeta, temporal_window: str) -> BevWindow:
+    """Connector inputs for cache rows `[..., A, T]` (-1 = missing): features, poses and the agent mask at `t`.
+
+    Each distinct row is read from the memmap once, straight into a buffer that ends in one zero map, and one
+    `np.take` lays the buffer out as `[..., A, T, C, H, W]`.
+    """
+    valid = rows >= 0
+    unique, inverse = np.unique(rows[valid], return_inverse=True)  # sorted: sequential memmap reads
+    buffer = np.empty((len(unique) + 1, *features.shape[1:]), dtype=np.float16)
+    if len(unique):
+        buffer[:-1] = features[unique]
+    buffer[-1] = 0
+    position = np.full(rows.shape, len(unique), dtype=np.int64)
+    position[valid] = inverse
+    bev = np.take(buffer, position, axis=0)
+    poses = np.where(valid[..., None], frames_meta.pose[np.maximum(rows, 0)], np.float32(0)).astype(
+        np.float32
+    )
+    current = rows[..., rows.shape[-1] - 1 if temporal_window == "causal" else rows.shape[-1] // 2]
+    agent_mask = (current >= 0) & frames_meta.shared[np.maximum(current, 0)]
+    agent_mask[..., 0] = current[..., 0] >= 0  # the ego is always "shared" with itself
+    return BevWindow(bev=bev, poses=poses, agent_mask=agent_mask)
+
+
 def gather_window(
     cache, frames_meta: FramesMeta, episode_id: int, frame_index: int, num_frames: int, temporal_window: str,
     num_agents: int,
@@ -136,35 +175,20 @@ def gather_window(
     Returns:
         `BevWindow(bev [A, T, C, H, W] float16, poses [A, T, 6] float32, agent_mask [A] bool)`.
     """
-    if num_agents < 1:
-        raise ValueError(f"num_agents must be >= 1, got {num_agents}")
-    table = frames_meta.table(episode_id)
-    frames = window_frames(int(frame_index), int(num_frames), temporal_window, table.shape[0])
-    rows = np.full((num_agents, len(frames)), -1, dtype=np.int64)
-    present = min(num_agents, table.shape[1])
-    rows[:present] = table[frames, :present].T
-    valid = rows >= 0
-    features = cache.features
-    bev = np.zeros((num_agents, len(frames), *features.shape[1:]), dtype=np.float16)
-    if valid.any():
-        wanted = rows[valid]
-        unique, inverse = np.unique(wanted, return_inverse=True)  # sorted unique rows: one read per row
-        bev[valid] = np.asarray(features[unique])[inverse]
-    poses = np.zeros((num_agents, len(frames), 6), dtype=np.float32)
-    poses[valid] = frames_meta.pose[rows[valid]]
-    current = rows[:, len(frames) - 1 if temporal_window == "causal" else len(frames) // 2]
-    agent_mask = (current >= 0) & frames_meta.shared[np.maximum(current, 0)]
-    agent_mask[0] = current[0] >= 0  # the ego is always "shared" with itself
-    return BevWindow(bev=bev, poses=poses, agent_mask=agent_mask)
+    rows = window_rows(frames_meta, episode_id, frame_index, num_frames, temporal_window, num_agents)
+    return gather_rows(cache.features, rows, frames_meta, temporal_window)
 
 
 def gather_windows(
     cache, frames_meta: FramesMeta, episode_ids: Sequence[int], frame_indices: Sequence[int], num_frames: int,
     temporal_window: str, num_agents: int,
 ) -> BevWindow:  # fmt: skip
-    """`gather_window` for a batch of samples: `bev [B, A, T, C, H, W]`, `poses [B, A, T, 6]`, `agent_mask [B, A]`."""
-    windows = [
-        gather_window(cache, frames_meta, e, t, num_frames, temporal_window, num_agents)
-        for e, t in zip(episode_ids, frame_indices, strict=True)
-    ]
-    return BevWindow(*(np.stack(parts) for parts in zip(*windows, strict=True)))
+    """`gather_window` for a batch of samples in one read: `bev [B, A, T, C, H, W]`, `poses [B, A, T, 6]`,
+    `agent_mask [B, A]`."""
+    rows = np.stack(
+        [
+            window_rows(frames_meta, e, t, num_frames, temporal_window, num_agents)
+            for e, t in zip(episode_ids, frame_indices, strict=True)
+        ]
+    )
+    return gather_rows(cache.features, rows, frames_meta, temporal_window)

@@ -11,7 +11,7 @@ num_train_epochs: 3
 per_device_train_batch_size: 16
 learning_rate: 2.0e-3
 weight_decay: 1.0e-4
-warmup_ratio: 0.05
+warmup_steps: 0.05  # a float < 1 is a share of the steps
 lr_scheduler_type: cosine
 logging_steps: 10
 seed: 0
