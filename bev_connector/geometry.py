@@ -258,16 +258,11 @@ def warp_bev(
     n, c, h, w = bev.shape
     grid = F.affine_grid(theta, [n, 1, h, w], align_corners=False)
     compute_dtype = torch.float32 if bev.dtype in (torch.float16, torch.bfloat16) else bev.dtype
-    ones = torch.ones(n, 1, h, w, device=bev.device, dtype=compute_dtype)
-    # One grid_sample for features and the ones channel keeps them exactly consistent.
-    sampled = F.grid_sample(
-        torch.cat([bev.to(compute_dtype), ones], dim=1),
-        grid.to(compute_dtype),
-        mode="bilinear",
-        padding_mode="zeros",
-        align_corners=False,
-    )
-    warped, valid = sampled[:, :c], sampled[:, c:]
+    grid = grid.to(compute_dtype)
+    sample = dict(mode="bilinear", padding_mode="zeros", align_corners=False)
+    warped = F.grid_sample(bev.to(compute_dtype), grid, **sample)
+    # The valid mask is the same bilinear resampling of a map of ones: the weight that fell inside the source.
+    valid = F.grid_sample(torch.ones(n, 1, h, w, device=bev.device, dtype=compute_dtype), grid, **sample)
     if valid_threshold is not None:
         valid = (valid >= valid_threshold).to(compute_dtype)
     return warped.to(bev.dtype), valid.to(bev.dtype)

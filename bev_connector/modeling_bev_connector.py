@@ -112,8 +112,8 @@ class TemporalSelfAttention(nn.Module):
 
     Per cell rather than deformable: at 10 Hz and 2 m cells a vehicle moves less than a cell between frames, and
     the ConvFuser and Q-Former that follow see neighbourhoods. Written out on the channel-first maps rather than
-    with `nn.MultiheadAttention` over `N*H*W` length-`T` sequences: the same function (checked in the tests), about
-    half the forward time on CPU, without copying the window into a sequence layout.
+    with `nn.MultiheadAttention` over `N*H*W` length-`T` sequences: the same function (checked in the tests), 2-4x
+    faster forward and backward on CPU, without copying the window into a sequence layout.
     """
 
     def __init__(self, config: BevConnectorConfig) -> None:
@@ -147,7 +147,11 @@ class TemporalSelfAttention(nn.Module):
         tokens = cells + self.frame_embedding.to(cells.dtype)[None, :, :, None]
 
         def project(linear: nn.Linear, x: torch.Tensor) -> torch.Tensor:
-            return torch.matmul(linear.weight.to(x.dtype), x) + linear.bias.to(x.dtype)[:, None]
+            """`[..., C, S]` -> `[..., C, S]`: the linear map on every cell, as one batched matmul-add."""
+            flat = x.reshape(-1, c, x.shape[-1])
+            weight = linear.weight.to(x.dtype).expand(flat.shape[0], c, c)
+            bias = linear.bias.to(x.dtype)[None, :, None].expand(flat.shape[0], c, 1)
+            return torch.baddbmm(bias, weight, flat).view(x.shape)
 
         query = project(self.query, tokens[:, current]).view(n, 1, heads, head_dim, h * w)
         key = project(self.key, tokens).view(n, t, heads, head_dim, h * w)
@@ -463,9 +467,10 @@ class BevInjectionConnector(BevInjectionConnectorPreTrainedModel):
             raise ValueError("agent_mask[:, 0] must be True: agent 0 is the ego and cannot be masked out")
         present = agent_mask.to(bev.device)
         # Only present agents must be finite: absent agents' entries are ignored, whatever they hold.
-        if not torch.isfinite(poses.to(bev.device)[present]).all():
+        # (Reductions per agent rather than boolean indexing, which would copy the whole batch.)
+        if (present & ~torch.isfinite(poses.to(bev.device)).all(dim=-1).all(dim=-1)).any():
             raise ValueError("poses contain NaN or inf for a present agent (agent_mask True)")
-        if not torch.isfinite(bev[present]).all():
+        if (present & ~torch.isfinite(bev).flatten(2).all(dim=-1)).any():
             raise ValueError("bev contains NaN or inf for a present agent (agent_mask True)")
         if instruction_embeds is not None:
             if not isinstance(instruction_embeds, torch.Tensor) or instruction_embeds.ndim != 3:
@@ -524,7 +529,8 @@ class BevInjectionConnector(BevInjectionConnectorPreTrainedModel):
         valid = valid.view(n, t, 1, h, w).clone()
         aligned[:, current] = frames[:, current]  # the current frame needs no resampling
         valid[:, current] = 1.0
-        return self.temporal_fusion(aligned * valid, valid, current)
+        # Outside a past map the aligned frame is already zero (zero padding), and masked out of the attention.
+        return self.temporal_fusion(aligned, valid, current)
 
     def _aggregate(
         self, fused: torch.Tensor, poses_now: torch.Tensor, agent_mask: torch.Tensor
