@@ -162,7 +162,10 @@ def _assemble(out_dir, config, run_info, keep_parts, parquet) -> dict[str, Any]:
     agent_frames.cast(agent_features).save_to_disk(str(staging / "agent_frames"))
     frames.cast(frame_features).save_to_disk(str(staging / "frames"))
     episodes.save_to_disk(str(staging / "episodes"))
-    samples.save_to_disk(str(staging / "samples"))
+    # an empty split needs one explicit (empty) shard, or datasets cannot load it back
+    samples.save_to_disk(
+        str(staging / "samples"), num_shards={s: 1 for s in samples if len(samples[s]) == 0} or None
+    )
     for table in TABLES:
         target = out / table
         if target.exists():

@@ -207,9 +207,9 @@ def spawn_vehicles(town: Town, config: TrafficConfig, rng: np.random.Generator) 
     back_m = 15.0  # every route starts 15 m before its first node's exit, so followers fit behind
     vehicles: list[Vehicle] = []
 
-    def add(cls: str, role: str, route: Route, s_abs: float) -> Vehicle | None:
+    def add(cls: str, role: str, route: Route, s_abs: float, desired: float | None = None) -> Vehicle | None:
         low, high = VEHICLE_SPEEDS[cls]
-        desired = float(rng.uniform(low, high))
+        desired = float(rng.uniform(low, high)) if desired is None else desired
         v = Vehicle(
             len(vehicles), cls, np.array(VEHICLE_SIZES[cls]), desired, route, s_abs, 0.7 * desired, role
         )
@@ -239,7 +239,7 @@ def spawn_vehicles(town: Town, config: TrafficConfig, rng: np.random.Generator) 
     ci, cj = town.rsu_intersection
     heading = int(rng.integers(4))
     d = _DIRECTIONS[heading]
-    node = (ci - d[0], cj - d[1]) if rng.random() < 0.6 else (ci, cj)
+    node = (ci - d[0], cj - d[1]) if rng.random() < 0.75 else (ci, cj)
     ego = add("car", "ego", new_route(node, heading), back_m + float(rng.uniform(0.35, 0.7) * edge_len))
     assert ego is not None  # the first vehicle cannot overlap anything
 
@@ -249,16 +249,22 @@ def spawn_vehicles(town: Town, config: TrafficConfig, rng: np.random.Generator) 
         v = add_behind(ego, str(rng.choice(TALL_CLASSES)), "background")
         if v is not None:
             blockers.append(v)
-    # 2) tall vehicles around the corners of the ego's next intersection, driving into it ("around a corner")
+    # 2) tall vehicles around the corners of the ego's next intersection, driving into it ("around a corner"),
+    #    timed to cross it about when the ego gets there: hidden from the ego by the corner buildings until then.
     nxt = (node[0] + d[0], node[1] + d[1])
     count = len(town.road_positions_m)
+    entry_s = back_m + edge_len  # arc length of the next intersection's entry on every fresh route
+    ego_arrival_s = max(0.5, (entry_s - ego.s) / (0.85 * ego.desired_speed))
     for turn in (1, -1):
         h_cross = (heading + turn) % 4
         dc = _DIRECTIONS[h_cross]
         start = (nxt[0] - dc[0], nxt[1] - dc[1])
         if 0 <= start[0] < count and 0 <= start[1] < count and len(blockers) < config.num_tall:
-            s_abs = back_m + float(rng.uniform(0.2, 0.6) * edge_len)
-            v = add(str(rng.choice(TALL_CLASSES)), "background", new_route(start, h_cross), s_abs)
+            cls = str(rng.choice(TALL_CLASSES))
+            desired = float(rng.uniform(*VEHICLE_SPEEDS[cls]))
+            arrival = ego_arrival_s + float(rng.uniform(-0.5, 2.5))
+            s_abs = max(0.0, entry_s - 0.85 * desired * arrival)
+            v = add(cls, "background", new_route(start, h_cross), s_abs, desired)
             if v is not None:
                 blockers.append(v)
     # 3) the rest anywhere
