@@ -45,6 +45,11 @@ def test_box_ahead_in_centre_of_front_view():
     images = rig.render_episode(np.vstack([EGO, truck])[None], np.eye(4)[None, None])
     assert images.shape == (1, 1, 3, SMALL.height, SMALL.width, 3) and images.dtype == np.uint8
     front, left, right = images[0, 0]
+    # the depth through the front view's centre: the truck's rear face (x = 14) from the camera (x = 2.25)
+    depth = rig.depth_maps()[0]
+    centre = depth[SMALL.height // 2 - 1 : SMALL.height // 2 + 1, SMALL.width // 2 - 1 : SMALL.width // 2 + 1]
+    np.testing.assert_allclose(centre, 11.75, rtol=2e-3)
+    assert np.isinf(depth[0]).any()  # sky at the top
     mask = orange_mask(front)
     assert mask.sum() > 10
     rows, cols = np.nonzero(mask)

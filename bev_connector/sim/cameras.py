@@ -7,8 +7,8 @@ switches, so it must never happen per frame):
    vehicle boxes `[F, M, 7]` and the agent poses `T_world_agent [F, A, 4, 4]` of every frame.
 2. Build `CameraRig(static_boxes, static_classes, vehicle_boxes[0], vehicle_classes, agent_vehicles, config,
    weather)` and call `rig.render_episode(vehicle_boxes, T_world_agents)` once: it switches to `llvm_ad_rgb`,
-   renders every frame (vehicles moved by writing vertex positions, cameras and headlights by writing their
-   transforms; nothing is rebuilt) and switches back to the variant that was active before.
+   renders every frame (vehicles moved by writing vertex positions, cameras by writing their transforms,
+   headlights by rewriting a buffer; nothing is rebuilt) and switches back to the variant that was active before.
    Alternatively, inside one `with mitsuba_variant(RGB_VARIANT):` block, call `rig.render_frame(...)` per frame.
    The Sionna scene keeps working after the switch back (tested).
 
@@ -24,8 +24,10 @@ coordinates with pixel centres at `i + 0.5`), `extrinsics` is `T_agent_camera` w
 `T_world_mitsuba = T_world_agent @ T_agent_camera @ diag(-1, -1, 1, 1)`.
 
 Materials are coloured per class (buildings in a few sand/grey tones, dark asphalt ground, vehicles by class).
+Shading (`shading.py`): direct light on diffuse boxes, the sky and the sun in closed form (the sun with a shadow
+ray), street lamps and headlights summed in closed form; anti-aliased by `spp` jittered camera rays per pixel.
 Weather (see `weather.py`): noon = sky + sun; night = dim sky + street lamps + a headlight spot per vehicle;
-rain = overcast sky, fog from the rendered depth map and streaks drawn after rendering.
+rain = overcast sky, fog from a per-pixel depth map and streaks drawn after rendering.
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .meshes import boxes_array_mesh
+from .shading import make_direct_integrator
 from .weather import WeatherConfig, add_rain_streaks, apply_fog, linear_to_srgb_uint8, weather_config
 
 RGB_VARIANT = "llvm_ad_rgb"
@@ -81,7 +84,6 @@ class CameraConfig:
         width, height: image size in pixels (default 128 x 128).
         fov_deg: horizontal field of view of every camera.
         spp: samples per pixel (default 8).
-        max_depth: path length of the path tracer (3 = direct light + one bounce).
         cameras: the views, in `camera_names` order.
         roof_clearance_m: camera height above the vehicle's roof.
         front_inset_m: camera distance behind the front edge of the roof.
@@ -91,7 +93,6 @@ class CameraConfig:
     height: int = 128
     fov_deg: float = 70.0
     spp: int = 8
-    max_depth: int = 3
     cameras: tuple[CameraSpec, ...] = DEFAULT_CAMERAS
     roof_clearance_m: float = 0.15
     front_inset_m: float = 0.0
@@ -101,10 +102,8 @@ class CameraConfig:
             raise ValueError(f"CameraConfig.width/height must be >= 1, got {self.width}x{self.height}")
         if not 1.0 <= self.fov_deg <= 170.0:
             raise ValueError(f"CameraConfig.fov_deg must be in [1, 170], got {self.fov_deg}")
-        if self.spp < 1 or self.max_depth < 1:
-            raise ValueError(
-                f"CameraConfig.spp and .max_depth must be >= 1, got {self.spp}, {self.max_depth}"
-            )
+        if self.spp < 1:
+            raise ValueError(f"CameraConfig.spp must be >= 1, got {self.spp}")
         if not self.cameras:
             raise ValueError("CameraConfig.cameras must name at least one camera")
 
@@ -290,11 +289,9 @@ class CameraRig:
 
         cfg, weather = self.config, self.weather
         scene: dict[str, object] = {"type": "scene"}
-        path = {"type": "path", "max_depth": cfg.max_depth}
+        # Fog needs the distance to the first surface: cast one ray per pixel centre ourselves (~30 ms for 18
+        # views) rather than rendering a depth AOV (twice the cost of the whole render).
         self._with_depth = weather.fog_density_per_m > 0
-        scene["integrator"] = (
-            {"type": "aov", "aovs": "dd.y:depth", "image": path} if self._with_depth else path
-        )
         self._num_views = len(self.agent_vehicles) * len(cfg.cameras)
         sensors = {
             f"view_{k}": {"type": "perspective", "fov": cfg.fov_deg, "fov_axis": "x", "near_clip": 0.05}
@@ -312,14 +309,6 @@ class CameraRig:
             "sampler": {"type": "independent", "sample_count": cfg.spp},
             **sensors,
         }
-        scene["sky"] = {"type": "constant", "radiance": _rgb(weather.sky_radiance)}
-        if any(v > 0 for v in weather.sun_irradiance):
-            scene["sun"] = {
-                "type": "directional",
-                "direction": list(weather.sun_direction),
-                "irradiance": _rgb(weather.sun_irradiance),
-            }
-
         # Static geometry: grouped by colour into a few meshes (never updated).
         static_lower = [c.lower() for c in static_classes]
         has_ground = any(c in ("ground", "road") for c in static_lower)
@@ -350,23 +339,9 @@ class CameraRig:
                 f"vehicles_{cls}", vehicle_boxes[rows], VEHICLE_COLORS.get(cls, DEFAULT_COLOR)
             )
 
-        if weather.street_lamps:
-            for index, position in enumerate(self.lamp_positions):
-                scene[f"lamp_{index}"] = {
-                    "type": "point",
-                    "position": [float(p) for p in position],
-                    "intensity": _rgb(weather.lamp_intensity),
-                }
         self._headlights = weather.headlights
-        if weather.headlights:
-            for index in range(self.num_vehicles):
-                scene[f"headlight_{index}"] = {
-                    "type": "spot",
-                    "cutoff_angle": 35.0,
-                    "beam_width": 25.0,
-                    "intensity": _rgb(weather.headlight_intensity),
-                }
         self.scene = mi.load_dict(scene, optimize=False)
+        self._integrator = make_direct_integrator(weather, self.lamp_positions, self.num_vehicles)
         self.params = mi.traverse(self.scene)
 
     # -- per frame -----------------------------------------------------------------------------------------
@@ -389,24 +364,47 @@ class CameraRig:
             vertices, _ = boxes_array_mesh(boxes[rows])
             self.params[f"vehicles_{cls}.vertex_positions"] = mi.Float(vertices.reshape(-1))
         view = 0
+        self._world_cameras = np.zeros((self._num_views, 4, 4))
         for agent in range(len(self.agent_vehicles)):
             for camera in range(len(self.config.cameras)):
-                T = poses[agent] @ self.extrinsics[agent, camera].astype(np.float64) @ OPENCV_TO_MITSUBA
+                T_world_camera = poses[agent] @ self.extrinsics[agent, camera].astype(np.float64)
+                self._world_cameras[view] = T_world_camera
+                T = T_world_camera @ OPENCV_TO_MITSUBA
                 self.params[f"sensor.view_{view}.to_world"] = mi.Transform4f(T.astype(np.float32))
                 view += 1
         if self._headlights:
-            for index, box in enumerate(boxes):
-                cos_yaw, sin_yaw = np.cos(box[6]), np.sin(box[6])
-                front = box[:2] + (box[3] / 2.0 + 0.05) * np.array([cos_yaw, sin_yaw])
-                # Mitsuba's spot looks along its local +z: columns (left, up, forward, origin), aimed 4 deg down.
-                forward = np.array([cos_yaw, sin_yaw, -0.07])
-                forward /= np.linalg.norm(forward)
-                left = np.array([-sin_yaw, cos_yaw, 0.0])
-                T = np.eye(4)
-                T[:3, 0], T[:3, 1], T[:3, 2] = left, np.cross(forward, left), forward
-                T[:3, 3] = [front[0], front[1], 0.7]
-                self.params[f"headlight_{index}.to_world"] = mi.Transform4f(T.astype(np.float32))
+            # Two-lamp pairs merged into one spot per vehicle: at the front bumper, 0.7 m high, aimed 4 deg down.
+            heading = np.stack([np.cos(boxes[:, 6]), np.sin(boxes[:, 6])], axis=1)
+            front = boxes[:, :2] + (boxes[:, 3:4] / 2.0 + 0.05) * heading
+            positions = np.concatenate([front, np.full((len(boxes), 1), 0.7)], axis=1)
+            directions = np.concatenate([heading, np.full((len(boxes), 1), -0.07)], axis=1)
+            directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+            self._integrator.set_headlights(positions, directions)
         self.params.update()
+
+    def depth_maps(self) -> np.ndarray:
+        """Distance `[V, H, W]` from each camera to the first surface through every pixel centre (inf = sky), at
+        the poses of the last rendered frame; `V = A * N_c` views in agent-major order."""
+        import drjit as dr
+        import mitsuba as mi
+
+        with mitsuba_variant(RGB_VARIANT):  # callable outside render_frame too
+            cfg = self.config
+            u, v = np.meshgrid(np.arange(cfg.width) + 0.5, np.arange(cfg.height) + 0.5)
+            pixels = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], axis=1)
+            rays_camera = pixels @ np.linalg.inv(self.intrinsics.astype(np.float64)).T
+            rays_camera /= np.linalg.norm(rays_camera, axis=1, keepdims=True)
+            directions = np.einsum("vij,pj->vpi", self._world_cameras[:, :3, :3], rays_camera).reshape(-1, 3)
+            origins = np.repeat(self._world_cameras[:, :3, 3], len(rays_camera), axis=0)
+            ray = mi.Ray3f(
+                mi.Point3f(*(np.ascontiguousarray(origins[:, k], dtype=np.float32) for k in range(3))),
+                mi.Vector3f(*(np.ascontiguousarray(directions[:, k], dtype=np.float32) for k in range(3))),
+            )
+            hit = self.scene.ray_intersect_preliminary(ray)
+            valid = hit.is_valid()
+            dr.eval(valid, hit.t)
+            depth = np.where(np.asarray(valid, dtype=bool), np.asarray(hit.t, dtype=np.float32), np.inf)
+            return depth.reshape(self._num_views, cfg.height, cfg.width)
 
     def render_frame(
         self, vehicle_boxes: np.ndarray, T_world_agents: np.ndarray, frame_index: int = 0
@@ -431,13 +429,16 @@ class CameraRig:
         self._update(vehicle_boxes, T_world_agents)
         cfg = self.config
         image = np.asarray(
-            mi.render(self.scene, spp=cfg.spp, seed=self.seed + int(frame_index)), dtype=np.float32
+            mi.render(
+                self.scene, integrator=self._integrator, spp=cfg.spp, seed=self.seed + int(frame_index)
+            ),
+            dtype=np.float32,
         )
         # [H, V * W, C] -> [V, H, W, C]
         image = image.reshape(cfg.height, self._num_views, cfg.width, -1).transpose(1, 0, 2, 3)
         rgb = image[..., :3]
         if self._with_depth:
-            rgb = apply_fog(rgb, image[..., 3], self.weather)
+            rgb = apply_fog(rgb, self.depth_maps(), self.weather)
         out = linear_to_srgb_uint8(rgb, self.weather.exposure)
         if self.weather.rain_streaks > 0:
             out = add_rain_streaks(out, self.weather, np.random.default_rng([self.seed, int(frame_index)]))

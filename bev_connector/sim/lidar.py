@@ -1,7 +1,8 @@
 """Rotating LiDAR ray-cast on the same Mitsuba scene the radio uses (Sionna RT's `scene.mi_scene`).
 
-All `beams x azimuths` rays of one sweep are cast with ONE `mi_scene.ray_intersect` call (about 1 ms for 32 x 512
-on 2 cores). It runs in whatever Mitsuba variant the scene was built in (Sionna's `llvm_ad_mono_polarized`); no
+All `beams x azimuths` rays of one sweep are cast with ONE `mi_scene.ray_intersect_preliminary` call (about 1-2 ms
+of CPU for 32 x 512); the incidence angle comes from a table of triangle normals, not from Mitsuba's full surface
+interaction (5x the CPU time). It runs in whatever Mitsuba variant the scene was built in (Sionna's `llvm_ad_mono_polarized`); no
 variant switch is needed.
 
 Object ids (docs/data_format.md): a vehicle id `0 <= id < 10000`, a static object id `>= 10000`, `-1` for the
@@ -20,6 +21,7 @@ scale, in [0, 1].
 
 from __future__ import annotations
 
+import functools
 import re
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -166,11 +168,54 @@ class ShapeIdTable:
         self.reflectivity = np.full(size, config.reflectivity_ground, dtype=np.float32)
         self.reflectivity[pointers] = reflectivity
 
+        # Face normals of every triangle, concatenated; row of (shape, triangle) = offset[shape] + triangle.
+        # Static shapes are read once, vehicles (0 <= id < STATIC_ID_START) again before every sweep.
+        self._face_offset = np.zeros(size, dtype=np.int64)
+        self._faces: list[np.ndarray] = []
+        self._dynamic: list[tuple[object, int, np.ndarray]] = []  # (mesh, offset, faces)
+        offset = 0
+        for shape, pointer, object_id in zip(mi_scene.shapes(), pointers, ids, strict=True):
+            faces = np.asarray(shape.faces_buffer(), dtype=np.int64).reshape(-1, 3)
+            self._face_offset[pointer] = offset
+            self._faces.append(faces)
+            if 0 <= object_id < STATIC_ID_START:
+                self._dynamic.append((shape, offset, faces))
+            offset += len(faces)
+        self._normals = np.zeros((offset, 3), dtype=np.float64)
+        for shape, pointer, faces in zip(mi_scene.shapes(), pointers, self._faces, strict=True):
+            start = self._face_offset[pointer]
+            self._normals[start : start + len(faces)] = _face_normals(shape, faces)
+
+    def refresh_moving_shapes(self) -> None:
+        """Re-read the vertices of the vehicles (they move every frame); ~0.2 ms for 15 vehicles."""
+        for shape, offset, faces in self._dynamic:
+            self._normals[offset : offset + len(faces)] = _face_normals(shape, faces)
+
+    def face_normals(self, pointers: np.ndarray, primitives: np.ndarray) -> np.ndarray:
+        """World-frame unit normals `[N, 3]` of the hit triangles (`pointers`, `primitives` `[N]`)."""
+        return self._normals[self._face_offset[pointers] + primitives]
+
     def lookup(self, pointers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """`(object_ids int32 [N], reflectivity float32 [N])` for shape pointers `[N]` of valid hits."""
         if pointers.size and pointers.max() >= len(self.object_ids):
             raise ValueError("a hit shape is not in the ShapeIdTable: shapes were added; rebuild the table")
         return self.object_ids[pointers], self.reflectivity[pointers]
+
+
+@functools.lru_cache(maxsize=8)
+def _directions(config: LidarConfig) -> np.ndarray:
+    directions = config.directions()
+    directions.flags.writeable = False
+    return directions
+
+
+def _face_normals(shape: object, faces: np.ndarray) -> np.ndarray:
+    vertices = np.asarray(shape.vertex_positions_buffer(), dtype=np.float64).reshape(-1, 3)
+    if len(faces) == 0:
+        return np.zeros((0, 3))
+    a, b, c = vertices[faces[:, 0]], vertices[faces[:, 1]], vertices[faces[:, 2]]
+    normal = np.cross(b - a, c - a)
+    return normal / np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
 
 
 def cast_lidar(
@@ -183,7 +228,7 @@ def cast_lidar(
     mount_height_m: float | None = None,
     self_object_id: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """One LiDAR sweep of an agent, cast with a single batched `ray_intersect`.
+    """One LiDAR sweep of an agent, cast with a single batched `ray_intersect_preliminary`.
 
     Args:
         mi_scene: Mitsuba scene in its current state (vehicles already moved for this frame).
@@ -212,7 +257,7 @@ def cast_lidar(
     rng = rng if rng is not None else np.random.default_rng(0)
     height = config.mount_height_m if mount_height_m is None else float(mount_height_m)
 
-    directions_agent = config.directions()  # sensor axes = agent axes
+    directions_agent = _directions(config)  # sensor axes = agent axes
     origin_world = T[:3, :3] @ np.array([0.0, 0.0, height]) + T[:3, 3]
     directions_world = (directions_agent @ T[:3, :3].T).astype(np.float32)
     n_rays = len(directions_world)
@@ -222,15 +267,15 @@ def cast_lidar(
         mi.Vector3f(*(np.ascontiguousarray(directions_world[:, k]) for k in range(3))),
     )
     ray.maxt = float(config.max_range_m)
-    si = mi_scene.ray_intersect(ray)
-    valid_mask, shape_index = si.is_valid(), dr.reinterpret_array(mi.UInt32, si.shape)
-    dr.eval(
-        valid_mask, si.t, shape_index, si.n
-    )  # one kernel: reading each array alone would re-trace the rays
+    # Preliminary intersection only (distance, shape, triangle): the full surface interaction costs ~5x more
+    # CPU for the same sweep, and the incidence angle only needs the triangle's normal, taken from our table.
+    hit = mi_scene.ray_intersect_preliminary(ray)
+    valid_mask, shape_index = hit.is_valid(), dr.reinterpret_array(mi.UInt32, hit.shape)
+    dr.eval(valid_mask, hit.t, shape_index, hit.prim_index)  # one kernel for all outputs
     valid = np.asarray(valid_mask, dtype=bool)
-    distance = np.asarray(si.t, dtype=np.float64)
+    distance = np.asarray(hit.t, dtype=np.float64)
     pointers = np.asarray(shape_index, dtype=np.int64)
-    normals = np.stack([np.asarray(si.n[k], dtype=np.float64) for k in range(3)], axis=-1)
+    primitives = np.asarray(hit.prim_index, dtype=np.int64)
 
     keep = valid & (distance >= config.min_range_m) & (distance <= config.max_range_m)
     index = np.flatnonzero(keep)
@@ -239,19 +284,17 @@ def cast_lidar(
         not_self = object_ids != self_object_id
         index, object_ids, reflectivity = index[not_self], object_ids[not_self], reflectivity[not_self]
     distance = distance[index]
+    shape_object_ids.refresh_moving_shapes()
+    normals = shape_object_ids.face_normals(pointers[index], primitives[index])
 
     # Weather: dropouts (random + two-way extinction), then range noise (sensor + rain).
     survive = rng.random(len(index)) < lidar_return_probability(distance, weather)
-    index, object_ids, reflectivity, distance = (
-        index[survive],
-        object_ids[survive],
-        reflectivity[survive],
-        distance[survive],
-    )
+    index, object_ids, reflectivity = index[survive], object_ids[survive], reflectivity[survive]
+    distance, normals = distance[survive], normals[survive]
     noise_std = float(np.hypot(config.range_noise_m, weather.lidar_range_noise_m))
     measured = distance + rng.normal(0.0, noise_std, len(index)) if noise_std > 0 else distance
 
-    cos_incidence = np.abs(np.sum(normals[index] @ T[:3, :3] * directions_agent[index], axis=-1))
+    cos_incidence = np.abs(np.sum(normals @ T[:3, :3] * directions_agent[index], axis=-1))
     falloff = np.minimum(1.0, (config.reference_range_m / np.maximum(distance, 1e-6)) ** 2)
     intensity = np.clip(reflectivity * cos_incidence * falloff * weather.lidar_intensity_scale, 0.0, 1.0)
 
