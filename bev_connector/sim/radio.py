@@ -53,7 +53,7 @@ class RadioConfig:
     tx_gain_dbi: float = 15.0
     rx_gain_dbi: float = 5.0
     max_depth: int = 3
-    samples_per_src: int = 100_000
+    samples_per_src: int = 30_000
     reflection: bool = True
     refraction: bool = True
     diffraction: bool = True
