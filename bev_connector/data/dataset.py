@@ -57,6 +57,8 @@ def load_samples(dataset_dir: str | os.PathLike[str], split: str) -> Any:
     if not state.get("_data_files"):
         raise ValueError(f"split {split!r} of {folder} is empty (the dataset has no episode in it)")
     samples = datasets.Dataset.load_from_disk(str(folder / split))
+    if len(samples) == 0:
+        raise ValueError(f"split {split!r} of {folder} is empty (the dataset has no episode in it)")
     missing = [c for c in SAMPLE_COLUMNS if c not in samples.column_names]
     if missing:
         raise ValueError(f"{folder}[{split!r}] lacks the columns {missing} of docs/data_format.md")
@@ -170,10 +172,9 @@ class BevInstructionDataset(Dataset):
         self.split = split
         self.config = config
         self.num_helpers = num_helpers
+        samples = load_samples(dataset_dir, split)
         self.cache = cache if isinstance(cache, BevFeatureCache) else open_feature_cache(dataset_dir, cache)
         check_cache_matches(self.cache, config)
-
-        samples = load_samples(dataset_dir, split)
         if tasks is not None:
             samples = samples.filter(lambda task: task in tasks, input_columns="task")
         if weathers is not None:

@@ -1,0 +1,154 @@
+"""The tiny training recipe end to end on a real smoke dataset: connector-only checkpoints, frozen backbone,
+best-checkpoint selection, resuming, two CPU processes and clear errors."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from huggingface_hub import ModelCard
+from safetensors.torch import load_file
+from smoke_dataset import CACHE_NAME, smoke_dataset
+
+from bev_connector import attach
+from bev_connector.backbone_loading import load_backbone
+from bev_connector.data.dataset import load_samples
+from bev_connector.recipe_args import parse_recipe_args
+from bev_connector.training import load_connector_weights
+from bev_connector.training_recipe import run_training
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = str(ROOT / "recipes" / "configs" / "tiny.yaml")
+CHECKPOINT_FILES = {"config.json", "model.safetensors", "optimizer.pt", "rng_state.pth", "scheduler.pt", "trainer_state.json"}  # fmt: skip
+
+
+def _train(smoke: Path, output_dir: Path, *flags: str):
+    # The smoke preset has one episode, so its only non-empty split (train) also serves for evaluation.
+    argv = ["--config", TINY, "--dataset_dir", str(smoke), "--cache_name", CACHE_NAME, "--eval_split", "train",
+            "--output_dir", str(output_dir), *flags]  # fmt: skip
+    return run_training(*parse_recipe_args(argv))
+
+
+def _checkpoints(result) -> list[Path]:
+    """The run's checkpoint folders, by step."""
+    return sorted(Path(result.output_dir).glob("checkpoint-*"), key=lambda p: int(p.name.split("-")[1]))
+
+
+def _losses(log_history: list[dict]) -> dict[int, float]:
+    return {entry["step"]: entry["loss"] for entry in log_history if "loss" in entry}
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    return smoke_dataset(str(tmp_path_factory.getbasetemp()))
+
+
+@pytest.fixture(scope="module")
+def trained(smoke, tmp_path_factory):
+    """9 steps, evaluated and saved every 3 (tiny.yaml), best checkpoint by evaluation loss."""
+    return _train(smoke, tmp_path_factory.mktemp("tiny_run"), "--max_steps", "9")
+
+
+def test_checkpoints_hold_the_connector_only(trained):
+    out = Path(trained.output_dir)
+    checkpoints = sorted(p.name for p in out.glob("checkpoint-*"))
+    assert {p.name for p in out.iterdir()} - set(checkpoints) == {"README.md", "all_results.json", "config.json",
+                                                                  "model.safetensors"}  # fmt: skip
+    assert len(checkpoints) == 2 and "checkpoint-9" in checkpoints  # save_total_limit: 2 (the best is kept)
+    connector_keys = set(trained.model.connector.state_dict())
+    assert set(load_file(out / "model.safetensors")) == connector_keys
+    for checkpoint in checkpoints:
+        folder = out / checkpoint
+        assert {p.name for p in folder.iterdir()} == CHECKPOINT_FILES
+        assert set(load_file(folder / "model.safetensors")) == connector_keys
+        # The optimizer holds state for the connector's trainable tensors only.
+        state = torch.load(folder / "optimizer.pt", weights_only=True)["state"]
+        trainable = [p for p in trained.model.parameters() if p.requires_grad]
+        assert len(state) == len(trainable)
+        assert sum(s["exp_avg"].numel() for s in state.values()) == sum(p.numel() for p in trainable)
+    assert trained.num_trainable_parameters == sum(p.numel() for p in trained.model.connector.parameters())
+
+
+def test_backbone_is_unchanged_and_the_connector_moved(trained):
+    fresh, _ = load_backbone("tiny:llama", seed=0)  # the same seeded random weights the recipe started from
+    trained_state = trained.model.backbone.state_dict()
+    assert set(trained_state) == set(fresh.state_dict())
+    for name, value in fresh.state_dict().items():
+        assert torch.equal(trained_state[name], value), name
+    assert not trained.model.backbone.training  # the frozen backbone stayed in eval mode
+    early, late = (load_file(folder / "model.safetensors") for folder in _checkpoints(trained))
+    assert any(not torch.equal(early[k], late[k]) for k in early)
+
+
+def test_best_checkpoint_is_saved_with_its_card(trained):
+    out = Path(trained.output_dir)
+    evaluations = {e["step"]: e["eval_loss"] for e in trained.log_history if "eval_loss" in e and "step" in e}
+    best_step = min(evaluations, key=lambda step: (evaluations[step], step))
+    assert trained.best_checkpoint == str(out / f"checkpoint-{best_step}")
+    final, best = (
+        load_file(out / "model.safetensors"),
+        load_file(Path(trained.best_checkpoint) / "model.safetensors"),
+    )
+    assert all(torch.equal(final[k], best[k]) for k in final)
+    card = ModelCard.load(out / "README.md")
+    assert card.data.library_name == "bev-connector"
+    assert f"| train | loss | {trained.metrics['train']['loss']:.4f} |" in card.text
+    assert json.loads((out / "all_results.json").read_text())["metrics"] == trained.metrics
+
+
+def test_resume_from_a_checkpoint_reproduces_the_uninterrupted_run(trained, smoke, tmp_path):
+    out = tmp_path / "resumed"
+    out.mkdir()
+    # Keep only the earlier checkpoint of the 9-step run (step 3 or 6) and continue from it.
+    start = _checkpoints(trained)[0]
+    shutil.copytree(start, out / start.name)
+    resumed = _train(smoke, out, "--max_steps", "9", "--resume_from_checkpoint", "last")
+    reference, continued = _losses(trained.log_history), _losses(resumed.log_history)
+    assert sorted(continued) == list(
+        range(1, 10)
+    )  # the steps before come from the checkpoint's trainer state
+    for step in range(int(start.name.split("-")[1]) + 1, 10):
+        assert continued[step] == pytest.approx(reference[step], rel=1e-5, abs=1e-6), step
+
+
+def test_two_cpu_processes(smoke, tmp_path):
+    out = tmp_path / "ddp"
+    command = [
+        sys.executable, "-m", "accelerate.commands.launch", "--config_file",
+        str(ROOT / "recipes" / "accelerate" / "cpu_ddp.yaml"), str(ROOT / "recipes" / "train.py"),
+        "--config", TINY, "--dataset_dir", str(smoke), "--cache_name", CACHE_NAME, "--eval_split", "train",
+        "--output_dir", str(out), "--max_steps", "3",
+    ]  # fmt: skip
+    done = subprocess.run(command, env={**os.environ, "OMP_NUM_THREADS": "1"}, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-4000:]
+    assert done.stdout.count('"output_dir"') == 1  # one summary, from the main process
+    state = json.loads((out / "checkpoint-3" / "trainer_state.json").read_text())
+    first = next(e for e in state["log_history"] if e.get("step") == 1)
+    # Each optimizer step consumed 2 processes x 4 samples: an epoch of N samples takes ceil(N / 8) steps
+    # (one process would take ceil(N / 4)).
+    num_samples = len(load_samples(smoke, "train"))
+    assert first["epoch"] == pytest.approx(1 / math.ceil(num_samples / 8))
+    assert math.ceil(num_samples / 8) != math.ceil(num_samples / 4)
+    assert set(load_file(out / "model.safetensors")) and (out / "README.md").is_file()
+
+
+def test_bad_inputs_get_clear_errors(trained, smoke, tmp_path):
+    with pytest.raises(ValueError, match=r"split 'valid' is not in .*available splits"):
+        _train(smoke, tmp_path / "a", "--train_split", "valid")
+    with pytest.raises(ValueError, match="hidden size mismatch"):
+        _train(smoke, tmp_path / "b", "--backbone", "tiny:llama:64", "--connector_path", trained.output_dir)
+    backbone, tokenizer = load_backbone("tiny:llama:64")
+    wider = attach(
+        backbone, tokenizer=tokenizer, bev_channels=8, bev_height=32, bev_width=32, temporal_num_heads=1
+    )
+    with pytest.raises(ValueError, match="llm_hidden_size=32, but the backbone's hidden size is 64"):
+        load_connector_weights(wider, Path(trained.output_dir) / "checkpoint-9")
+    with pytest.raises(ValueError, match="resume_from_checkpoint='last': no checkpoint"):
+        _train(smoke, tmp_path / "c", "--resume_from_checkpoint", "last")
