@@ -135,3 +135,15 @@ def test_bad_inputs_are_refused(model_and_items):
         continuation_log_likelihoods(model, items[:1], [[]], tokenizer.pad_token_id)
     with pytest.raises(ValueError, match="task"):
         decode_by_likelihood(model, tokenizer, items, {"los": CANDIDATES["los"]}, progress=False)
+
+
+def test_single_token_candidates_take_one_forward_with_the_same_scores(model_and_items):
+    model, tokenizer, items = model_and_items
+    verdicts = {task: {1: "sight", 0: "No"} for task in ("los", "blockage")}  # one token each here
+    ids = candidate_token_ids(tokenizer, verdicts["los"])
+    assert all(len(v) == 1 for v in ids.values()), ids  # the fast path is the one under test
+    answers = decode_by_likelihood(model, tokenizer, items, verdicts, batch_size=2, progress=False)
+    for item, answer in zip(items, answers, strict=True):
+        for label in (0, 1):
+            reference = continuation_log_likelihoods(model, [item], [ids[label]], tokenizer.pad_token_id)
+            assert answer.scores[label] == pytest.approx(reference.item(), abs=1e-4)

@@ -45,10 +45,20 @@ def test_undecoded_answers_count_as_wrong_but_never_as_false_positives():
     figures = binary_metrics([1, 0, 0], [None, None, 0])
     assert figures["accuracy"] == pytest.approx(1 / 3)
     assert figures["undecoded"] == 2
-    # class 1: TP 0, FP 0, FN 1 -> precision 0 (0/0), recall 0, F1 0.
-    assert (figures["precision"], figures["recall"], figures["f1"]) == (0.0, 0.0, 0.0)
+    # class 1: TP 0, FP 0, FN 1 -> precision undefined (0/0), recall 0, F1 0.
+    assert math.isnan(figures["precision"])
+    assert (figures["recall"], figures["f1"]) == (0.0, 0.0)
     # class 0: TP 1, FP 0, FN 1 (the None on a true 0) -> F1 = 2/3.
     assert figures["macro_f1"] == pytest.approx((0 + 2 / 3) / 2)
+
+
+def test_undefined_figures_are_nan_not_zero():
+    # no positive truth and none predicted: precision, recall and F1 of class 1 are undefined;
+    # macro-F1 is then the F1 of class 0 alone (TP 3, FP 0, FN 0 -> 1.0).
+    figures = binary_metrics([0, 0, 0], [0, 0, 0])
+    assert all(math.isnan(figures[name]) for name in ("precision", "recall", "f1"))
+    assert figures["macro_f1"] == pytest.approx(1.0)
+    assert figures["accuracy"] == pytest.approx(1.0)
 
 
 def test_empty_input_is_nan_and_bad_input_is_refused():

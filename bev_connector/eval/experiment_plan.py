@@ -58,11 +58,13 @@ class ExperimentPreset:
         name: preset name.
         simulate_preset: the simulator preset generating the dataset.
         simulate_overrides: simulator settings changed for this experiment preset (e.g. more, shorter episodes).
+        simulate_workers: parallel simulator processes.
         backbone: frozen LLM (`load_backbone` name: `tiny:<family>`, `smollm2`, a Hub id or folder).
         recipe_config: YAML of the training recipe (under `recipes/configs/`), or `None` for its defaults.
         training: recipe flags shared by every run (steps, batch size, evaluation cadence, ...).
         connector: `BevConnectorConfig` overrides shared by every run (sizes of the connector).
-        encoder: settings of the encoder pre-training (one encoder per modality).
+        encoder_config: YAML of the encoder pre-training recipe (under `recipes/configs/`).
+        encoder: flags of the encoder pre-training recipe overriding that YAML (one encoder per modality).
         modalities: encoders / caches to build; the ego-only LLM baselines need all three.
         head: `SequenceHeadConfig` fields of the non-LLM heads.
         head_training: `HeadTrainingArguments` fields.
@@ -80,10 +82,12 @@ class ExperimentPreset:
     name: str
     simulate_preset: str
     simulate_overrides: dict[str, Any] = field(default_factory=dict)
+    simulate_workers: int = 1
     backbone: str = "smollm2"
     recipe_config: str | None = None
     training: dict[str, Any] = field(default_factory=dict)
     connector: dict[str, Any] = field(default_factory=dict)
+    encoder_config: str | None = None
     encoder: dict[str, Any] = field(default_factory=dict)
     modalities: tuple[str, ...] = ("camera+lidar", "camera", "lidar")
     head: dict[str, Any] = field(default_factory=dict)
@@ -119,6 +123,17 @@ PRESETS: dict[str, ExperimentPreset] = {
     "smoke": ExperimentPreset(
         name="smoke",
         simulate_preset="smoke",
+        # three 8-frame episodes with tiny sensors; simulator seed 1 splits them into train (noon), validation
+        # (noon) and test (rain), so Fig. 4's zero-shot path runs too
+        simulate_overrides={
+            "seed": 1,
+            "num_episodes": 3,
+            "num_frames": 8,
+            "weather_counts": {"noon": 2, "rain": 1},
+            "lidar": {"beams": 8, "azimuths": 128},
+            "cameras": {"width": 32, "height": 24, "spp": 2},
+            "radio": {"samples_per_src": 10_000},
+        },
         backbone="tiny:llama",
         recipe_config="recipes/configs/tiny.yaml",
         training={
@@ -140,7 +155,17 @@ PRESETS: dict[str, ExperimentPreset] = {
             "qformer_intermediate_size": 64,
             "aggregator_channels": 16,
         },
-        encoder={"max_steps": 4, "batch_size": 4},
+        encoder_config="recipes/configs/encoder_smoke.yaml",
+        # a coarse 32 x 32 grid (4 m cells) keeps every connector forward cheap
+        encoder={
+            "max_steps": 3,
+            "train_splits": ["train"],
+            "eval_splits": ["validation"],
+            "bev_height": 32,
+            "bev_width": 32,
+            "bev_channels": 16,
+        },
+        helper_counts=(0, 2, 5),
         head={"stem_channels": 8, "hidden_size": 16},
         head_training={"max_epochs": 3, "patience": 2, "batch_size": 16},
         generation_systems=("*",),
@@ -154,6 +179,7 @@ PRESETS: dict[str, ExperimentPreset] = {
         backbone="smollm2",
         recipe_config="recipes/configs/smollm2.yaml",
         training={"per_device_train_batch_size": 8, "logging_steps": 10},
+        encoder_config="recipes/configs/encoder_small.yaml",
         encoder={},
         head={},
         head_training={"max_epochs": 40, "patience": 6},
@@ -167,6 +193,7 @@ PRESETS: dict[str, ExperimentPreset] = {
         backbone="smollm2",
         recipe_config="recipes/configs/smollm2.yaml",
         training={"num_train_epochs": 15, "per_device_train_batch_size": 16},
+        encoder_config="recipes/configs/encoder_small.yaml",
         encoder={},
         head_training={"max_epochs": 60, "patience": 8},
         generation_systems=("*",),

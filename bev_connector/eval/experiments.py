@@ -96,6 +96,7 @@ class ExperimentRunner:
         self.preset = get_preset(preset) if isinstance(preset, str) else preset
         self.out = Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
+        self.dataset_given = dataset_dir is not None
         self.dataset_dir = Path(dataset_dir) if dataset_dir is not None else self.out / "dataset"
         self.progress = progress
         self.command = command or f"bev-connector experiments --preset {self.preset.name} --out {self.out}"
@@ -118,21 +119,31 @@ class ExperimentRunner:
 
     # --------------------------------------------------------------------------------------- 1. dataset
     def prepare_dataset(self) -> Path:
-        """Simulate the dataset (or check the given one); cached by the simulator's own completion marker."""
-        from .stages import dataset_is_complete, simulate_dataset
+        """Simulate the dataset (or check the given one); the simulator itself resumes finished episodes."""
+        from .stages import dataset_is_complete, dataset_matches, simulate_command, simulate_dataset
 
-        overrides = dict(self.preset.simulate_overrides)
-        command = f"bev-connector simulate --preset {self.preset.simulate_preset} --out {self.dataset_dir}"
-        if overrides:
-            command += "  # with SimulationConfig overrides " + json.dumps(overrides)
-        self.commands["simulate"] = command
-        if dataset_is_complete(self.dataset_dir):
+        preset = self.preset
+        overrides = dict(preset.simulate_overrides)
+        self.commands["simulate"] = simulate_command(
+            preset.simulate_preset, self.dataset_dir, overrides, preset.simulate_workers
+        )
+        if self.dataset_given:
+            if not dataset_is_complete(self.dataset_dir):
+                raise ValueError(
+                    f"--dataset {self.dataset_dir} is not a complete `bev-connector simulate` folder"
+                )
+            self.commands["simulate"] = f"(given dataset {self.dataset_dir})"
+            self.log(f"dataset: using {self.dataset_dir}")
+            return self.dataset_dir
+        if dataset_matches(preset.simulate_preset, self.dataset_dir, overrides):
             self.log(f"dataset: reusing {self.dataset_dir}")
             return self.dataset_dir
-        self.log(f"dataset: simulating preset {self.preset.simulate_preset!r} into {self.dataset_dir}")
+        self.log(f"dataset: simulator preset {preset.simulate_preset!r} into {self.dataset_dir}")
         self._timed(
             "simulate",
-            lambda: simulate_dataset(self.preset.simulate_preset, self.dataset_dir, overrides, self.progress),
+            lambda: simulate_dataset(
+                preset.simulate_preset, self.dataset_dir, overrides, preset.simulate_workers, self.progress
+            ),
         )
         return self.dataset_dir
 
@@ -159,7 +170,12 @@ class ExperimentRunner:
             self.commands["pretrain_encoder"][modality] = self._timed(
                 f"pretrain_encoder/{modality}",
                 lambda m=modality, d=encoder_dir: pretrain_encoder(
-                    self.dataset_dir, d, m, self.preset.encoder, self.preset.seed, self.progress
+                    self.dataset_dir,
+                    d,
+                    m,
+                    self._repo_file(self.preset.encoder_config),
+                    self.preset.encoder,
+                    self.preset.seed,
                 ),
             )
             self.log(f"encoders: caching {modality} features into {folder}")
@@ -178,7 +194,7 @@ class ExperimentRunner:
         preset = self.preset
         argv: list[str] = []
         if preset.recipe_config is not None:
-            argv += ["--config", str(REPO_ROOT / preset.recipe_config)]
+            argv += ["--config", self._repo_file(preset.recipe_config)]
         values: dict[str, Any] = {
             "backbone": preset.backbone,
             "dataset_dir": str(self.dataset_dir),
@@ -195,6 +211,16 @@ class ExperimentRunner:
         for key, value in values.items():
             argv += [f"--{key}", *_flag(value)]
         return argv
+
+    @staticmethod
+    def _repo_file(relative: str | None) -> str | None:
+        """A recipe config of the repository (`recipes/configs/...`), as an absolute path."""
+        if relative is None:
+            return None
+        path = REPO_ROOT / relative
+        if not path.is_file():
+            raise ValueError(f"recipe config {relative!r} not found at {path}")
+        return str(path)
 
     def run_dir(self, run: RunSpec) -> Path:
         return self.out / "runs" / run.name
@@ -438,6 +464,26 @@ class ExperimentRunner:
         missing = sorted({"noon", "night", "rain"} - set(weathers.get("test", {})))
         if missing:
             self.notes.append(f"the test split has no {', '.join(missing)} episodes: Fig. 4 lacks those bars")
+        self.runs = [self._adapt_to_splits(run, weathers) for run in self.runs]
+        self.runs = [run for run in self.runs if run is not None]
+
+    def _adapt_to_splits(self, run: RunSpec, weathers: dict[str, Any]) -> RunSpec | None:
+        """Drop a weather-restricted run whose training weathers are absent; widen its validation if needed."""
+        import dataclasses
+
+        wanted = run.data.get("train_weathers")
+        if wanted and not set(wanted) & set(weathers.get("train", {})):
+            self.notes.append(f"{run.name} skipped: the train split has no {wanted} episodes")
+            return None
+        validation = run.data.get("eval_weathers")
+        if validation and not set(validation) & set(weathers.get("validation", {})):
+            self.notes.append(
+                f"{run.name}: the validation split has no {validation} episodes, so its validation (checkpoint "
+                "selection) uses every weather: the weather shift is then not strictly zero-shot"
+            )
+            data = {k: v for k, v in run.data.items() if k != "eval_weathers"}
+            return dataclasses.replace(run, data=data)
+        return run
 
 
 def _macro_point(records: Sequence[EvalRecord], preset: ExperimentPreset, **extra: Any) -> dict[str, Any]:

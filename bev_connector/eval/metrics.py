@@ -3,6 +3,7 @@
 All three tasks are binary (label 1 = LoS / available / will be blocked). A prediction is `0`, `1` or `None`
 (the answer could not be decoded). `None` always counts as wrong: it lowers accuracy, and for the F1 of class `c`
 it is a false negative when the truth is `c` and never a false positive (the model did not claim `c`).
+A figure whose denominator is zero (e.g. the precision of a class never predicted) is NaN, shown as `-`.
 
 Which figure the paper reports per task (DESIGN.md §5, Table I):
 
@@ -77,19 +78,20 @@ def _as_predictions(values: Sequence[int | None], size: int) -> np.ndarray:
     return array
 
 
-def _safe_ratio(numerator: float, denominator: float) -> float:
-    # 0/0 -> 0.0, the convention of scikit-learn's zero_division=0: a class never predicted has precision 0.
-    return float(numerator) / float(denominator) if denominator else 0.0
+def _ratio(numerator: float, denominator: float) -> float:
+    # An undefined ratio (0/0) is NaN, not 0: e.g. the precision of a class that was never predicted says
+    # nothing about the model, and reporting it as 0 would look like a measured failure.
+    return float(numerator) / float(denominator) if denominator else math.nan
 
 
 def _class_f1(labels: np.ndarray, predictions: np.ndarray, positive: int) -> tuple[float, float, float]:
-    """Precision, recall and F1 of class `positive`."""
+    """Precision, recall and F1 of class `positive` (NaN where undefined, see `binary_metrics`)."""
     true_positive = float(np.sum((predictions == positive) & (labels == positive)))
     false_positive = float(np.sum((predictions == positive) & (labels != positive)))
     false_negative = float(np.sum((predictions != positive) & (labels == positive)))
-    precision = _safe_ratio(true_positive, true_positive + false_positive)
-    recall = _safe_ratio(true_positive, true_positive + false_negative)
-    f1 = _safe_ratio(2 * true_positive, 2 * true_positive + false_positive + false_negative)
+    precision = _ratio(true_positive, true_positive + false_positive)
+    recall = _ratio(true_positive, true_positive + false_negative)
+    f1 = _ratio(2 * true_positive, 2 * true_positive + false_positive + false_negative)
     return precision, recall, f1
 
 
@@ -101,8 +103,11 @@ def binary_metrics(labels: Sequence[int], predictions: Sequence[int | None]) -> 
         predictions: `[N]` predictions in {0, 1, None}; `None` is always wrong (see the module docstring).
 
     Returns:
-        `accuracy`, `macro_f1`, `f1`, `precision`, `recall` as fractions in [0, 1] (NaN for an empty input),
-        plus `support` (N), `positives` (truths equal to 1) and `undecoded` (predictions equal to None).
+        `accuracy`, `macro_f1`, `f1`, `precision`, `recall` as fractions in [0, 1], plus `support` (N),
+        `positives` (truths equal to 1) and `undecoded` (predictions equal to None). Undefined figures are NaN:
+        everything for an empty input; precision when the class was never predicted; recall when it never
+        occurs; F1 when it neither occurs nor was predicted. A class that occurs but is never predicted has
+        F1 0. `macro_f1` averages the F1 of the classes that occur or were predicted (scikit-learn's labels).
     """
     truth = _as_labels(labels, "labels")
     return _binary_metrics_arrays(truth, _as_predictions(predictions, truth.size))
@@ -117,9 +122,10 @@ def _binary_metrics_arrays(truth: np.ndarray, predicted: np.ndarray) -> dict[str
         )
     precision, recall, f1 = _class_f1(truth, predicted, positive=1)
     _, _, f1_negative = _class_f1(truth, predicted, positive=0)
+    defined = [value for value in (f1, f1_negative) if not math.isnan(value)]
     return dict(
         accuracy=float(np.mean(predicted == truth)),
-        macro_f1=(f1 + f1_negative) / 2.0,
+        macro_f1=float(np.mean(defined)) if defined else math.nan,
         f1=f1,
         precision=precision,
         recall=recall,

@@ -137,17 +137,18 @@ def load_sample(
         The sample's columns (`sample_id`, `episode_id`, `frame_index`, `task`, `weather`, `instruction`, `answer`,
         `label`, `split`) plus `bev [A, T, C, H, W]`, `poses [A, T, 6]`, `agent_mask [A]` tensors.
     """
-    from datasets import load_from_disk
-
-    from ..data.dataset import check_cache_matches, open_feature_cache
+    from ..data.dataset import check_cache_matches, load_samples, open_feature_cache
     from ..encoder.window import gather_window
 
-    samples = load_from_disk(os.path.join(str(dataset_dir), "samples"))
     row = None
-    for split in samples:
-        ids = samples[split]["sample_id"]
+    for split in ("train", "validation", "test"):
+        try:
+            table = load_samples(dataset_dir, split)
+        except ValueError:  # no such split in this dataset
+            continue
+        ids = table["sample_id"]
         if sample_id in ids:
-            row = dict(samples[split][ids.index(sample_id)], split=split)
+            row = dict(table[ids.index(sample_id)], split=split)
             break
     if row is None:
         raise ValueError(

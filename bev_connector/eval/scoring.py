@@ -1,8 +1,9 @@
 """Decode a BEV-injected model's answers in two ways: candidate log-likelihood and parsed free generation.
 
 - **Likelihood**: for every sample, each candidate verdict of its task (`CANDIDATE_ANSWERS[task]`, e.g.
-  `{1: "Yes, ...", 0: "No, ..."}`) is appended to the prompt, and the sum of the log-probabilities of its tokens
-  under the model (connector tokens injected) is its score; the best-scoring candidate is the prediction.
+  `{1: "Yes", 0: "No"}`) is appended to the prompt, and the sum of the log-probabilities of its tokens under the
+  model (connector tokens injected) is its score; the best-scoring candidate is the prediction. When every
+  candidate of a task is a single token, one forward pass of the prompt scores them all (the same numbers).
   It always yields a label, so it measures what the model knows even when its free text is malformed.
 - **Generation**: greedy decoding from the prompt, parsed with `parse_answer(task, text)`; an answer the parser
   cannot read is `None` (counted wrong by the metrics). It measures what a user of `generate()` gets.
@@ -139,6 +140,22 @@ def continuation_log_likelihoods(
     return scores.cpu()
 
 
+@torch.no_grad()
+def next_token_log_probs(
+    model: nn.Module, items: Sequence[Mapping[str, Any]], pad_token_id: int
+) -> torch.Tensor:
+    """Log-probabilities `[B, V]` of the token following each item's prompt (+ injected tokens).
+
+    The assembled sequence is left-packed, so its last position is every row's last prompt token.
+    """
+    batch = build_batch(items, [[] for _ in items], pad_token_id, _model_device(model))
+    output = model(**batch)
+    mask = getattr(output, "attention_mask", None)
+    if mask is not None and not bool(mask[:, -1].all()):
+        raise ValueError("the model's assembled sequence is not left-packed: its last position is padding")
+    return torch.log_softmax(output.logits[:, -1].float(), dim=-1).cpu()
+
+
 def candidate_token_ids(tokenizer: Any, candidates: Mapping[int, str]) -> dict[int, list[int]]:
     """Token ids of each candidate verdict, encoded like an answer (no special tokens, no EOS).
 
@@ -182,19 +199,33 @@ def decode_by_likelihood(
     """
     candidates = candidates if candidates is not None else _default_candidates()
     encoded: dict[str, dict[int, list[int]]] = {}
-    flat: list[tuple[int, int, list[int]]] = []  # (item index, label, continuation ids)
+    single: list[int] = []  # items whose candidates are one token each: one forward scores them all
+    flat: list[tuple[int, int, list[int]]] = []  # (item index, label, continuation ids) for the others
     for index, item in enumerate(items):
         task = item["task"]
         if task not in candidates:
             raise ValueError(f"item {item.get('sample_id', '?')}: no candidate answers for task {task!r}")
         if task not in encoded:
             encoded[task] = candidate_token_ids(tokenizer, candidates[task])
-        flat.extend((index, label, ids) for label, ids in encoded[task].items())
+        if all(len(ids) == 1 for ids in encoded[task].values()):
+            single.append(index)
+        else:
+            flat.extend((index, label, ids) for label, ids in encoded[task].items())
     was_training = model.training
     model.eval()
     scores: list[dict[int, float]] = [{} for _ in items]
+    steps = list(range(0, len(single), batch_size))
+    chunks = list(range(0, len(flat), batch_size))
+    bar = tqdm(total=len(steps) + len(chunks), desc="score candidates", disable=not progress)
     try:
-        for start in tqdm(range(0, len(flat), batch_size), desc="score candidates", disable=not progress):
+        for start in steps:
+            chunk = single[start : start + batch_size]
+            log_probs = next_token_log_probs(model, [items[index] for index in chunk], tokenizer.pad_token_id)
+            for row, index in enumerate(chunk):
+                for label, ids in encoded[items[index]["task"]].items():
+                    scores[index][label] = float(log_probs[row, ids[0]])
+            bar.update()
+        for start in chunks:
             chunk = flat[start : start + batch_size]
             values = continuation_log_likelihoods(
                 model,
@@ -204,7 +235,9 @@ def decode_by_likelihood(
             )
             for (index, label, _), value in zip(chunk, values.tolist(), strict=True):
                 scores[index][label] = value
+            bar.update()
     finally:
+        bar.close()
         model.train(was_training)
     answers = []
     for item, item_scores in zip(items, scores, strict=True):

@@ -7,6 +7,7 @@ components' Python entry points in-process (no subprocesses), so progress bars a
 from __future__ import annotations
 
 import json
+import shlex
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -31,25 +32,75 @@ def dataset_is_complete(dataset_dir: str | Path) -> bool:
 
 
 def simulate_dataset(
-    preset: str, out_dir: str | Path, overrides: Mapping[str, Any] | None = None, progress: bool = True
+    preset: str,
+    out_dir: str | Path,
+    overrides: Mapping[str, Any] | None = None,
+    workers: int = 1,
+    progress: bool = True,
 ) -> Path:
-    """Simulate a dataset of the simulator's `preset` (with `SimulationConfig` overrides) into `out_dir`."""
-    from ..sim.config import preset_config
-    from ..sim.writer import simulate_dataset as write_dataset
+    """Simulate a dataset of the simulator's `preset` (with `SimulationConfig` overrides) into `out_dir`.
 
-    config = preset_config(preset, **dict(overrides or {}))
-    write_dataset(config, out_dir, progress=progress)
-    if not dataset_is_complete(out_dir):
+    The simulator resumes on its own: finished episodes in `out_dir` are kept, and an assembled dataset of the
+    same configuration is returned as it is.
+    """
+    from ..sim.config import preset_config
+    from ..sim.runner import generate
+
+    config = preset_config(preset, **simulation_overrides(preset, overrides or {}))
+    result = generate(config, out_dir, workers=workers, progress=progress)
+    if result["status"] == "partial" or not dataset_is_complete(out_dir):
         raise ValueError(
-            f"the simulator finished but {out_dir} is not a complete dataset (no simulation.json)"
+            f"the simulator did not finish the dataset in {out_dir} (status {result['status']!r})"
         )
     return Path(out_dir)
 
 
-def _samples(dataset_dir: str | Path):
-    from datasets import load_from_disk
+def dataset_matches(preset: str, out_dir: str | Path, overrides: Mapping[str, Any] | None = None) -> bool:
+    """`out_dir` already holds the assembled dataset of exactly this preset + overrides."""
+    from ..sim.config import preset_config
+    from ..sim.runner import is_assembled
 
-    return load_from_disk(str(Path(dataset_dir) / "samples"))
+    return is_assembled(out_dir, preset_config(preset, **simulation_overrides(preset, overrides or {})))
+
+
+def simulation_overrides(preset: str, overrides: Mapping[str, Any]) -> dict[str, Any]:
+    """`SimulationConfig` overrides with nested settings given as dicts (e.g. `{"lidar": {"beams": 8}}`) turned
+    into the component configs of the preset, changed in those fields only."""
+    import dataclasses
+
+    from ..sim.config import preset_config
+
+    base = preset_config(preset)
+    result = {}
+    for key, value in overrides.items():
+        if isinstance(value, Mapping) and dataclasses.is_dataclass(getattr(base, key, None)):
+            value = dataclasses.replace(getattr(base, key), **value)
+        result[key] = value
+    return result
+
+
+def simulate_command(preset: str, out_dir: str | Path, overrides: Mapping[str, Any], workers: int) -> str:
+    """The `bev-connector simulate` command of a preset with overrides (a comment for non-flag overrides)."""
+    flags = {"seed": "--seed", "num_episodes": "--episodes", "num_frames": "--frames"}
+    command = f"bev-connector simulate --preset {preset} --out {out_dir} --workers {workers}"
+    command += "".join(f" {flags[k]} {v}" for k, v in overrides.items() if k in flags)
+    rest = {k: v for k, v in overrides.items() if k not in flags}
+    if rest:
+        command += "  # and SimulationConfig overrides " + json.dumps(rest, sort_keys=True)
+    return command
+
+
+def _samples(dataset_dir: str | Path) -> dict[str, Any]:
+    """`{split: datasets.Dataset}` of the sample splits that exist and are not empty."""
+    from ..data.dataset import load_samples
+
+    tables = {}
+    for split in SPLITS:
+        try:
+            tables[split] = load_samples(dataset_dir, split)
+        except ValueError:  # a split the dataset does not have (e.g. a one-episode dataset)
+            continue
+    return tables
 
 
 def split_episodes(dataset_dir: str | Path, by: str | None = None) -> dict[str, Any]:
@@ -96,6 +147,8 @@ def dataset_summary(dataset_dir: str | Path) -> dict[str, Any]:
 def majority_records(dataset_dir: str | Path, split: str = "test") -> list[EvalRecord]:
     """The reference every learned system must beat: the training split's most frequent label per task."""
     samples = _samples(dataset_dir)
+    if "train" not in samples or split not in samples:
+        raise ValueError(f"{dataset_dir} needs a train and a {split} split for the majority-class reference")
     train = samples["train"].select_columns(["task", "label"])[:]
     majority = {
         task: majority_label(
@@ -123,24 +176,30 @@ def pretrain_encoder(
     dataset_dir: str | Path,
     encoder_dir: str | Path,
     modality: str,
+    config_file: str | None,
     settings: Mapping[str, Any],
     seed: int,
-    progress: bool = True,
 ) -> str:
-    """Pre-train (or reuse) the frozen BEV encoder of one modality; returns the command that reproduces it."""
-    from ..encoder.pretraining import pretrain_encoder as pretrain
+    """Pre-train (or reuse) the frozen BEV encoder of one modality with the encoder recipe's Python entry.
+
+    Returns the `recipes/pretrain_encoder.py` command that reproduces it.
+    """
+    from ..encoder.pretrain_recipe import parse_pretraining_args, run_pretraining
 
     encoder_dir = Path(encoder_dir)
-    flags = " ".join(f"--{key} {value}" for key, value in settings.items())
-    command = (
-        f"python recipes/pretrain_encoder.py --dataset_dir {dataset_dir} --output_dir {encoder_dir} "
-        f"--modality {modality} --seed {seed} {flags}"
-    ).strip()
-    if (encoder_dir / "config.json").is_file():
-        return command
-    pretrain(
-        dataset_dir=str(dataset_dir), output_dir=str(encoder_dir), modality=modality, seed=seed, **settings
-    )
+    argv = ["--config", config_file] if config_file else []
+    values = {
+        "dataset_dir": dataset_dir,
+        "output_dir": encoder_dir,
+        "modality": modality,
+        "seed": seed,
+        **settings,
+    }
+    for key, value in values.items():
+        argv += [f"--{key}", *([str(v) for v in value] if isinstance(value, list | tuple) else [str(value)])]
+    command = "python recipes/pretrain_encoder.py " + " ".join(shlex.quote(arg) for arg in argv)
+    if not (encoder_dir / "config.json").is_file():
+        run_pretraining(*parse_pretraining_args(argv))
     return command
 
 

@@ -1,0 +1,96 @@
+"""The experiment runner end to end on the `smoke` preset: real simulator, encoders, recipe, tiny LLM.
+
+The numbers of a tiny random LLM trained for a few steps mean nothing; these tests check that every table and
+figure is produced from the held-out test episodes only, that the recorded commands reproduce the runs, and
+that a rerun resumes instead of recomputing.
+"""
+
+from __future__ import annotations
+
+import json
+import shlex
+
+import pytest
+
+from bev_connector.data.dataset import load_samples
+from bev_connector.eval.experiment_plan import get_preset, plan_runs
+from bev_connector.eval.experiments import RESULTS_FILE, run_experiments
+from bev_connector.eval.paper_numbers import TABLE1_SYSTEMS, TABLE2_SYSTEMS
+from bev_connector.recipe_args import parse_recipe_args
+
+
+@pytest.fixture(scope="module")
+def experiment(tmp_path_factory):
+    out = tmp_path_factory.mktemp("experiments") / "smoke"
+    results = run_experiments("smoke", out, progress=False)
+    return out, results
+
+
+def test_every_table_and_figure_is_produced(experiment):
+    out, results = experiment
+    systems = results["systems"]
+    for name in (*TABLE1_SYSTEMS, *TABLE2_SYSTEMS, "majority"):
+        assert name in systems, name
+        evaluation = next(iter(systems[name]["evaluations"].values()))
+        assert set(evaluation["metrics"]) >= {"los", "availability", "overall"}
+    # the LLM systems are decoded both ways in the smoke preset
+    assert set(systems["bev_injection"]["evaluations"]) == {"likelihood", "generation"}
+    assert [p["num_helpers"] for p in results["fig3"]["points"]] == list(get_preset("smoke").helper_counts)
+    assert set(results["fig4"]["systems"]) == {"bev_injection", "ego_llm_img_lidar"}
+    assert "rain" in results["fig4"]["systems"]["bev_injection"]  # the zero-shot weather of the smoke split
+    for name in ("report.md", "fig3_helpers.png", "fig4_weather.png", RESULTS_FILE):
+        assert (out / name).is_file(), name
+    assert json.loads((out / RESULTS_FILE).read_text())["preset"] == "smoke"
+    report = (out / "report.md").read_text()
+    assert "## Table I" in report and "83.1" in report  # ours beside the paper's
+
+
+def test_evaluation_uses_exactly_the_held_out_test_samples(experiment):
+    out, _ = experiment
+    dataset = out / "dataset"
+    test_ids = set(load_samples(dataset, "test")["sample_id"])
+    train_episodes = set(load_samples(dataset, "train")["episode_id"])
+    validation_episodes = set(load_samples(dataset, "validation")["episode_id"])
+    for run in plan_runs(get_preset("smoke")):
+        content = json.loads((out / "runs" / run.name / "evaluation.json").read_text())
+        for decoding in ("likelihood", "generation"):
+            records = content[decoding]["records"]
+            assert {r["sample_id"] for r in records} == test_ids, (run.name, decoding)
+            assert not {r["episode_id"] for r in records} & (train_episodes | validation_episodes)
+    heads = json.loads((out / "heads" / "gru.json").read_text())
+    assert {r["sample_id"] for r in heads["records"]} <= test_ids
+
+
+def test_recorded_commands_reproduce_the_runs(experiment):
+    out, results = experiment
+    commands = results["commands"]["train"]
+    assert set(commands) == {run.name for run in plan_runs(get_preset("smoke"))}
+    for name, command in commands.items():
+        argv = shlex.split(command)
+        assert argv[:2] == ["python", "recipes/train.py"]
+        assert "--test_split" not in argv  # the recipe never sees the test split
+        model_args, data_args, connector_args, training_args = parse_recipe_args(argv[2:])
+        assert training_args.output_dir == str(out / "runs" / name / "connector")
+        saved = json.loads((out / "runs" / name / "connector" / "config.json").read_text())
+        for field, value in connector_args.overrides().items():
+            assert saved[field] == value, (name, field)
+    assert (
+        json.loads((out / "runs" / "ego_llm_lidar" / "connector" / "config.json").read_text())["modality"]
+        == "lidar"
+    )
+    assert results["seeds"]["training"] == get_preset("smoke").seed
+    assert "simulate" in results["commands"] and "encode" in results["commands"]
+
+
+def test_a_rerun_resumes_without_recomputing(experiment):
+    out, results = experiment
+    weights = out / "runs" / "bev_injection" / "connector" / "model.safetensors"
+    before = weights.stat().st_mtime_ns
+    again = run_experiments("smoke", out, progress=False)
+    assert weights.stat().st_mtime_ns == before
+    assert not [
+        key for key in again["timings_s"] if key.startswith(("train/", "evaluate/", "simulate", "heads/"))
+    ]
+    assert (
+        again["systems"]["bev_injection"]["evaluations"] == results["systems"]["bev_injection"]["evaluations"]
+    )
