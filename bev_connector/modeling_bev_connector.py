@@ -102,6 +102,19 @@ def _group_count(channels: int) -> int:
     return next(groups for groups in (8, 4, 2, 1) if channels % groups == 0)
 
 
+class FanInScaledLinear(nn.Linear):
+    """A linear map initialised with std `1/sqrt(fan_in)` (LeCun normal) instead of `initializer_range`.
+
+    Used where BEV content enters a token and is added to a unit-scale position embedding: with N(0, 0.02) weights
+    and a small fan-in the content would start ~10x below the position embedding and the tokens would barely
+    depend on the maps.
+    """
+
+
+class FanInScaledConv2d(nn.Conv2d):
+    """A convolution initialised with std `1/sqrt(fan_in)`, for the same reason as `FanInScaledLinear`."""
+
+
 class TemporalSelfAttention(nn.Module):
     """Per-cell temporal self-attention over the aligned window (BEVFormer TSA generalised to `T` frames).
 
@@ -200,7 +213,7 @@ class InstructionAwareQFormer(nn.Module):
         super().__init__()
         width = config.qformer_hidden_size
         self.patch_size = config.bev_patch_size
-        self.patch_embedding = nn.Conv2d(
+        self.patch_embedding = FanInScaledConv2d(
             config.aggregator_channels, width, kernel_size=config.bev_patch_size, stride=config.bev_patch_size
         )
         self.patch_norm = nn.LayerNorm(width)
@@ -290,7 +303,7 @@ class PooledBevTokens(nn.Module):
     def __init__(self, config: BevConnectorConfig) -> None:
         super().__init__()
         self.grid = _near_square_factors(config.num_query_tokens)
-        self.projection = nn.Linear(config.aggregator_channels, config.qformer_hidden_size)
+        self.projection = FanInScaledLinear(config.aggregator_channels, config.qformer_hidden_size)
         self.norm = nn.LayerNorm(config.qformer_hidden_size)
 
     def forward(self, aggregated: torch.Tensor) -> torch.Tensor:
@@ -309,7 +322,7 @@ class EgoTokens(nn.Module):
     def __init__(self, config: BevConnectorConfig) -> None:
         super().__init__()
         self.grid = config.ego_token_grid
-        self.projection = nn.Linear(config.bev_channels, config.qformer_hidden_size)
+        self.projection = FanInScaledLinear(config.bev_channels, config.qformer_hidden_size)
         self.norm = nn.LayerNorm(config.qformer_hidden_size)
 
     def forward(self, ego_bev: torch.Tensor) -> torch.Tensor:
@@ -376,7 +389,8 @@ class BevInjectionConnectorPreTrainedModel(PreTrainedModel):
 
     @torch.no_grad()
     def _init_weights(self, module: nn.Module) -> None:
-        """Linear/conv weights ~ N(0, initializer_range), norms at identity, plus the connector's own tensors."""
+        """Linear/conv weights ~ N(0, initializer_range) (BEV-content projections: N(0, 1/fan_in)), norms at
+        identity, plus the connector's own tensors."""
         super()._init_weights(module)
         std = self.config.initializer_range
         if isinstance(module, TemporalSelfAttention):
@@ -387,6 +401,9 @@ class BevInjectionConnectorPreTrainedModel(PreTrainedModel):
             init.normal_(module.query_tokens, mean=0.0, std=std)
         elif isinstance(module, OutputScaleLayerNorm):
             init.constant_(module.weight, module.target_embedding_std)
+        elif isinstance(module, (FanInScaledLinear, FanInScaledConv2d)):
+            fan_in = module.weight[0].numel()
+            init.normal_(module.weight, mean=0.0, std=fan_in**-0.5)
 
 
 class BevInjectionConnector(BevInjectionConnectorPreTrainedModel):
