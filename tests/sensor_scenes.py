@@ -27,15 +27,19 @@ def import_mitsuba_radio():
     return mi
 
 
-def sionna_box_scene(boxes: dict[int, np.ndarray], ground_half_size: float = 60.0, folder: str | None = None):
+def sionna_box_scene(boxes: dict[int, np.ndarray], ground_half_size: float = 60.0):
     """A Sionna RT `Scene` with one concrete box per entry (`id -> [cx, cy, cz, l, w, h, yaw]`) and a ground.
 
-    Shapes are named `obj_<id>` and `ground`.
+    Shapes are named `obj_<id>` and `ground`; the PLY files are removed once loaded.
     """
+    with tempfile.TemporaryDirectory(prefix="bev_sensor_scene_") as folder:
+        return _load_box_scene(boxes, ground_half_size, folder)
+
+
+def _load_box_scene(boxes: dict[int, np.ndarray], ground_half_size: float, folder: str):
     mi = import_mitsuba_radio()
     import sionna.rt as rt
 
-    folder = folder or tempfile.mkdtemp(prefix="bev_sensor_scene_")
     shapes = []
     for object_id, box in boxes.items():
         vertices, faces = box_mesh(box[:3], box[3:6], float(box[6]))

@@ -34,6 +34,7 @@ FRAME_FEATURES = Features(
         "los": Value("bool"), "num_paths": Value("int32"), "path_summary": Value("string"),
         "label_los": Value("int32"), "label_available": Value("int32"), "label_blockage": Value("int32"),
         "blocker_id": Value("int32"), "blocker_class": Value("string"), "steps_to_blockage": Value("int32"),
+        "obstruction_id": Value("int32"), "obstruction_class": Value("string"),
         "vehicle_boxes": List(List(Value("float32"), length=7)), "vehicle_ids": List(Value("int32")),
         "vehicle_classes": List(Value("string")),
         "rsu_antenna_position": List(Value("float32"), length=3),
@@ -76,7 +77,8 @@ def build_show_dataset(root: str | Path) -> Path:
             "rx_power_dbm": power, "los": los, "num_paths": 3, "path_summary": "[]", "label_los": int(los),
             "label_available": int(power >= -80), "label_blockage": blockage,
             "blocker_id": 2 if blockage == 1 else -1, "blocker_class": "bus" if blockage == 1 else "",
-            "steps_to_blockage": 4 - t if blockage == 1 else -1, "vehicle_boxes": [ego, helper, bus],
+            "steps_to_blockage": 4 - t if blockage == 1 else -1, "obstruction_id": -1 if los else 2,
+            "obstruction_class": "" if los else "bus", "vehicle_boxes": [ego, helper, bus],
             "vehicle_ids": [0, 1, 2], "vehicle_classes": ["car", "van", "bus"], "rsu_antenna_position": rsu,
             "ego_antenna_position": [ego[0], ego[1], 1.6],
         })  # fmt: skip

@@ -8,7 +8,7 @@ import pytest
 from show_dataset import EGO_FRONT_COLOR, build_show_dataset
 
 from bev_connector.cli import main
-from bev_connector.sim.show import STATE_COLORS, link_state, load_episode, render_show
+from bev_connector.sim.show import STATE_COLORS, _draw_bev, link_state, load_episode, render_show
 
 
 @pytest.fixture(scope="module")
@@ -36,6 +36,25 @@ def test_load_episode_reads_the_three_tables(dataset_dir):
     assert record.frame_indices == list(range(8))
     assert record.agent(3, 1)["vehicle_id"] == 1 and record.agent(3, 2) is None
     assert record.agent_vehicles[3] == {0: (0, True), 1: (1, False)}
+
+
+def test_bev_titles_name_state_blocker_and_obstruction(dataset_dir):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    record = load_episode(dataset_dir, 0)
+    figure, ax = plt.subplots()
+    titles = []
+    for frame in (0, 2, 4):
+        ax.clear()
+        _draw_bev(ax, record, frame, None)
+        titles.append(ax.get_title())
+    plt.close(figure)
+    assert titles[0] == "frame 0 (0.0 s): LoS, -62.0 dBm"
+    assert titles[1] == "frame 2 (0.2 s): about to be blocked, -64.0 dBm\nbus #2 in 2 step(s)"
+    assert titles[2] == "frame 4 (0.4 s): NLoS, -95.0 dBm\nobstructed by bus #2"
 
 
 def test_png_shows_ray_states_and_camera_views(dataset_dir, tmp_path):

@@ -6,7 +6,8 @@ Reads the on-disk layout of docs/data_format.md (`DIR/episodes`, `DIR/frames`, `
 - the BEV map (world frame, x east to the right, y north up): buildings and other static boxes, every vehicle
   coloured by class with its id, the ego (thick outline) and the helpers (`h1`, `h2`, ...; dashed when their data
   did not reach the RSU), the RSU, and the RSU-ego ray coloured by the link state: green = LoS, red = NLoS,
-  orange = LoS now but blocked within the next frames (`label_blockage == 1`, the blocker outlined);
+  orange = LoS now but blocked within the next frames (`label_blockage == 1`, the blocker outlined in orange);
+  on NLoS frames the obstructing object (`obstruction_id`, when the dataset has it) is outlined in red;
 - every camera view of the ego, and optionally of one helper;
 
 and at the bottom the ego's received power over the whole episode with the availability threshold line
@@ -113,9 +114,13 @@ def _draw_bev(ax: Any, record: EpisodeRecord, frame_index: int, range_m: float |
     episode, frame = record.episode, record.frame(frame_index)
     static = np.asarray(episode["static_boxes"], dtype=np.float64).reshape(-1, 7)
     static_classes = list(episode.get("static_classes") or ["building"] * len(static))
-    for box, cls in zip(static, static_classes, strict=True):
+    obstruction = int(frame.get("obstruction_id", -1))  # older datasets lack the field
+    static_ids = [int(i) for i in episode.get("static_ids") or [-1] * len(static)]
+    for box, cls, sid in zip(static, static_classes, static_ids, strict=True):
+        hit = sid == obstruction
         ax.add_patch(Polygon(_box_polygon(box), closed=True, facecolor=STATIC_COLORS.get(cls, "#999999"),
-                             edgecolor="#6b645a", linewidth=0.5, zorder=1))  # fmt: skip
+                             edgecolor=STATE_COLORS["NLoS"] if hit else "#6b645a", linewidth=2.0 if hit else 0.5,
+                             zorder=2 if hit else 1))  # fmt: skip
     boxes = np.asarray(frame["vehicle_boxes"], dtype=np.float64).reshape(-1, 7)
     ids = [int(v) for v in frame["vehicle_ids"]]
     classes = list(frame["vehicle_classes"])
@@ -129,6 +134,8 @@ def _draw_bev(ax: Any, record: EpisodeRecord, frame_index: int, range_m: float |
             style = "-" if agent[1] else "--"
         if vid == blocker:
             edge, width = STATE_COLORS["about to be blocked"], 2.2
+        if vid == obstruction:
+            edge, width = STATE_COLORS["NLoS"], 2.2
         ax.add_patch(Polygon(_box_polygon(box), closed=True, facecolor=CLASS_COLORS.get(cls, "#555555"),
                              edgecolor=edge, linewidth=width, linestyle=style, zorder=3))  # fmt: skip
         label = str(vid) if agent is None else ("ego" if agent[0] == 0 else f"h{agent[0]}")
@@ -157,6 +164,8 @@ def _draw_bev(ax: Any, record: EpisodeRecord, frame_index: int, range_m: float |
     title = (
         f"frame {frame_index} ({float(frame.get('time_s', frame_index / 10)):.1f} s): {state}, {power_text}"
     )
+    if state == "NLoS" and frame.get("obstruction_class"):
+        title += f"\nobstructed by {frame['obstruction_class']} #{obstruction}"
     if state == "about to be blocked" and frame.get("blocker_class"):
         title += f"\n{frame['blocker_class']} #{blocker} in {int(frame['steps_to_blockage'])} step(s)"
     ax.set_title(title, fontsize=8, color=STATE_COLORS[state])
@@ -258,8 +267,8 @@ def render_show(
     _draw_timeline(figure.add_subplot(grid[rows, :]), record, frame_indices)
     weather = record.episode.get("weather", "")
     figure.suptitle(
-        f"episode {episode_id} ({weather}, {record.episode.get('split', '')}): "
-        "cyan = ego, purple = helpers (dashed: not shared), orange outline = blocker",
+        f"episode {episode_id} ({weather}, {record.episode.get('split', '')})\n"
+        "cyan = ego, purple = helpers (dashed: not shared); outline: orange = future blocker, red = obstruction",
         fontsize=9,
     )
     out = Path(out_path)
