@@ -239,3 +239,17 @@ def test_warp_rejects_bad_shapes():
         geometry.warp_bev(torch.zeros(2, 1, SIZE, SIZE), torch.eye(4).expand(3, 4, 4), RANGE)
     with pytest.raises(ValueError, match="T_ego_agent"):
         geometry.warp_bev(torch.zeros(2, 1, SIZE, SIZE), torch.eye(2).expand(2, 2, 2), RANGE)
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_poses_and_relative_transforms_in_reduced_precision(dtype):
+    poses = torch.tensor([[3.0, -4.0, 0.5, 0.05, -0.1, 0.7], [-8.0, 6.0, 1.5, -0.2, 0.15, -2.0]])
+    T = geometry.pose_to_matrix(poses.to(dtype))
+    relative_low = geometry.relative_transform(T[:1], T[1:])
+    assert relative_low.dtype == dtype
+    T64 = geometry.pose_to_matrix(poses.double())
+    relative_64 = geometry.relative_transform(T64[:1], T64[1:])
+    tolerance = (
+        0.02 if dtype == torch.float16 else 0.08
+    )  # measured 0.009 and 0.037 (bfloat16: 8 mantissa bits)
+    torch.testing.assert_close(relative_low.double(), relative_64, atol=tolerance, rtol=0)
