@@ -38,7 +38,8 @@ def sample_stream(dataset_dir: Path, split: str, meta) -> tuple[np.ndarray, np.n
     if not (dataset_dir / "samples").exists():
         pairs = np.unique(np.stack([meta.episode_id, meta.frame_index], axis=1), axis=0)
         return pairs[:, 0], pairs[:, 1]
-    samples = datasets.load_from_disk(str(dataset_dir / "samples"))[split]
+    # one split's folder: a DatasetDict with an empty split (no arrow file) does not load as a whole
+    samples = datasets.load_from_disk(str(dataset_dir / "samples" / split))
     columns = samples.select_columns(["episode_id", "frame_index"]).with_format("numpy")[:]
     return columns["episode_id"].astype(np.int64), columns["frame_index"].astype(np.int64)
 
@@ -98,6 +99,11 @@ def main() -> int:
     parser.add_argument(
         "--cache-batches", type=int, default=50, help="connector batches timed from the cache"
     )
+    parser.add_argument(
+        "--in-order",
+        action="store_true",
+        help="samples in dataset order (default: shuffled, as the Trainer does)",
+    )
     parser.add_argument("--out", type=Path, default=None, help="also write the JSON report here")
     args = parser.parse_args()
 
@@ -111,19 +117,29 @@ def main() -> int:
     cache = BevFeatureCache.open(args.dataset_dir, name)
     meta = cache.frames_meta
     episode_ids, frame_indices = sample_stream(args.dataset_dir, args.split, meta)
+    if not args.in_order:  # the Trainer's random sampler: neighbours in a batch rarely share frames
+        order = np.random.default_rng(0).permutation(len(episode_ids))
+        episode_ids, frame_indices = episode_ids[order], frame_indices[order]
     n_batches = int(np.ceil(len(episode_ids) / args.batch_size))
     batches = [slice(b * args.batch_size, (b + 1) * args.batch_size) for b in range(n_batches)]
     common = (args.num_frames, args.temporal_window, args.num_agents)
-    report.update(samples=len(episode_ids), batches_per_epoch=n_batches, batch_size=args.batch_size,
+    report.update(samples=len(episode_ids), shuffled=not args.in_order, batches_per_epoch=n_batches, batch_size=args.batch_size,
                   window=dict(zip(("num_frames", "temporal_window", "num_agents"), common, strict=True)),
                   agent_frames=len(cache), feature_shape=list(cache.feature_shape))  # fmt: skip
 
-    # cached stream
-    timed = batches[: args.cache_batches]
-    start = time.perf_counter()
+    # cached stream (cycling over the epoch's batches when it has fewer than --cache-batches)
+    timed = [batches[k % n_batches] for k in range(args.cache_batches)]
+    gather_s = convert_s = 0.0
     for part in timed:
-        to_torch(gather_windows(cache, meta, episode_ids[part], frame_indices[part], *common))
-    cached_per_batch = (time.perf_counter() - start) / len(timed)
+        start = time.perf_counter()
+        window = gather_windows(cache, meta, episode_ids[part], frame_indices[part], *common)
+        middle = time.perf_counter()
+        to_torch(window)
+        gather_s += middle - start
+        convert_s += time.perf_counter() - middle
+    cached_per_batch = (gather_s + convert_s) / len(timed)
+    report.update(cached_gather_s_per_batch=round(gather_s / len(timed), 4),
+                  cached_float32_s_per_batch=round(convert_s / len(timed), 4))  # fmt: skip
 
     # the same batches, encoded on the fly
     table = load_split_table(args.dataset_dir, "agent_frames").select_columns(

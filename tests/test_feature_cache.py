@@ -127,3 +127,22 @@ def test_gather_window_clamps_to_the_episode_and_masks(dataset, cache):
         gather_window(cache, meta, 7, 0, 3, "causal", 3)
     with pytest.raises(ValueError, match="odd"):
         gather_window(cache, meta, 0, 0, 2, "symmetric", 3)
+
+
+def test_encode_with_a_sensor_switched_off(dataset, encoder_dir, cache):
+    argv = [
+        "encode",
+        str(dataset),
+        "--encoder",
+        str(encoder_dir),
+        "--name",
+        "lidar-only",
+        "--modality",
+        "lidar",
+    ]
+    assert cli_main(argv) == 0
+    lidar_only = BevFeatureCache.open(dataset, "lidar-only")
+    assert lidar_only.info["modality"] == "lidar" and lidar_only.config.modality == "camera+lidar"
+    assert not np.allclose(lidar_only.features, cache.features, atol=1e-2)
+    with pytest.raises(ValueError, match="unfinished"):
+        BevFeatureCache(cache_dir(dataset, "lidar-only").with_name("lidar-only.partial"))

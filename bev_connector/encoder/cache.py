@@ -184,6 +184,10 @@ class BevFeatureCache:
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
+        if self.path.name.endswith(".partial"):
+            raise ValueError(
+                f"{self.path} is an unfinished cache: run the encode command again to complete it"
+            )
         if not (self.path / "cache.json").is_file() or not (self.path / "features.npy").is_file():
             partial = self.path.with_name(self.path.name + ".partial")
             hint = (
