@@ -46,6 +46,8 @@ def main() -> None:
     summary = result["summary"]
     frames = run["frames_simulated"]
     stage_per_frame = {k: round(v / frames, 4) for k, v in run["stage_seconds"].items()}
+    cpu_per_frame = {k: round(v / frames, 4) for k, v in run["stage_cpu_seconds"].items()}
+    cpu_total = sum(run["stage_cpu_seconds"].values()) / frames
     figures = {
         "preset": config.preset,
         "episodes": config.num_episodes,
@@ -58,6 +60,10 @@ def main() -> None:
         "frames_per_second": round(frames / run["wall_s"], 3),
         "frames_per_second_with_assembly": round(frames / total_wall, 3),
         "stage_seconds_per_frame_summed_over_workers": stage_per_frame,
+        # process CPU seconds (all threads) per frame: robust to other load on a shared machine
+        "stage_cpu_seconds_per_frame": cpu_per_frame,
+        "cpu_seconds_per_frame": round(cpu_total, 4),
+        "frames_per_second_if_2_free_cores": round(2.0 / cpu_total, 3),
         "mean_episode_size_mb": summary["mean_episode_size_mb"],
         "dataset_size_mb": summary["dataset_size_mb"],
         "label_balance": summary["label_balance"],

@@ -77,9 +77,12 @@ def summarize(
     max_distance = max(p["stats"]["max_rsu_ego_distance_m"] for p in parts)
     outside = sum(p["stats"]["frames_rsu_outside_bev"] for p in parts)
     timings: dict[str, float] = defaultdict(float)
+    cpu: dict[str, float] = defaultdict(float)
     for part in parts:
         for stage, seconds in part["stats"]["timings_s"].items():
             timings[stage] += seconds
+        for stage, seconds in part["stats"].get("cpu_s", {}).items():
+            cpu[stage] += seconds
     return {
         "label_balance": {
             task: {w: {"neg": v[0], "pos": v[1]} for w, v in per.items()} for task, per in balance.items()
@@ -90,6 +93,7 @@ def summarize(
         "rsu_within_bev_range": outside == 0,
         "bev_range_m": config.bev_range_m,
         "stage_seconds_total": {k: round(v, 2) for k, v in timings.items()},
+        "stage_cpu_seconds_total": {k: round(v, 2) for k, v in cpu.items()},
     }
 
 

@@ -7,8 +7,10 @@ persistent `llvm_ad_rgb` scene in chunks of frames (two variant switches per chu
 
 from __future__ import annotations
 
+import contextlib
 import io
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -38,6 +40,31 @@ class EpisodeResult:
     frames: list[dict[str, Any]]
     agent_frames: list[dict[str, Any]]
     stats: dict[str, Any] = field(default_factory=dict)
+
+
+class StageClock:
+    """Wall and process-CPU seconds per stage (CPU time is robust to other load on a shared machine)."""
+
+    def __init__(self) -> None:
+        self.wall: dict[str, float] = {}
+        self.cpu: dict[str, float] = {}
+        self._open: dict[str, tuple[float, float]] = {}
+
+    def start(self, stage: str) -> None:
+        self._open[stage] = (time.perf_counter(), time.process_time())
+
+    def stop(self, stage: str) -> None:
+        wall, cpu = self._open.pop(stage)
+        self.wall[stage] = self.wall.get(stage, 0.0) + time.perf_counter() - wall
+        self.cpu[stage] = self.cpu.get(stage, 0.0) + time.process_time() - cpu
+
+    @contextlib.contextmanager
+    def __call__(self, stage: str) -> Iterator[None]:
+        self.start(stage)
+        try:
+            yield
+        finally:
+            self.stop(stage)
 
 
 def pose_matrix(pose: np.ndarray) -> np.ndarray:
@@ -119,21 +146,21 @@ def simulate_episode(
 
     if not 0 <= episode_index < config.num_episodes:
         raise ValueError(f"episode_index must be in 0..{config.num_episodes - 1}, got {episode_index}")
-    timings = {"traffic": 0.0, "scene": 0.0, "radio": 0.0, "lidar": 0.0, "cameras": 0.0, "encode": 0.0}
+    clock = StageClock()
     weather_name = config.episode_weathers()[episode_index]
     weather = weather_config(weather_name)
     num_frames = config.num_frames
 
-    start = time.perf_counter()
-    town = build_town(config.town, config.rng(episode_index, "town"))
-    traffic = simulate_traffic(town, config.traffic, num_frames, config.rng(episode_index, "traffic"))
-    timings["traffic"] = time.perf_counter() - start
+    with clock("traffic"):
+        town = build_town(config.town, config.rng(episode_index, "town"))
+        traffic = simulate_traffic(town, config.traffic, num_frames, config.rng(episode_index, "traffic"))
 
-    start = time.perf_counter()
-    radio_scene = build_episode_scene(town, traffic.boxes[0], traffic.vehicle_ids, config.radio.frequency_hz)
-    link = RadioLink(radio_scene.scene, config.radio, town.rsu_position, weather.rain_rate_mm_h)
-    id_table = ShapeIdTable(radio_scene.mi_scene, radio_scene.object_id_of_name, config.lidar)
-    timings["scene"] = time.perf_counter() - start
+    with clock("scene"):
+        radio_scene = build_episode_scene(
+            town, traffic.boxes[0], traffic.vehicle_ids, config.radio.frequency_hz
+        )
+        link = RadioLink(radio_scene.scene, config.radio, town.rsu_position, weather.rain_rate_mm_h)
+        id_table = ShapeIdTable(radio_scene.mi_scene, radio_scene.object_id_of_name, config.lidar)
 
     agents = traffic.agent_vehicle_index
     num_agents = len(agents)
@@ -145,8 +172,9 @@ def simulate_episode(
 
     radio_rows, lidar_rows, shared = [], [], np.ones((num_frames, num_agents), dtype=bool)
     for t in range(num_frames):
-        radio_scene.move_vehicles(traffic.boxes[t])
-        start = time.perf_counter()
+        with clock("scene"):
+            radio_scene.move_vehicles(traffic.boxes[t])
+        clock.start("radio")
         result = link.solve(traffic.ego_antenna[t])
         obstruction, obstruction_class = -1, ""
         if not result.los:
@@ -156,9 +184,9 @@ def simulate_episode(
                 obstruction = (vehicles or hits)[0]  # a vehicle when one is on the segment
                 obstruction_class = _class_of(obstruction, town, traffic)
         radio_rows.append((result, obstruction, obstruction_class))
-        timings["radio"] += time.perf_counter() - start
+        clock.stop("radio")
 
-        start = time.perf_counter()
+        clock.start("lidar")
         frame_lidar = []
         for a, v in enumerate(agents):
             points, ids = cast_lidar(
@@ -177,7 +205,7 @@ def simulate_episode(
                 dropped = share_rng.random() < config.noise.packet_drop
                 shared[t, a] = distance <= config.noise.share_range_m and not dropped
         lidar_rows.append(frame_lidar)
-        timings["lidar"] += time.perf_counter() - start
+        clock.stop("lidar")
 
     # Cameras: one persistent RGB scene, rendered in chunks (variant switched twice per chunk, never per frame).
     images = None
@@ -187,7 +215,7 @@ def simulate_episode(
     if render_cameras:
         from .cameras import CameraRig
 
-        start = time.perf_counter()
+        clock.start("cameras")
         rig = CameraRig(
             town.static_boxes,
             town.static_classes,
@@ -205,11 +233,11 @@ def simulate_episode(
         for chunk in range(0, num_frames, CAMERA_CHUNK_FRAMES):
             stop = min(num_frames, chunk + CAMERA_CHUNK_FRAMES)
             rendered = rig.render_episode(traffic.boxes[chunk:stop], T_world_agents[chunk:stop])
-            timings["cameras"] += time.perf_counter() - start
-            start = time.perf_counter()
-            images.extend([[[_png(view) for view in agent] for agent in frame] for frame in rendered])
-            timings["encode"] += time.perf_counter() - start
-            start = time.perf_counter()
+            clock.stop("cameras")
+            with clock("encode"):
+                images.extend([[[_png(view) for view in agent] for agent in frame] for frame in rendered])
+            clock.start("cameras")
+        clock.stop("cameras")
 
     labels = compute_labels(
         np.array([r.los for r, _, _ in radio_rows]),
@@ -291,7 +319,8 @@ def simulate_episode(
         "availability_threshold_dbm": config.radio.availability_threshold_dbm,
     }
     stats = _episode_stats(traffic, town, labels, lidar_rows, shared, config)
-    stats["timings_s"] = timings
+    stats["timings_s"] = clock.wall
+    stats["cpu_s"] = clock.cpu
     return EpisodeResult(episode, frames, agent_frames, stats)
 
 

@@ -87,13 +87,12 @@ def _run_one(config: SimulationConfig, episode_index: int, out_dir: str) -> dict
     from .episode import simulate_episode
     from .writer import write_episode
 
-    start = time.perf_counter()
     result = simulate_episode(config, episode_index)
-    simulated = time.perf_counter() - start
+    start, cpu = time.perf_counter(), time.process_time()
     write_episode(out_dir, result)
-    timings = dict(result.stats["timings_s"])
-    timings["write"] = time.perf_counter() - start - simulated
-    return {"episode": episode_index, "frames": config.num_frames, "timings_s": timings}
+    timings = {**result.stats["timings_s"], "write": time.perf_counter() - start}
+    cpu_s = {**result.stats["cpu_s"], "write": time.process_time() - cpu}
+    return {"episode": episode_index, "frames": config.num_frames, "timings_s": timings, "cpu_s": cpu_s}
 
 
 def is_assembled(out_dir: str | os.PathLike, config: SimulationConfig) -> bool:
@@ -178,6 +177,10 @@ def generate(
         "episodes_run": sorted(r["episode"] for r in results),
         "stage_seconds": {
             stage: round(sum(r["timings_s"].get(stage, 0.0) for r in results), 2)
+            for stage in ("traffic", "scene", "radio", "lidar", "cameras", "encode", "write")
+        },
+        "stage_cpu_seconds": {
+            stage: round(sum(r["cpu_s"].get(stage, 0.0) for r in results), 2)
             for stage in ("traffic", "scene", "radio", "lidar", "cameras", "encode", "write")
         },
     }
