@@ -94,3 +94,22 @@ def test_a_rerun_resumes_without_recomputing(experiment):
     assert (
         again["systems"]["bev_injection"]["evaluations"] == results["systems"]["bev_injection"]["evaluations"]
     )
+
+
+def test_ask_answers_one_test_sample_like_the_evaluation(experiment, capsys):
+    from bev_connector.cli import main
+
+    out, _ = experiment
+    evaluation = json.loads((out / "runs" / "bev_injection" / "evaluation.json").read_text())
+    sample_id = evaluation["generation"]["records"][0]["sample_id"]
+    argv = ["ask", "--connector", str(out / "runs" / "bev_injection" / "connector"), "--dataset",
+            str(out / "dataset"), "--sample-id", sample_id, "--cache", "camera+lidar", "--json",
+            "--max-new-tokens", str(get_preset("smoke").max_new_tokens), "--repeat", "2"]  # fmt: skip
+    assert main(argv) == 0
+    answer = json.loads(capsys.readouterr().out)
+    assert answer["split"] == "test" and answer["num_queries"] == 2
+    assert answer["latency_s"] > 0 and answer["latency_median_s"] > 0
+    # one query through `ask` gives the text the batched evaluation generated for the same sample
+    assert answer["answer"] == evaluation["generation"]["texts"][sample_id]
+    with pytest.raises(ValueError, match="sample_id"):
+        main([*argv[:6], "--sample-id", "999/0/los/0"])

@@ -176,14 +176,26 @@ PRESETS: dict[str, ExperimentPreset] = {
     "small": ExperimentPreset(
         name="small",
         simulate_preset="small",
+        # 15 episodes of 3 s (11 train / 2 validation / 2 test by episode) instead of the simulator's 8 x 60
+        # frames, whose single test episode would leave no honest interval; the weathers keep its 2:1:1 ratio
+        simulate_overrides={"num_episodes": 15, "num_frames": 30},
+        simulate_workers=2,
         backbone="smollm2",
         recipe_config="recipes/configs/smollm2.yaml",
-        training={"per_device_train_batch_size": 8, "logging_steps": 10},
+        # a CPU budget: 40 optimizer steps of batch 8 per connector, checkpoint chosen on validation loss
+        training={
+            "max_steps": 40,
+            "per_device_train_batch_size": 8,
+            "eval_steps": 20,
+            "save_steps": 20,
+            "max_eval_samples": 96,
+            "logging_steps": 10,
+        },
         encoder_config="recipes/configs/encoder_small.yaml",
-        encoder={},
+        encoder={"num_train_epochs": 1, "frame_stride": 3},
         head={},
         head_training={"max_epochs": 40, "patience": 6},
-        max_new_tokens=24,
+        max_new_tokens=16,
         eval_batch_size=16,
         bootstrap_resamples=1000,
     ),
