@@ -1,0 +1,71 @@
+"""Box meshes, the procedural town and the radio scene built from them."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from bev_connector.sim.config import preset_config
+from bev_connector.sim.meshes import BOX_FACES, box_mesh
+from bev_connector.sim.town import GROUND_MATERIAL, build_town
+
+
+def test_box_mesh_is_closed_oriented_and_rotated():
+    vertices, faces = box_mesh(np.array([1.0, 2.0, 0.75]), np.array([4.0, 2.0, 1.5]), np.pi / 2)
+    assert vertices.shape == (8, 3) and faces.shape == (12, 3)
+    # yaw 90 degrees: the 4 m length now runs along y
+    np.testing.assert_allclose(vertices.min(axis=0), [0.0, 0.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(vertices.max(axis=0), [2.0, 4.0, 1.5], atol=1e-6)
+    centre = vertices.mean(axis=0)
+    for face in BOX_FACES:
+        a, b, c = vertices[face].astype(np.float64)
+        normal = np.cross(b - a, c - a)
+        assert np.dot(normal, (a + b + c) / 3 - centre) > 0  # outward
+    # every edge is shared by exactly two triangles: a closed surface
+    edges = {}
+    for face in BOX_FACES:
+        for i in range(3):
+            edge = tuple(sorted((int(face[i]), int(face[(i + 1) % 3]))))
+            edges[edge] = edges.get(edge, 0) + 1
+    assert set(edges.values()) == {2}
+
+
+def test_town_materials_are_defined_at_the_carrier():
+    from sionna.rt.radio_materials.itu import ITU_MATERIALS_PROPERTIES
+
+    config = preset_config("small")
+    town = build_town(config.town, config.rng(0, "town"))
+    frequency_ghz = config.radio.frequency_hz / 1e9
+    for material in {*town.static_materials, GROUND_MATERIAL}:
+        ranges = ITU_MATERIALS_PROPERTIES[material]
+        assert any(low <= frequency_ghz <= high for low, high in ranges), material
+    assert len(set(np.round(town.static_boxes[:, 5]))) > 5  # varied heights
+    assert np.all(town.static_ids >= 10000) and len(set(town.static_ids)) == len(town.static_ids)
+    # the RSU stands on its pole near the central intersection, above every vehicle
+    pole = town.static_boxes[town.static_classes.index("pole")]
+    assert np.allclose(pole[:2], town.rsu_position[:2]) and town.rsu_position[2] > pole[5] > 4.0
+    centre = town.intersection_xy(*town.rsu_intersection)
+    assert np.linalg.norm(town.rsu_position[:2] - centre) < config.town.road_width_m
+
+
+def test_radio_scene_moves_vehicles_and_maps_shapes_to_ids():
+    from bev_connector.sim.radio import RadioLink
+    from bev_connector.sim.scene import build_episode_scene, segment_obstructions
+
+    config = preset_config("smoke")
+    town = build_town(config.town, config.rng(0, "town"))
+    rsu = town.rsu_position
+    # a receiver 20 m down the street from the RSU, and one van parked clear of the path
+    receiver = rsu + np.array([20.0 * np.sign(-rsu[0] or 1.0), 0.0, -4.9])
+    away = np.array([[rsu[0], rsu[1] + 40.0, 1.2, 5.2, 2.0, 2.4, 0.0]], dtype=np.float32)
+    scene = build_episode_scene(town, away, np.array([7]), config.radio.frequency_hz)
+    assert set(scene.shape_object_ids.tolist()) >= {-1, 7, *town.static_ids.tolist()}
+    link = RadioLink(scene.scene, config.radio, rsu)
+    assert link.solve(receiver).los
+    midpoint = (rsu + receiver) / 2
+    on_path = np.array([[midpoint[0], midpoint[1], 1.2 + 0.0, 5.2, 2.0, 2.4 + 6.0, 0.0]], dtype=np.float32)
+    on_path[0, 2] = on_path[0, 5] / 2  # box standing on the ground, tall enough to cut the path
+    scene.move_vehicles(on_path)
+    blocked = link.solve(receiver)
+    assert not blocked.los and segment_obstructions(scene, rsu, receiver)[0] == 7
+    scene.move_vehicles(away)
+    assert link.solve(receiver).los
