@@ -137,7 +137,14 @@ class ConnectorTrainer(Trainer):
     def __init__(self, *args: Any, candidate_token_ids: torch.Tensor | None = None, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self.candidate_token_ids = candidate_token_ids
-        find_connector(self.model)  # fail early on a model that is not BEV-injected
+        _, prefix = find_connector(self.model)  # fail early on a model that is not BEV-injected
+        others = [n for n, p in self.model.named_parameters() if p.requires_grad and not n.startswith(prefix)]
+        if others:
+            # Checkpoints and resuming cover the connector; a trainable backbone part would be lost on resume.
+            raise ValueError(
+                f"ConnectorTrainer trains the connector only, but {len(others)} backbone parameters require grad "
+                f"(e.g. {others[0]!r}, a LoRA adapter?): freeze them or train them with another loop"
+            )
 
     def compute_loss(
         self,
@@ -191,7 +198,9 @@ class ConnectorTrainer(Trainer):
             connector_state = {k[len(prefix) :]: v for k, v in state_dict.items() if k.startswith(prefix)}
             if not connector_state:
                 connector_state = None
-        connector.save_pretrained(output_dir, state_dict=connector_state)
+        # The wrapper's save_pretrained writes the connector only and records the backbone's name.
+        extra = {"state_dict": connector_state} if connector_state is not None else {}
+        unwrapped.save_pretrained(output_dir, **extra)
 
     def _save_optimizer_and_scheduler(self, output_dir: str) -> None:
         """As the Trainer's, except that DeepSpeed's checkpoint leaves the frozen backbone's weights out.

@@ -152,3 +152,37 @@ def test_bad_inputs_get_clear_errors(trained, smoke, tmp_path):
         load_connector_weights(wider, Path(trained.output_dir) / "checkpoint-9")
     with pytest.raises(ValueError, match="resume_from_checkpoint='last': no checkpoint"):
         _train(smoke, tmp_path / "c", "--resume_from_checkpoint", "last")
+
+
+def test_activation_checkpointing_is_forwarded_to_the_backbone(smoke, tmp_path):
+    plain = _train(smoke, tmp_path / "plain", "--max_steps", "2", "--eval_strategy", "no", "--save_strategy", "no",
+                   "--load_best_model_at_end", "false")  # fmt: skip
+    checkpointed = _train(smoke, tmp_path / "checkpointed", "--max_steps", "2", "--eval_strategy", "no",
+                          "--save_strategy", "no", "--load_best_model_at_end", "false",
+                          "--activation_checkpointing", "true")  # fmt: skip
+    assert checkpointed.model.is_gradient_checkpointing and not plain.model.is_gradient_checkpointing
+    # Recomputing activations changes memory, not the numbers.
+    for step, loss in _losses(plain.log_history).items():
+        assert _losses(checkpointed.log_history)[step] == pytest.approx(loss, rel=1e-5), step
+    # And it really recomputes: a checkpointed decoder layer runs again during the backward pass.
+    assert _layer_calls_per_step(checkpointed.model, smoke) == 2
+    assert _layer_calls_per_step(plain.model, smoke) == 1
+
+
+def _layer_calls_per_step(model, smoke: Path) -> int:
+    from bev_connector.data.collator import METADATA_KEYS, BevDataCollator
+    from bev_connector.data.dataset import BevInstructionDataset
+
+    tokenizer = load_backbone("tiny:llama")[1]
+    dataset = BevInstructionDataset(smoke, "train", tokenizer, model.config, cache=CACHE_NAME, max_samples=2)
+    batch = BevDataCollator(pad_token_id=tokenizer.pad_token_id, keep_metadata=False)(
+        [dataset[0], dataset[1]]
+    )
+    calls = []
+    hook = model.backbone.model.layers[0].register_forward_pre_hook(lambda *_: calls.append(1))
+    try:
+        model.train()
+        model(**{k: v for k, v in batch.items() if k not in METADATA_KEYS}).loss.backward()
+    finally:
+        hook.remove()
+    return len(calls)
