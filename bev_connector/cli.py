@@ -15,8 +15,14 @@ from collections.abc import Sequence
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("bev_connector.sim.cli", "generate a multimodal V2I dataset with the embedded co-simulator"),
-    "show": ("bev_connector.sim.show_cli", "draw BEV map, camera views and received power of chosen frames to a PNG"),
-    "encode": ("bev_connector.encoder.cli", "run the frozen BEV encoder over a dataset and cache its features"),
+    "show": (
+        "bev_connector.sim.show_cli",
+        "draw BEV map, camera views and received power of chosen frames to a PNG",
+    ),
+    "encode": (
+        "bev_connector.encoder.cli",
+        "run the frozen BEV encoder over a dataset and cache its features",
+    ),
     "experiments": ("bev_connector.eval.cli", "reproduce the paper's tables and figures on a preset"),
     "ask": ("bev_connector.eval.ask_cli", "answer one instruction for one sample with a trained connector"),
 }
