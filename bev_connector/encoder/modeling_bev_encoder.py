@@ -256,6 +256,7 @@ class BevEncoderForSemanticMap(BevEncoderPreTrainedModel):
         lidar_points: torch.Tensor | None = None,
         lidar_mask: torch.Tensor | None = None,
         labels: torch.Tensor | None = None,
+        modality: str | None = None,
         return_dict: bool | None = None,
         **kwargs,
     ) -> BevSemanticMapOutput | tuple:
@@ -266,7 +267,7 @@ class BevEncoderForSemanticMap(BevEncoderPreTrainedModel):
             extrinsics,
             lidar_points,
             lidar_mask,
-            modality=kwargs.get("modality"),
+            modality=modality,
             return_dict=True,
         ).bev_features
         logits = self.head(bev)
