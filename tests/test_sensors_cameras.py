@@ -15,7 +15,7 @@ from bev_connector.sim.cameras import (
     mitsuba_variant,
 )
 from bev_connector.sim.lidar import ShapeIdTable, cast_lidar
-from bev_connector.sim.weather import weather_config
+from bev_connector.sim.weather import WeatherConfig, weather_config
 
 SMALL = CameraConfig(width=48, height=40, spp=4)
 EGO = np.array([0.0, 0.0, 0.75, 4.5, 1.8, 1.5, 0.0])  # the ego car, its front edge at x = 2.25
@@ -28,14 +28,14 @@ def orange_mask(image: np.ndarray) -> np.ndarray:
 
 
 def rig_with(
-    truck_boxes: np.ndarray, config: CameraConfig = SMALL, weather: str = "noon", static=None
+    truck_boxes: np.ndarray, config: CameraConfig = SMALL, weather: str | WeatherConfig = "noon", static=None
 ) -> CameraRig:
     import_mitsuba_radio()
     vehicles = np.vstack([EGO, truck_boxes])
     static = np.zeros((0, 7)) if static is None else static
     return CameraRig(
         static, ["building"] * len(static), vehicles, ["car"] + ["truck"] * len(truck_boxes), [0], config,
-        weather_config(weather),
+        weather_config(weather) if isinstance(weather, str) else weather,
     )  # fmt: skip
 
 
@@ -152,10 +152,23 @@ def test_weather_changes_images_and_renders_repeat():
     }
     noon, night, rain = (images[w][0, 0].astype(np.float32) for w in ("noon", "night", "rain"))
     assert night.mean() < 0.5 * noon.mean()
-    # rain: fog pulls the far truck towards grey (less saturated), streaks make the image differ between seeds
+    # rain: fog pulls the far truck towards grey (less saturated); the same seed gives the same images
     assert orange_mask(noon[0]).sum() > orange_mask(rain[0]).sum()
     again = rig_with(truck, weather="rain", static=building).render_episode(frames, poses)
     np.testing.assert_array_equal(again, images["rain"])
+    # night: the ego's headlights light the truck ahead; street lamps light the scene
+    dark = {
+        name: rig_with(truck, weather=weather_config("night", **off), static=building)
+        .render_episode(frames, poses)[0, 0].astype(np.float32)
+        for name, off in (("no_headlights", {"headlights": False}),
+                          ("no_lights", {"headlights": False, "street_lamps": False}))
+    }  # fmt: skip
+    centre = (
+        slice(SMALL.height // 2 - 3, SMALL.height // 2 + 3),
+        slice(SMALL.width // 2 - 3, SMALL.width // 2 + 3),
+    )
+    assert night[0][centre].mean() > dark["no_headlights"][0][centre].mean() + 10
+    assert dark["no_headlights"].mean() > dark["no_lights"].mean() + 2
     with mitsuba_variant(RGB_VARIANT):
         assert __import__("mitsuba").variant() == RGB_VARIANT
     assert __import__("mitsuba").variant() == RADIO_VARIANT

@@ -16,8 +16,8 @@ The vehicle set is fixed for an episode: `M` boxes in a fixed order with fixed c
 town can be parked far away or under the ground by the caller).
 
 Cameras (default `front`, `front_left`, `front_right`, yawed 0, +60, -60 degrees, 70 degrees horizontal field of
-view each, so together about 190 degrees ahead) sit at the front edge of the roof (`front_inset_m` = 0: the own
-vehicle stays out of view), `roof_clearance_m` above it.
+view each, so together about 190 degrees ahead) sit at the front edge of the roof (`front_inset_m` = 0: the front
+view sees nothing of its own vehicle, the side views a lower corner of its flank), `roof_clearance_m` above it.
 Frames follow docs/data_format.md: `intrinsics` is the pinhole `K` (pixel `(u, v)` = column, row, continuous
 coordinates with pixel centres at `i + 0.5`), `extrinsics` is `T_agent_camera` with the OpenCV camera frame
 (x right, y down, z along the optical axis). Mitsuba's camera frame is x left, y up, z forward:
@@ -184,9 +184,10 @@ def street_lamp_positions(
     if len(boxes) == 0:
         return np.zeros((0, 3), dtype=np.float32)
     half = boxes[:, 3:5] / 2.0 + 1.5  # keep lamps 1.5 m off facades
-    low = (boxes[:, :2] - half.max(axis=1, keepdims=True)).min(axis=0)
-    high = (boxes[:, :2] + half.max(axis=1, keepdims=True)).max(axis=0)
     spacing = weather.lamp_spacing_m
+    # the town's footprint plus one lamp spacing all round (the streets outside the outermost buildings)
+    low = (boxes[:, :2] - half.max(axis=1, keepdims=True)).min(axis=0) - spacing
+    high = (boxes[:, :2] + half.max(axis=1, keepdims=True)).max(axis=0) + spacing
     xs = np.arange(low[0] + spacing / 2, high[0], spacing)
     ys = np.arange(low[1] + spacing / 2, high[1], spacing)
     grid = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
