@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from sensor_scenes import sionna_box_scene
+from sensor_scenes import import_mitsuba_radio, sionna_box_scene
 
 from bev_connector.sim.lidar import LidarConfig, ShapeIdTable, cast_lidar, parse_object_id, sensor_height_for
 from bev_connector.sim.weather import weather_config
@@ -131,6 +131,9 @@ def test_bad_input(scene, table):
         cast_lidar(scene.mi_scene, np.eye(3), table, SMALL)
     with pytest.raises(ValueError, match="fov_down_deg"):
         LidarConfig(fov_down_deg=10, fov_up_deg=-10)
+    mi = import_mitsuba_radio()
+    with pytest.raises(ValueError, match="triangle meshes"):
+        ShapeIdTable(mi.load_dict({"type": "scene", "ground": {"type": "rectangle"}}))
     with pytest.raises(ValueError, match="another scene"):
         other = sionna_box_scene({1: BOXES[CAR_ID]})
         cast_lidar(other.mi_scene, np.eye(4), table, SMALL)

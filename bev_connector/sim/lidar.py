@@ -175,6 +175,8 @@ class ShapeIdTable:
         self._dynamic: list[tuple[object, int, np.ndarray]] = []  # (mesh, offset, faces)
         offset = 0
         for shape, pointer, object_id in zip(mi_scene.shapes(), pointers, ids, strict=True):
+            if not shape.is_mesh():
+                raise ValueError(f"ShapeIdTable needs triangle meshes; scene shape {shape.id()!r} is not one")
             faces = np.asarray(shape.faces_buffer(), dtype=np.int64).reshape(-1, 3)
             self._face_offset[pointer] = offset
             self._faces.append(faces)
