@@ -33,6 +33,7 @@ def _print_summary(summary: dict) -> None:
     if "frames_per_second" in summary:
         print(f"frames/s: {summary['frames_per_second']} (wall {summary['run']['wall_s']} s, "
               f"workers {summary['run']['workers']}); stage seconds: {summary['run']['stage_seconds']}")  # fmt: skip
+        print(f"process CPU seconds per stage: {summary['run']['stage_cpu_seconds']}")
     for task, per in summary["label_balance"].items():
         print(f"labels {task}: " + ", ".join(f"{w} {v['neg']}/{v['pos']}" for w, v in per.items()))
     for split, vis in summary["visibility"].items():
