@@ -133,7 +133,7 @@ def test_bad_input(scene, table):
         LidarConfig(fov_down_deg=10, fov_up_deg=-10)
     mi = import_mitsuba_radio()
     with pytest.raises(ValueError, match="triangle meshes"):
-        ShapeIdTable(mi.load_dict({"type": "scene", "ground": {"type": "rectangle"}}))
+        ShapeIdTable(mi.load_dict({"type": "scene", "obj_3": {"type": "sphere"}}))
     with pytest.raises(ValueError, match="another scene"):
         other = sionna_box_scene({1: BOXES[CAR_ID]})
         cast_lidar(other.mi_scene, np.eye(4), table, SMALL)
