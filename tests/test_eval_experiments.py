@@ -112,4 +112,4 @@ def test_ask_answers_one_test_sample_like_the_evaluation(experiment, capsys):
     # one query through `ask` gives the text the batched evaluation generated for the same sample
     assert answer["answer"] == evaluation["generation"]["texts"][sample_id]
     with pytest.raises(ValueError, match="sample_id"):
-        main([*argv[:6], "--sample-id", "999/0/los/0"])
+        main([*argv[:5], "--sample-id", "999/0/los/0"])

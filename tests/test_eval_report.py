@@ -104,3 +104,16 @@ def test_every_planned_run_is_a_valid_connector_config():
         get_preset("huge")
     with pytest.raises(ValueError, match="fig3_mode"):
         get_preset("small").replace(fig3_mode="both")
+
+
+def test_runner_restricted_to_some_systems_builds_only_their_encoders(tmp_path):
+    from bev_connector.eval.experiments import ExperimentRunner
+
+    runner = ExperimentRunner(
+        "small", tmp_path, systems=["bev_injection", "ego_llm_lidar", "gru"], progress=False
+    )
+    assert [run.name for run in runner.runs] == ["bev_injection", "ego_llm_lidar"]
+    assert runner.head_kinds == ["gru"]
+    assert runner.modalities == ["camera+lidar", "lidar"]
+    with pytest.raises(ValueError, match="unknown systems"):
+        ExperimentRunner("small", tmp_path, systems=["bev_injection", "resnet"], progress=False)

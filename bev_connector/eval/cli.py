@@ -20,6 +20,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--fig3-mode", choices=FIG3_MODES, default=None, help="how Fig. 3 varies the helpers")
     parser.add_argument("--seed", type=int, default=None, help="seed of training, heads and bootstrap")
+    parser.add_argument(
+        "--systems",
+        default=None,
+        help="comma-separated subset of systems to run (e.g. bev_injection,ego_llm_img_lidar,gru); a later run "
+        "without it resumes and adds the rest",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars or stage messages")
 
 
@@ -38,7 +44,10 @@ def run(args: argparse.Namespace) -> int:
     if changes:
         preset = preset.replace(**changes)
     command = "bev-connector " + " ".join(map(shlex.quote, sys.argv[1:])) if sys.argv[1:] else None
-    results = run_experiments(preset, args.out, args.dataset, progress=not args.no_progress, command=command)
+    systems = [name.strip() for name in args.systems.split(",") if name.strip()] if args.systems else None
+    results = run_experiments(
+        preset, args.out, args.dataset, progress=not args.no_progress, command=command, systems=systems
+    )
     print(summary_line(results))
     print(f"report: {args.out}/report.md")
     return 0

@@ -83,6 +83,8 @@ class ExperimentRunner:
         dataset_dir: reuse this simulated dataset instead of simulating one into `OUT/dataset/`.
         progress: tqdm bars and stage messages on stderr.
         command: the command line that started the run (recorded in the results).
+        systems: run only these systems (names of `plan_runs`, `lstm`, `gru`, `transformer`); `None` runs all.
+            A later run without the restriction resumes and adds the others.
     """
 
     def __init__(
@@ -92,6 +94,7 @@ class ExperimentRunner:
         dataset_dir: str | Path | None = None,
         progress: bool = True,
         command: str | None = None,
+        systems: Sequence[str] | None = None,
     ) -> None:
         self.preset = get_preset(preset) if isinstance(preset, str) else preset
         self.out = Path(out_dir)
@@ -104,6 +107,17 @@ class ExperimentRunner:
         self.timings: dict[str, float] = {}
         self.notes: list[str] = []
         self.runs = plan_runs(self.preset)
+        self.head_kinds = list(HEAD_KINDS)
+        if systems is not None:
+            known = [run.name for run in self.runs] + list(HEAD_KINDS)
+            unknown = sorted(set(systems) - set(known))
+            if unknown:
+                raise ValueError(f"unknown systems {unknown}: choose among {known}")
+            self.runs = [run for run in self.runs if run.name in systems]
+            self.head_kinds = [kind for kind in HEAD_KINDS if kind in systems]
+        # the heads and the majority reference read camera+lidar; other caches only when a run needs them
+        needed = {"camera+lidar"} | {run.cache for run in self.runs}
+        self.modalities = [m for m in self.preset.modalities if m in needed]
         self._backbone: tuple[Any, Any] | None = None
 
     # ------------------------------------------------------------------------------------------- helpers
@@ -156,7 +170,7 @@ class ExperimentRunner:
         caches = {}
         self.commands.setdefault("pretrain_encoder", {})
         self.commands.setdefault("encode", {})
-        for modality in self.preset.modalities:
+        for modality in self.modalities:
             name = modality
             folder = cache_dir(self.dataset_dir, name)
             encoder_dir = self.out / "encoders" / modality
@@ -304,7 +318,7 @@ class ExperimentRunner:
         from .stages import run_sequence_heads
 
         results = {}
-        for kind in HEAD_KINDS:
+        for kind in self.head_kinds:
             path = self.out / "heads" / f"{kind}.json"
             if not path.is_file():
                 self.log(f"heads: training {kind} (one per task)")
@@ -399,8 +413,12 @@ class ExperimentRunner:
         points = []
         for count in preset.helper_counts:
             if preset.fig3_mode == "eval_mask":
+                if "bev_injection" not in evaluations:
+                    break
                 records = evaluations["bev_injection"]["helpers"].get(str(count))
             else:
+                if f"helpers_{count}" not in evaluations:
+                    continue
                 records = evaluations[f"helpers_{count}"]["likelihood"]
             if not records:
                 continue
@@ -522,9 +540,10 @@ def run_experiments(
     dataset_dir: str | Path | None = None,
     progress: bool = True,
     command: str | None = None,
+    systems: Sequence[str] | None = None,
 ) -> dict[str, Any]:
     """Run (or resume) the paper's experiments at one preset; see the module docstring. Returns the results."""
-    return ExperimentRunner(preset, out_dir, dataset_dir, progress, command).run()
+    return ExperimentRunner(preset, out_dir, dataset_dir, progress, command, systems).run()
 
 
 def summary_line(results: dict[str, Any], decoding: str = "likelihood") -> str:
