@@ -179,7 +179,8 @@ def _layer_calls_per_step(model, smoke: Path) -> int:
         [dataset[0], dataset[1]]
     )
     calls = []
-    hook = model.backbone.model.layers[0].register_forward_pre_hook(lambda *_: calls.append(1))
+    # transformers checkpoints the layer's forward (its own hooks fire once); its sub-modules run again.
+    hook = model.backbone.model.layers[0].mlp.register_forward_pre_hook(lambda *_: calls.append(1))
     try:
         model.train()
         model(**{k: v for k, v in batch.items() if k not in METADATA_KEYS}).loss.backward()
