@@ -137,3 +137,25 @@ def test_bad_input(scene, table):
     with pytest.raises(ValueError, match="another scene"):
         other = sionna_box_scene({1: BOXES[CAR_ID]})
         cast_lidar(other.mi_scene, np.eye(4), table, SMALL)
+
+
+def test_moved_vehicle_normals_follow_it():
+    import mitsuba as mi
+
+    from bev_connector.sim.meshes import box_mesh
+
+    scene = sionna_box_scene({CAR_ID: BOXES[CAR_ID]})
+    table = ShapeIdTable(scene.mi_scene)
+    # Turn the car by 90 degrees and put it 10 m ahead: its long side now faces the sensor.
+    vertices, _ = box_mesh([10.0, 0.0, 0.75], [4.5, 1.8, 1.5], np.pi / 2)
+    scene.mi_scene_params["mesh-obj_7.vertex_positions"] = mi.Float(vertices.reshape(-1))
+    scene.mi_scene_params.update()
+    scene.scene_geometry_updated()
+    config = LidarConfig(beams=16, azimuths=256, range_noise_m=0.0, mount_height_m=1.0)
+    points, ids = cast_lidar(scene.mi_scene, np.eye(4), table, config)
+    face = points[(ids == CAR_ID) & (np.abs(points[:, 1]) < 0.3)]
+    np.testing.assert_allclose(face[:, 0], 10.0 - 1.8 / 2, atol=2e-3)  # the car's flank, width 1.8
+    # head-on returns: intensity = reflectivity * cos(0) * (10 / r)^2 with the normal of the moved face
+    r = np.linalg.norm(face[:, :3] - [0, 0, 1.0], axis=1)
+    cos_incidence = (10.0 - 0.9) / r
+    np.testing.assert_allclose(face[:, 3], 0.6 * cos_incidence * np.minimum(1, (10 / r) ** 2), rtol=1e-4)
