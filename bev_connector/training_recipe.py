@@ -132,6 +132,16 @@ def _split_metrics(metrics: dict[str, float], prefix: str) -> dict[str, float]:
     }
 
 
+def _dataset_name(dataset_dir: str) -> str:
+    """`bev-connector simulated V2I dataset (<preset> preset, <N> episodes)` from `DIR/simulation.json`."""
+    try:
+        info = json.loads((Path(dataset_dir) / "simulation.json").read_text())
+        episodes = info.get("config", {}).get("num_episodes")
+        return f"bev-connector simulated V2I dataset ({info['preset']} preset, {episodes} episodes)"
+    except (OSError, ValueError, KeyError, AttributeError):
+        return f"bev-connector simulated V2I dataset ({Path(dataset_dir).name})"
+
+
 def _training_summary(training_args: TrainingArguments, datasets: dict[str, Any], steps: int) -> str:
     return (
         f"Only the connector was trained; the backbone stayed frozen in eval mode. Optimizer "
@@ -218,6 +228,7 @@ def run_training(
             config,
             repo_id_or_path=training_args.hub_model_id or str(out),
             metrics=metrics,
+            dataset_name=_dataset_name(data_args.dataset_dir),
             tasks=data_args.tasks or TASKS,
             num_parameters=num_trainable,
             training_summary=_training_summary(training_args, datasets, trainer.state.global_step),

@@ -1,0 +1,46 @@
+"""Loading a frozen backbone by name: tiny builders, local folders (causal LM or vision-language), the GGUF wheel."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from bev_connector.backbone_loading import SMOLLM2_GGUF_FILE, load_backbone, resolve_dtype, smollm2_folder
+
+
+def test_tiny_names_build_seeded_models_of_the_asked_size():
+    model, tokenizer = load_backbone("tiny:gpt2:16", seed=1)
+    again, _ = load_backbone("tiny:gpt2:16", seed=1)
+    assert model.config.n_embd == 16 and not model.training
+    assert all(
+        torch.equal(a, b)
+        for a, b in zip(model.state_dict().values(), again.state_dict().values(), strict=True)
+    )
+    assert tokenizer.pad_token is not None
+    with pytest.raises(ValueError, match="tiny:<family>:<hidden_size>"):
+        load_backbone("tiny:llama:wide")
+    with pytest.raises(ValueError, match="family must be one of"):
+        load_backbone("tiny:bert")
+
+
+@pytest.mark.parametrize(
+    ("family", "class_name"), [("llama", "LlamaForCausalLM"), ("mllama", "MllamaForConditionalGeneration")]
+)
+def test_a_local_folder_loads_with_the_matching_auto_class(family, class_name, tmp_path):
+    model, tokenizer = load_backbone(f"tiny:{family}")
+    model.save_pretrained(tmp_path)
+    tokenizer.save_pretrained(tmp_path)
+    loaded, loaded_tokenizer = load_backbone(str(tmp_path), dtype="float32")
+    assert type(loaded).__name__ == class_name  # Mllama through AutoModelForImageTextToText
+    assert loaded_tokenizer.get_vocab() == tokenizer.get_vocab()
+    for (name, a), b in zip(model.state_dict().items(), loaded.state_dict().values(), strict=True):
+        assert torch.equal(a, b), name
+
+
+def test_embedded_smollm2_is_found_in_the_wheel_and_dtypes_are_checked():
+    assert (smollm2_folder() / SMOLLM2_GGUF_FILE).stat().st_size > 50_000_000
+    assert resolve_dtype("bfloat16") is torch.bfloat16 and resolve_dtype("auto") is None
+    with pytest.raises(ValueError, match="backbone dtype must be one of"):
+        resolve_dtype("fp8")
+    with pytest.raises(ValueError, match="backbone must be"):
+        load_backbone("")
