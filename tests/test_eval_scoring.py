@@ -147,3 +147,32 @@ def test_single_token_candidates_take_one_forward_with_the_same_scores(model_and
         for label in (0, 1):
             reference = continuation_log_likelihoods(model, [item], [ids[label]], tokenizer.pad_token_id)
             assert answer.scores[label] == pytest.approx(reference.item(), abs=1e-4)
+
+
+def test_dataset_items_are_read_lazily_and_decode_the_same(model_and_items):
+    from bev_connector.eval.scoring import DatasetItems
+
+    model, tokenizer, items = model_and_items
+
+    class Split(list):  # the two columns and the item access of a BevInstructionDataset
+        reads = 0
+
+        @property
+        def task(self):
+            return [item["task"] for item in list.__iter__(self)]
+
+        @property
+        def sample_id(self):
+            return [item["sample_id"] for item in list.__iter__(self)]
+
+        def __getitem__(self, index):
+            Split.reads += 1
+            return list.__getitem__(self, index)
+
+    lazy = DatasetItems(Split(items))
+    assert Split.reads == 0 and len(lazy) == len(items)
+    answers = decode_by_likelihood(model, tokenizer, lazy, CANDIDATES, batch_size=2, progress=False)
+    eager = decode_by_likelihood(model, tokenizer, items, CANDIDATES, batch_size=2, progress=False)
+    assert [a.prediction for a in answers] == [a.prediction for a in eager]
+    assert [a.sample_id for a in answers] == [a.sample_id for a in eager]
+    assert len(lazy[0:2]) == 2

@@ -9,7 +9,7 @@ from typing import Any
 from torch import nn
 
 from .metrics import EvalRecord
-from .scoring import DecodedAnswer, decode_by_generation, decode_by_likelihood
+from .scoring import DatasetItems, DecodedAnswer, decode_by_generation, decode_by_likelihood
 
 DECODINGS = ("likelihood", "generation")
 
@@ -55,7 +55,7 @@ def evaluate_model(
     unknown = [d for d in decodings if d not in DECODINGS]
     if unknown:
         raise ValueError(f"decodings must be among {DECODINGS}, got {unknown}")
-    items = [dataset[index] for index in range(len(dataset))]
+    items = DatasetItems(dataset)  # windows are read batch by batch, never all at once
     results: dict[str, dict[str, Any]] = {}
     for decoding in decodings:
         if decoding == "likelihood":

@@ -173,6 +173,32 @@ def candidate_token_ids(tokenizer: Any, candidates: Mapping[int, str]) -> dict[i
     return encoded
 
 
+class DatasetItems(Sequence):
+    """A `BevInstructionDataset` as a sequence of items read on access, so a large test split never sits in
+    memory at once; its `task` and `sample_id` columns are read without loading any BEV window."""
+
+    def __init__(self, dataset: Any) -> None:
+        self.dataset = dataset
+        self.task = list(dataset.task)
+        self.sample_id = list(dataset.sample_id)
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, index: int | slice) -> Any:
+        if isinstance(index, slice):
+            return [self.dataset[i] for i in range(*index.indices(len(self)))]
+        return self.dataset[index]
+
+
+def _tasks_of(items: Sequence[Mapping[str, Any]]) -> list[str]:
+    return list(items.task) if isinstance(items, DatasetItems) else [item["task"] for item in items]
+
+
+def _sample_id_of(items: Sequence[Mapping[str, Any]], index: int) -> str:
+    return items.sample_id[index] if isinstance(items, DatasetItems) else items[index].get("sample_id", "?")
+
+
 def _default_candidates() -> Mapping[str, Mapping[int, str]]:
     from ..data.templates import CANDIDATE_ANSWERS
 
@@ -201,10 +227,10 @@ def decode_by_likelihood(
     encoded: dict[str, dict[int, list[int]]] = {}
     single: list[int] = []  # items whose candidates are one token each: one forward scores them all
     flat: list[tuple[int, int, list[int]]] = []  # (item index, label, continuation ids) for the others
-    for index, item in enumerate(items):
-        task = item["task"]
+    tasks = _tasks_of(items)
+    for index, task in enumerate(tasks):
         if task not in candidates:
-            raise ValueError(f"item {item.get('sample_id', '?')}: no candidate answers for task {task!r}")
+            raise ValueError(f"item {_sample_id_of(items, index)}: no candidate answers for task {task!r}")
         if task not in encoded:
             encoded[task] = candidate_token_ids(tokenizer, candidates[task])
         if all(len(ids) == 1 for ids in encoded[task].values()):
@@ -222,7 +248,7 @@ def decode_by_likelihood(
             chunk = single[start : start + batch_size]
             log_probs = next_token_log_probs(model, [items[index] for index in chunk], tokenizer.pad_token_id)
             for row, index in enumerate(chunk):
-                for label, ids in encoded[items[index]["task"]].items():
+                for label, ids in encoded[tasks[index]].items():
                     scores[index][label] = float(log_probs[row, ids[0]])
             bar.update()
         for start in chunks:
@@ -240,10 +266,12 @@ def decode_by_likelihood(
         bar.close()
         model.train(was_training)
     answers = []
-    for item, item_scores in zip(items, scores, strict=True):
+    for index, item_scores in enumerate(scores):
         best = max(item_scores, key=lambda label: (item_scores[label], -label))
         answers.append(
-            DecodedAnswer(str(item["sample_id"]), int(best), item_scores, candidates[item["task"]][best])
+            DecodedAnswer(
+                str(_sample_id_of(items, index)), int(best), item_scores, candidates[tasks[index]][best]
+            )
         )
     return answers
 
