@@ -235,8 +235,6 @@ def run_training(
             train_command=command or "python recipes/train.py --config <config.yaml>",
         )
         if push_to_hub:
-            if not training_args.hub_model_id:
-                raise ValueError("push_to_hub needs hub_model_id (the connector's repository id)")
             push_connector_to_hub(out, training_args.hub_model_id, private=training_args.hub_private_repo,
                                   token=training_args.hub_token)  # fmt: skip
     if not math.isfinite(result.train_metrics.get("train_loss", 0.0)):
