@@ -371,6 +371,7 @@ class ExperimentRunner:
             "purpose": "the training split's most frequent label per task",
             "evaluations": {"reference": evaluate(majority_records(self.dataset_dir))},
         }
+        dataset = dataset_summary(self.dataset_dir)
         return {
             "preset": preset.name,
             "decodings": ["likelihood", "generation"],
@@ -378,13 +379,13 @@ class ExperimentRunner:
             "systems": systems,
             "fig3": self._fig3(evaluations),
             "fig4": self._fig4(evaluations),
-            "dataset": dataset_summary(self.dataset_dir),
+            "dataset": dataset,
             "seeds": {
                 "experiment": preset.seed,
                 "training": preset.seed,
                 "heads": preset.seed,
                 "bootstrap": preset.seed,
-                "simulation": dataset_summary(self.dataset_dir).get("seed"),
+                "simulation": dataset.get("seed"),
             },
             "commands": self.commands,
             "timings_s": self.timings,
