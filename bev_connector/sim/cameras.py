@@ -290,9 +290,10 @@ class CameraRig:
 
         cfg, weather = self.config, self.weather
         scene: dict[str, object] = {"type": "scene"}
-        # Fog needs the distance to the first surface: cast one ray per pixel centre ourselves (~30 ms for 18
-        # views) rather than rendering a depth AOV (twice the cost of the whole render).
+        # Fog needs the distance to the first surface: cast one ray per pixel centre ourselves (~40 ms of CPU for
+        # 18 views of 128 x 128) rather than rendering a depth AOV (about twice the cost of the whole render).
         self._with_depth = weather.fog_density_per_m > 0
+        self._pixel_rays: np.ndarray | None = None
         self._num_views = len(self.agent_vehicles) * len(cfg.cameras)
         sensors = {
             f"view_{k}": {"type": "perspective", "fov": cfg.fov_deg, "fov_axis": "x", "near_clip": 0.05}
@@ -391,16 +392,19 @@ class CameraRig:
 
         with mitsuba_variant(RGB_VARIANT):  # callable outside render_frame too
             cfg = self.config
-            u, v = np.meshgrid(np.arange(cfg.width) + 0.5, np.arange(cfg.height) + 0.5)
-            pixels = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], axis=1)
-            rays_camera = pixels @ np.linalg.inv(self.intrinsics.astype(np.float64)).T
-            rays_camera /= np.linalg.norm(rays_camera, axis=1, keepdims=True)
-            directions = np.einsum("vij,pj->vpi", self._world_cameras[:, :3, :3], rays_camera).reshape(-1, 3)
-            origins = np.repeat(self._world_cameras[:, :3, 3], len(rays_camera), axis=0)
-            ray = mi.Ray3f(
-                mi.Point3f(*(np.ascontiguousarray(origins[:, k], dtype=np.float32) for k in range(3))),
-                mi.Vector3f(*(np.ascontiguousarray(directions[:, k], dtype=np.float32) for k in range(3))),
+            if self._pixel_rays is None:  # unit rays through the pixel centres, camera frame, [3, H * W]
+                u, v = np.meshgrid(np.arange(cfg.width) + 0.5, np.arange(cfg.height) + 0.5)
+                pixels = np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
+                rays = np.linalg.inv(self.intrinsics.astype(np.float64)) @ pixels
+                self._pixel_rays = (rays / np.linalg.norm(rays, axis=0, keepdims=True)).astype(np.float32)
+            rotations = self._world_cameras[:, :3, :3].astype(np.float32)
+            directions = (
+                np.matmul(rotations, self._pixel_rays).transpose(1, 0, 2).reshape(3, -1)
+            )  # [3, V * P]
+            origins = np.repeat(
+                self._world_cameras[:, :3, 3].T.astype(np.float32), self._pixel_rays.shape[1], axis=1
             )
+            ray = mi.Ray3f(mi.Point3f(*origins), mi.Vector3f(*directions))
             hit = self.scene.ray_intersect_preliminary(ray)
             valid = hit.is_valid()
             dr.eval(valid, hit.t)
