@@ -8,7 +8,14 @@ import pytest
 from show_dataset import EGO_FRONT_COLOR, build_show_dataset
 
 from bev_connector.cli import main
-from bev_connector.sim.show import STATE_COLORS, _draw_bev, link_state, load_episode, render_show
+from bev_connector.sim.show import (
+    STATE_COLORS,
+    _draw_bev,
+    lidar_points_world,
+    link_state,
+    load_episode,
+    render_show,
+)
 
 
 @pytest.fixture(scope="module")
@@ -29,6 +36,15 @@ def test_link_state():
     assert link_state({"los": False, "label_blockage": -1}) == "NLoS"
     assert link_state({"los": True, "label_blockage": 1}) == "about to be blocked"
     assert link_state({"los": True, "label_blockage": 0}) == "LoS"
+
+
+def test_lidar_points_placed_with_the_true_pose():
+    # agent at (10, 5) heading north (yaw 90 deg): its forward point (2, 0) is 2 m north of it, its left (0, 1) west
+    row = {
+        "lidar_points": [[2.0, 0.0, 0.5, 0.3], [0.0, 1.0, 0.5, 0.3]],
+        "pose_true": [10, 5, 0, 0, 0, np.pi / 2],
+    }
+    np.testing.assert_allclose(lidar_points_world(row), [[10.0, 7.0], [9.0, 5.0]], atol=1e-9)
 
 
 def test_load_episode_reads_the_three_tables(dataset_dir):

@@ -8,6 +8,7 @@ Reads the on-disk layout of docs/data_format.md (`DIR/episodes`, `DIR/frames`, `
   did not reach the RSU), the RSU, and the RSU-ego ray coloured by the link state: green = LoS, red = NLoS,
   orange = LoS now but blocked within the next frames (`label_blockage == 1`, the blocker outlined in orange);
   on NLoS frames the obstructing object (`obstruction_id`, when the dataset has it) is outlined in red;
+- the LiDAR returns of the ego (cyan dots) and of the chosen helper (violet), placed with their true poses;
 - every camera view of the ego, and optionally of one helper;
 
 and at the bottom the ego's received power over the whole episode with the availability threshold line
@@ -108,10 +109,44 @@ def _box_polygon(box: np.ndarray) -> np.ndarray:
     return corners @ rotation.T + [cx, cy]
 
 
-def _draw_bev(ax: Any, record: EpisodeRecord, frame_index: int, range_m: float | None) -> None:
+LIDAR_COLORS = {0: "#00e5ff"}  # ego; helpers use HELPER_LIDAR_COLOR
+HELPER_LIDAR_COLOR = "#c77dff"
+MAX_PLOTTED_POINTS = 6000
+
+
+def lidar_points_world(agent_row: dict[str, Any]) -> np.ndarray:
+    """`[N, 2]` world x, y of an agent row's LiDAR points (agent frame -> world with its true pose)."""
+    import torch
+
+    from ..geometry import pose_to_matrix
+
+    points = np.asarray(agent_row["lidar_points"], dtype=np.float64).reshape(-1, 4)
+    T = pose_to_matrix(torch.tensor(agent_row["pose_true"], dtype=torch.float64)).numpy()
+    return points[:, :3] @ T[:3, :3].T[:, :2] + T[:2, 3]
+
+
+def _draw_lidar(ax: Any, record: EpisodeRecord, frame_index: int, agents: list[int]) -> None:
+    for agent_index in agents:
+        row = record.agent(frame_index, agent_index)
+        if row is None or len(row["lidar_points"]) == 0:
+            continue
+        xy = lidar_points_world(row)
+        step = max(1, len(xy) // MAX_PLOTTED_POINTS)
+        color = LIDAR_COLORS.get(agent_index, HELPER_LIDAR_COLOR)
+        ax.scatter(xy[::step, 0], xy[::step, 1], s=0.4, color=color, alpha=0.7, linewidths=0, zorder=2.5)
+
+
+def _draw_bev(
+    ax: Any,
+    record: EpisodeRecord,
+    frame_index: int,
+    range_m: float | None,
+    lidar_agents: list[int] | None = None,
+) -> None:
     from matplotlib.patches import Polygon
 
     episode, frame = record.episode, record.frame(frame_index)
+    _draw_lidar(ax, record, frame_index, lidar_agents or [])
     static = np.asarray(episode["static_boxes"], dtype=np.float64).reshape(-1, 7)
     static_classes = list(episode.get("static_classes") or ["building"] * len(static))
     obstruction = int(frame.get("obstruction_id", -1))  # older datasets lack the field
@@ -140,13 +175,13 @@ def _draw_bev(ax: Any, record: EpisodeRecord, frame_index: int, range_m: float |
                              edgecolor=edge, linewidth=width, linestyle=style, zorder=3))  # fmt: skip
         label = str(vid) if agent is None else ("ego" if agent[0] == 0 else f"h{agent[0]}")
         ax.text(box[0], box[1], label, fontsize=6, ha="center", va="center", color="white", zorder=5,
-                fontweight="bold")  # fmt: skip
+                fontweight="bold", clip_on=True)  # fmt: skip
     rsu = np.asarray(frame.get("rsu_antenna_position") or episode["rsu_position"], dtype=np.float64)
     ego = np.asarray(frame["ego_antenna_position"], dtype=np.float64)
     state = link_state(frame)
     ax.plot([rsu[0], ego[0]], [rsu[1], ego[1]], color=STATE_COLORS[state], linewidth=2.0, zorder=4)
     ax.plot(rsu[0], rsu[1], marker="^", markersize=9, color="black", zorder=6)
-    ax.text(rsu[0], rsu[1] + 2.5, "RSU", fontsize=7, ha="center", zorder=6)
+    ax.text(rsu[0], rsu[1] + 2.5, "RSU", fontsize=7, ha="center", zorder=6, clip_on=True)
     if range_m is None:
         centre = (rsu[:2] + ego[:2]) / 2
         half = max(35.0, 0.5 * float(np.max(np.abs(rsu[:2] - ego[:2]))) + 25.0)
@@ -252,13 +287,14 @@ def render_show(
     num_views = len(first_ego["camera_names"]) if first_ego is not None else 3
     views = num_views * (2 if helper is not None else 1)
     rows = len(frame_indices)
-    figure = plt.figure(figsize=(3.4 + 1.9 * views, 3.1 * rows + 2.0))
+    figure = plt.figure(figsize=(4.6 + 1.9 * views, 3.9 * rows + 2.0))
     grid = figure.add_gridspec(
-        rows + 1, 1 + views, height_ratios=[3.1] * rows + [1.7], width_ratios=[2.2] + [1.0] * views,
+        rows + 1, 1 + views, height_ratios=[3.9] * rows + [1.7], width_ratios=[2.9] + [1.0] * views,
         hspace=0.4, wspace=0.18,
     )  # fmt: skip
     for row, frame_index in enumerate(frame_indices):
-        _draw_bev(figure.add_subplot(grid[row, 0]), record, frame_index, range_m)
+        lidar_agents = [0] if helper is None else [0, helper]
+        _draw_bev(figure.add_subplot(grid[row, 0]), record, frame_index, range_m, lidar_agents)
         ego_axes = [figure.add_subplot(grid[row, 1 + k]) for k in range(num_views)]
         _draw_views(ego_axes, record.agent(frame_index, 0), "ego")
         if helper is not None:
@@ -268,7 +304,8 @@ def render_show(
     weather = record.episode.get("weather", "")
     figure.suptitle(
         f"episode {episode_id} ({weather}, {record.episode.get('split', '')})\n"
-        "cyan = ego, purple = helpers (dashed: not shared); outline: orange = future blocker, red = obstruction",
+        "cyan = ego (box, LiDAR dots), purple = helpers (dashed: not shared; violet dots: the shown helper's LiDAR); "
+        "outline: orange = future blocker, red = obstruction",
         fontsize=9,
     )
     out = Path(out_path)
