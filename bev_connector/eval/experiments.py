@@ -165,41 +165,46 @@ class ExperimentRunner:
     def prepare_caches(self) -> dict[str, str]:
         """One frozen encoder + feature cache per modality; returns `{modality: cache name}`."""
         from ..encoder.cache import cache_dir, encode_dataset
-        from .stages import cache_is_complete, pretrain_encoder
+        from .stages import cache_is_complete, check_cache_current, pretrain_encoder, pretrain_encoder_argv
 
         caches = {}
         self.commands.setdefault("pretrain_encoder", {})
         self.commands.setdefault("encode", {})
+        self.commands.setdefault("caches", {})
         for modality in self.modalities:
             name = modality
             folder = cache_dir(self.dataset_dir, name)
             encoder_dir = self.out / "encoders" / modality
+            argv = pretrain_encoder_argv(
+                self.dataset_dir, encoder_dir, modality, self._repo_file(self.preset.encoder_config),
+                self.preset.encoder, self.preset.seed,
+            )  # fmt: skip
+            self.commands["pretrain_encoder"][modality] = "python recipes/pretrain_encoder.py " + " ".join(
+                map(shlex.quote, argv)
+            )
             self.commands["encode"][modality] = (
                 f"bev-connector encode {self.dataset_dir} --encoder {encoder_dir} --name {name} --modality {modality}"
             )
-            if cache_is_complete(folder):
-                self.log(f"encoders: reusing cache {folder}")
-                caches[modality] = name
-                continue
-            self.commands["pretrain_encoder"][modality] = self._timed(
-                f"pretrain_encoder/{modality}",
-                lambda m=modality, d=encoder_dir: pretrain_encoder(
-                    self.dataset_dir,
-                    d,
-                    m,
-                    self._repo_file(self.preset.encoder_config),
-                    self.preset.encoder,
-                    self.preset.seed,
-                ),
-            )
-            self.log(f"encoders: caching {modality} features into {folder}")
-            self._timed(
-                f"encode/{modality}",
-                lambda d=encoder_dir, m=modality, n=name: encode_dataset(
-                    self.dataset_dir, d, n, modality=m, progress=self.progress
-                ),
-            )
             caches[modality] = name
+            if cache_is_complete(folder):
+                check_cache_current(self.dataset_dir, folder)
+                self.log(f"encoders: reusing cache {folder}")
+            else:
+                self._timed(
+                    f"pretrain_encoder/{modality}", lambda a=argv, d=encoder_dir: pretrain_encoder(a, d)
+                )
+                self.log(f"encoders: caching {modality} features into {folder}")
+                self._timed(
+                    f"encode/{modality}",
+                    lambda d=encoder_dir, m=modality, n=name: encode_dataset(
+                        self.dataset_dir, d, n, modality=m, progress=self.progress
+                    ),
+                )
+            # which encoder made the cache (a given dataset may bring caches of its own)
+            info = json.loads((folder / "cache.json").read_text())
+            self.commands["caches"][modality] = {
+                k: info.get(k) for k in ("encoder", "modality", "rows", "shape")
+            }
         return caches
 
     # ------------------------------------------------------------------------------------------ 3. runs
@@ -452,6 +457,7 @@ class ExperimentRunner:
         """Run (or resume) every stage and write `results.json`, `report.md` and the plots."""
         start = time.perf_counter()
         self.prepare_dataset()
+        self._check_same_dataset()
         caches = self.prepare_caches()
         self._check_splits()
         self.train_runs(caches)
@@ -463,6 +469,25 @@ class ExperimentRunner:
         paths = write_report(results, self.out)
         self.log(f"wrote {self.out / RESULTS_FILE}, " + ", ".join(str(p) for p in paths.values()))
         return results
+
+    def _check_same_dataset(self) -> None:
+        """Every stage under OUT/ must come from one dataset: refuse to resume on a different one."""
+        from .stages import dataset_fingerprint
+
+        path = self.out / "experiment.json"
+        current = {
+            "dataset_dir": str(self.dataset_dir),
+            "dataset_fingerprint": dataset_fingerprint(self.dataset_dir),
+        }
+        if path.is_file():
+            recorded = json.loads(path.read_text())
+            if recorded.get("dataset_fingerprint") != current["dataset_fingerprint"]:
+                raise ValueError(
+                    f"{self.out} holds results of another dataset ({recorded}), not of {current}: "
+                    "use a new --out folder (or delete this one)"
+                )
+        else:
+            _write_json(path, {**current, "preset": self.preset.name})
 
     def _check_splits(self) -> None:
         from .stages import split_episodes

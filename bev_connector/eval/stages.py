@@ -7,7 +7,6 @@ components' Python entry points in-process (no subprocesses), so progress bars a
 from __future__ import annotations
 
 import json
-import shlex
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -172,21 +171,36 @@ def cache_is_complete(folder: str | Path) -> bool:
     return (folder / "cache.json").is_file() and (folder / "features.npy").is_file()
 
 
-def pretrain_encoder(
+def check_cache_current(dataset_dir: str | Path, folder: str | Path) -> None:
+    """Refuse a feature cache written for another version of the dataset (e.g. re-simulated in place)."""
+    from ..encoder.inputs import load_split_table
+
+    info = json.loads((Path(folder) / "cache.json").read_text())
+    agent_frames = load_split_table(dataset_dir, "agent_frames")
+    current = (len(agent_frames), getattr(agent_frames, "_fingerprint", None))
+    cached = (info.get("rows"), info.get("dataset_fingerprint"))
+    if cached != current:
+        raise ValueError(
+            f"the feature cache {folder} was written for other agent frames (rows, fingerprint {cached}) than "
+            f"the dataset now holds {current}: delete it (or re-encode with `bev-connector encode --overwrite`)"
+        )
+
+
+def dataset_fingerprint(dataset_dir: str | Path) -> str | None:
+    """The simulator's fingerprint of a dataset folder (`simulation.json`)."""
+    path = Path(dataset_dir) / "simulation.json"
+    return json.loads(path.read_text()).get("fingerprint") if path.is_file() else None
+
+
+def pretrain_encoder_argv(
     dataset_dir: str | Path,
     encoder_dir: str | Path,
     modality: str,
     config_file: str | None,
     settings: Mapping[str, Any],
     seed: int,
-) -> str:
-    """Pre-train (or reuse) the frozen BEV encoder of one modality with the encoder recipe's Python entry.
-
-    Returns the `recipes/pretrain_encoder.py` command that reproduces it.
-    """
-    from ..encoder.pretrain_recipe import parse_pretraining_args, run_pretraining
-
-    encoder_dir = Path(encoder_dir)
+) -> list[str]:
+    """Flags of `recipes/pretrain_encoder.py` for the frozen BEV encoder of one modality."""
     argv = ["--config", config_file] if config_file else []
     values = {
         "dataset_dir": dataset_dir,
@@ -197,10 +211,15 @@ def pretrain_encoder(
     }
     for key, value in values.items():
         argv += [f"--{key}", *([str(v) for v in value] if isinstance(value, list | tuple) else [str(value)])]
-    command = "python recipes/pretrain_encoder.py " + " ".join(shlex.quote(arg) for arg in argv)
-    if not (encoder_dir / "config.json").is_file():
+    return argv
+
+
+def pretrain_encoder(argv: list[str], encoder_dir: str | Path) -> None:
+    """Pre-train (unless `encoder_dir` already holds it) with the encoder recipe's Python entry."""
+    from ..encoder.pretrain_recipe import parse_pretraining_args, run_pretraining
+
+    if not (Path(encoder_dir) / "config.json").is_file():
         run_pretraining(*parse_pretraining_args(argv))
-    return command
 
 
 # -------------------------------------------------------------------------------------------------- heads
