@@ -182,9 +182,12 @@ PRESETS: dict[str, ExperimentPreset] = {
         simulate_workers=2,
         backbone="smollm2",
         recipe_config="recipes/configs/smollm2.yaml",
-        # a CPU budget: 40 optimizer steps of batch 8 per connector, checkpoint chosen on validation loss
+        # a CPU budget: 40 optimizer steps of batch 8 per connector (the recipe's SmolLM2 config takes 300), so
+        # the learning rate is 5e-4 instead of 1e-4 (set before any result was seen); checkpoint chosen on the
+        # validation loss
         training={
             "max_steps": 40,
+            "learning_rate": 5e-4,
             "per_device_train_batch_size": 8,
             "eval_steps": 20,
             "save_steps": 20,
