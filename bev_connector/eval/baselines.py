@@ -164,7 +164,9 @@ class HeadTrainingArguments:
     batch_size: int = 32
     max_epochs: int = 40
     patience: int = 6
-    class_balanced: bool = True  # weight the loss by inverse class frequency of the training labels
+    class_balanced: bool = (
+        False  # True: weight the loss by inverse class frequency (favours macro-F1 over accuracy)
+    )
 
     def __post_init__(self) -> None:
         for name in ("batch_size", "max_epochs", "patience"):
