@@ -150,8 +150,14 @@ def _small_sensors() -> dict[str, Any]:
 
 
 PRESETS: dict[str, dict[str, Any]] = {
-    # seed 11: the smoke episode's line of sight is lost to a vehicle in its last frames (a blockage event)
-    "smoke": {"seed": 11, "num_episodes": 1, "num_frames": 20, "weather_counts": {"noon": 1}, **_small_sensors()},
+    # seed 21: the smoke episode's line of sight is lost to a truck after 1.1 s (a blockage event)
+    "smoke": {
+        "seed": 21,
+        "num_episodes": 1,
+        "num_frames": 20,
+        "weather_counts": {"noon": 1},
+        **_small_sensors(),
+    },
     "small": {"num_episodes": 8, "num_frames": 60, "weather_counts": {"noon": 4, "night": 2, "rain": 2}},
     "paper": {"num_episodes": 50, "num_frames": 200, "weather_counts": {"noon": 30, "night": 10, "rain": 10}},
 }

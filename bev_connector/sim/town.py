@@ -44,7 +44,7 @@ class TownConfig:
     sidewalk_m: float = 2.0
     building_height_m: tuple[float, float] = (8.0, 35.0)
     outer_ring_depth_m: float = 20.0
-    rsu_height_m: float = 6.5
+    rsu_height_m: float = 5.0
     rsu_corner_offset_m: float = 6.5
 
     def __post_init__(self) -> None:

@@ -2,9 +2,9 @@
 
 Every vehicle follows its lane (one lane per direction, right-hand traffic), turns at intersections (straight,
 left or right, chosen by its own seeded generator; no U-turns unless at a dead end), keeps a gap to the vehicle
-ahead on its path and drives at its own desired speed. Cross traffic at intersections is not arbitrated (boxes
-may pass through each other inside an intersection): it does not change what the sensors and the radio see
-in a way that matters for the labels.
+ahead on its path and drives at its own desired speed. An intersection is reserved by one vehicle at a time
+(requested within braking distance, granted tall vehicles first, then by id), so crossing vehicles do not drive
+through each other.
 
 Scenarios create the paper's situation (a blocker the ego cannot see yet, which a helper can): tall vehicles are
 spawned behind the ego on its own lane, around the corner of the ego's next intersection (hidden by the corner
@@ -84,6 +84,10 @@ class Route:
         self.heading = heading
         start = self._lane_point(node, heading, self.half_road - back_m)
         self.points = [start]
+        # (node, s_in, s_out): arc lengths where the route enters and leaves each intersection it crosses
+        self.visits: list[tuple[tuple[int, int], float, float]] = []
+        if back_m > 0:
+            self.visits.append((node, max(0.0, back_m - cfg.road_width_m), back_m))
         self._append_straight()
 
     def _lane_point(self, node: tuple[int, int], heading: int, along: float) -> np.ndarray:
@@ -108,6 +112,7 @@ class Route:
             options = [(self.heading + 2) % 4]
         new_heading = int(options[self.rng.integers(len(options))])
         entry = self.points[-1]
+        s_in = self.length()
         exit_point = self._lane_point(self.node, new_heading, self.half_road)
         if new_heading != self.heading:
             # Quadratic Bezier through the corner where the two lane lines cross.
@@ -116,6 +121,7 @@ class Route:
             for u in np.linspace(0, 1, 8)[1:-1]:
                 self.points.append((1 - u) ** 2 * entry + 2 * u * (1 - u) * corner + u**2 * exit_point)
         self.points.append(exit_point)
+        self.visits.append((self.node, s_in, self.length()))
         self.heading = new_heading
         self._append_straight()
 
@@ -237,7 +243,11 @@ def spawn_vehicles(town: Town, config: TrafficConfig, rng: np.random.Generator) 
 
     # Ego: on a segment leading into or out of the RSU's intersection, so it passes the RSU.
     ci, cj = town.rsu_intersection
-    heading = int(rng.integers(4))
+    # Mostly approach so that the RSU stands on the far side of the intersection: the link then crosses the
+    # cross street, where crossing traffic cuts it.
+    rsu_offset = town.rsu_position[:2] - town.intersection_xy(ci, cj)
+    far_side = [h for h in range(4) if float(np.dot(_DIRECTIONS[h], rsu_offset)) > 0]
+    heading = int(rng.choice(far_side)) if rng.random() < 0.8 else int(rng.integers(4))
     d = _DIRECTIONS[heading]
     node = (ci - d[0], cj - d[1]) if rng.random() < 0.75 else (ci, cj)
     ego = add("car", "ego", new_route(node, heading), back_m + float(rng.uniform(0.35, 0.7) * edge_len))
@@ -260,9 +270,9 @@ def spawn_vehicles(town: Town, config: TrafficConfig, rng: np.random.Generator) 
         dc = _DIRECTIONS[h_cross]
         start = (nxt[0] - dc[0], nxt[1] - dc[1])
         if 0 <= start[0] < count and 0 <= start[1] < count and len(blockers) < config.num_tall:
-            cls = str(rng.choice(TALL_CLASSES))
+            cls = str(rng.choice(("truck", "bus")))  # tall enough to cut the link right in front of the ego
             desired = float(rng.uniform(*VEHICLE_SPEEDS[cls]))
-            arrival = ego_arrival_s + float(rng.uniform(-0.5, 2.5))
+            arrival = ego_arrival_s + float(rng.uniform(-1.5, 1.5))
             s_abs = max(0.0, entry_s - 0.85 * desired * arrival)
             v = add(cls, "background", new_route(start, h_cross), s_abs, desired)
             if v is not None:
@@ -288,27 +298,78 @@ def spawn_vehicles(town: Town, config: TrafficConfig, rng: np.random.Generator) 
     return vehicles
 
 
-def _leader_gap(
-    vehicle: Vehicle,
-    others_xy: np.ndarray,
-    others_yaw: np.ndarray,
-    others_len: np.ndarray,
-    look_ahead_m: float,
-) -> float:
-    """Bumper-to-bumper distance to the nearest vehicle ahead on this vehicle's path that drives the same way.
+def _priority(vehicle: Vehicle) -> tuple[int, int]:
+    """Right of way at intersections: tall vehicles first (they keep crossing the ego's link), then by id."""
+    return (0 if vehicle.vehicle_class in TALL_CLASSES else 1, vehicle.vehicle_id)
 
-    Vehicles crossing the path (other heading) are ignored, so intersections never deadlock. inf if none.
+
+def _leader_gap(vehicle: Vehicle, boxes: np.ndarray, look_ahead_m: float) -> float:
+    """Free distance ahead on this vehicle's path before it would touch a vehicle driving the same way (inf if
+    none). Crossing traffic is handled by the intersection reservations of `simulate_traffic`.
+
+    Args:
+        vehicle: the vehicle deciding its speed.
+        boxes: `[N, 7]` the other vehicles' current boxes.
+        look_ahead_m: how far along its path to look.
     """
+    if len(boxes) == 0:
+        return float("inf")
     steps = np.arange(1.0, look_ahead_m + 1.0)
     ahead_xy, ahead_yaw = vehicle.route.pose_at(vehicle.s + steps)
-    dist = np.linalg.norm(ahead_xy[:, None, :] - others_xy[None, :, :], axis=-1)  # [steps, others]
-    same_way = np.cos(ahead_yaw[:, None] - others_yaw[None, :]) > 0.5
-    hit = (dist < 1.6) & same_way  # within a lane's half width of the path
+    delta = ahead_xy[:, None, :] - boxes[None, :, :2]  # [steps, others, 2]
+    cos_o, sin_o = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
+    local_x = delta[..., 0] * cos_o + delta[..., 1] * sin_o
+    local_y = -delta[..., 0] * sin_o + delta[..., 1] * cos_o
+    touches = (np.abs(local_x) < boxes[:, 3] / 2 + 0.5) & (
+        np.abs(local_y) < boxes[:, 4] / 2 + vehicle.size[1] / 2
+    )
+    same_way = np.cos(ahead_yaw[:, None] - boxes[None, :, 6]) > 0.3
+    hit = touches & same_way
     if not hit.any():
         return float("inf")
-    first_step = np.argmax(hit.any(axis=1))
-    other = int(np.argmax(hit[first_step]))
-    return float(steps[first_step] - vehicle.size[0] / 2 - others_len[other] / 2)
+    return float(steps[int(np.argmax(hit.any(axis=1)))] - vehicle.size[0] / 2)
+
+
+def _intersection_limits(vehicles: list[Vehicle], holders: dict[tuple[int, int], int]) -> np.ndarray:
+    """One vehicle per intersection at a time: update the reservations and return, per vehicle, the free
+    distance before an intersection it may not enter yet (inf when it may go on).
+
+    A vehicle requests the intersection ahead once it is within braking distance (+3 m) of it; requests are
+    granted in right-of-way order (tall vehicles first, then by id: they keep crossing the ego's link) when no
+    other vehicle holds it; the holder releases it when its rear has left. No wait cycles: a holder never waits
+    for a reservation it does not need.
+    """
+    limits = np.full(len(vehicles), np.inf)
+    order = sorted(range(len(vehicles)), key=lambda k: _priority(vehicles[k]))
+    for k in order:
+        v = vehicles[k]
+        half = v.size[0] / 2
+        for node, _, s_out in v.route.visits:
+            if holders.get(node) == k and v.s - half > s_out:
+                del holders[node]
+    for k in order:
+        v = vehicles[k]
+        half = v.size[0] / 2
+        for node, s_in, s_out in v.route.visits:
+            if s_out <= v.s - half:
+                continue  # already left
+            distance = s_in - (v.s + half)
+            holder = holders.get(node)
+            if distance <= 0:  # inside (spawned there or entered): take it if free, never stop inside
+                if holder is None:
+                    holders[node] = k
+            elif distance <= v.speed**2 / 8.0 + 3.0:
+                if holder is None or holder == k:
+                    holders[node] = k
+                else:
+                    limits[k] = distance - 0.5
+            break  # only the next intersection matters
+    return limits
+
+
+def _priority(vehicle: Vehicle) -> tuple[int, int]:
+    """Right of way: tall vehicles first, then by id."""
+    return (0 if vehicle.vehicle_class in TALL_CLASSES else 1, vehicle.vehicle_id)
 
 
 def simulate_traffic(
@@ -325,20 +386,22 @@ def simulate_traffic(
     count = len(vehicles)
     boxes = np.zeros((num_frames, count, 7), dtype=np.float32)
     speeds = np.zeros((num_frames, count), dtype=np.float32)
-    lengths = np.array([v.size[0] for v in vehicles])
+    holders: dict[tuple[int, int], int] = {}
     for v in vehicles:
         v.route.ensure_length(v.s + 12.0 * DT_S * num_frames + 60.0)
     for t in range(num_frames):
         poses = [v.route.pose_at(v.s) for v in vehicles]
         xy = np.array([p[0] for p in poses])
-        yaw = np.array([float(p[1]) for p in poses])
         for k, v in enumerate(vehicles):
             boxes[t, k] = [xy[k, 0], xy[k, 1], v.size[2] / 2, *v.size, float(poses[k][1])]
             speeds[t, k] = v.speed
         # Update speeds (simple gap keeping with bounded acceleration), then advance.
+        limits = _intersection_limits(vehicles, holders)
         for k, v in enumerate(vehicles):
-            others = np.arange(count) != k
-            gap = _leader_gap(v, xy[others], yaw[others], lengths[others], look_ahead_m=25.0)
+            gap = min(
+                _leader_gap(v, np.delete(boxes[t], k, axis=0), look_ahead_m=25.0),
+                limits[k] + config.min_gap_m,
+            )
             target = min(v.desired_speed, max(0.0, (gap - config.min_gap_m) / 1.2))
             accel = np.clip((target - v.speed) / DT_S, -6.0, 2.5)
             v.speed = float(max(0.0, v.speed + accel * DT_S))
