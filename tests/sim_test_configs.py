@@ -8,8 +8,6 @@ from bev_connector.sim.cameras import CameraConfig
 from bev_connector.sim.config import SimulationConfig, preset_config
 from bev_connector.sim.lidar import LidarConfig
 from bev_connector.sim.radio import RadioConfig
-from bev_connector.sim.town import TownConfig
-from bev_connector.sim.traffic import TrafficConfig
 
 TINY_SENSORS = {
     "lidar": LidarConfig(beams=8, azimuths=128),
