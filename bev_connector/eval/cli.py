@@ -21,6 +21,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fig3-mode", choices=FIG3_MODES, default=None, help="how Fig. 3 varies the helpers")
     parser.add_argument("--seed", type=int, default=None, help="seed of training, heads and bootstrap")
     parser.add_argument(
+        "--helper-counts",
+        default=None,
+        help="Fig. 3's helper counts, comma-separated (default: the preset's 0..5)",
+    )
+    parser.add_argument(
         "--systems",
         default=None,
         help="comma-separated subset of systems to run (e.g. bev_injection,ego_llm_img_lidar,gru); a later run "
@@ -41,6 +46,8 @@ def run(args: argparse.Namespace) -> int:
         changes["fig3_mode"] = args.fig3_mode
     if args.seed is not None:
         changes["seed"] = args.seed
+    if args.helper_counts is not None:
+        changes["helper_counts"] = tuple(int(k) for k in args.helper_counts.split(","))
     if changes:
         preset = preset.replace(**changes)
     command = "bev-connector " + " ".join(map(shlex.quote, sys.argv[1:])) if sys.argv[1:] else None

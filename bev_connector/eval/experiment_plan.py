@@ -198,7 +198,7 @@ PRESETS: dict[str, ExperimentPreset] = {
         encoder={"num_train_epochs": 1, "frame_stride": 3},
         head={},
         head_training={"max_epochs": 40, "patience": 6},
-        max_new_tokens=16,
+        max_new_tokens=8,  # the verdict is the answer's first word
         eval_batch_size=16,
         bootstrap_resamples=1000,
     ),

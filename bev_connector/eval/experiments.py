@@ -286,6 +286,7 @@ class ExperimentRunner:
 
     def _evaluate_run(self, run: RunSpec, cache_name: str) -> dict[str, Any]:
         from .evaluate import evaluate_connector
+        from .stages import recipe_value
 
         backbone, tokenizer = self.backbone()
         decodings = ["likelihood"] + (["generation"] if self.preset.decodes_by_generation(run.name) else [])
@@ -309,7 +310,12 @@ class ExperimentRunner:
             for decoding, r in result.items()
         }
         content["helpers"] = {}
+        max_helpers = recipe_value(self.preset, "max_agents") - 1
         for count in run.eval_helpers:
+            if count >= max_helpers and run.data.get("num_helpers") is None:
+                # all helpers kept: the unmasked evaluation above is this point
+                content["helpers"][str(count)] = content["likelihood"]["records"]
+                continue
             masked = evaluate_connector(
                 connector_dir, self.dataset_dir, backbone, tokenizer, num_helpers=count, decodings=["likelihood"],
                 **common,
