@@ -4,7 +4,7 @@ Reads the on-disk layout of docs/data_format.md (`DIR/episodes`, `DIR/frames`, `
 `datasets.Dataset` saved with `save_to_disk`). One row of panels per chosen frame:
 
 - the BEV map (world frame, x east to the right, y north up): buildings and other static boxes, every vehicle
-  coloured by class with its id, the ego (thick outline) and the helpers (`h1`, `h2`, ...; dashed when their data
+  coloured by class with its id and a black bar on its front end, the ego (thick outline) and the helpers (`h1`, `h2`, ...; dashed when their data
   did not reach the RSU), the RSU, and the RSU-ego ray coloured by the link state: green = LoS, red = NLoS,
   orange = LoS now but blocked within the next frames (`label_blockage == 1`, the blocker outlined in orange);
   on NLoS frames the obstructing object (`obstruction_id`, when the dataset has it) is outlined in red;
@@ -173,6 +173,10 @@ def _draw_bev(
             edge, width = STATE_COLORS["NLoS"], 2.2
         ax.add_patch(Polygon(_box_polygon(box), closed=True, facecolor=CLASS_COLORS.get(cls, "#555555"),
                              edgecolor=edge, linewidth=width, linestyle=style, zorder=3))  # fmt: skip
+        # heading: a black bar across the front quarter of the box
+        heading = np.array([np.cos(box[6]), np.sin(box[6])])
+        bar = box[:2] + np.outer([0.3 * box[3], 0.5 * box[3]], heading)
+        ax.plot(bar[:, 0], bar[:, 1], color="black", linewidth=1.6, zorder=4, clip_on=True)
         label = str(vid) if agent is None else ("ego" if agent[0] == 0 else f"h{agent[0]}")
         ax.text(box[0], box[1], label, fontsize=6, ha="center", va="center", color="white", zorder=5,
                 fontweight="bold", clip_on=True)  # fmt: skip
