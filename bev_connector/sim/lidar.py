@@ -1,22 +1,23 @@
 """Rotating LiDAR ray-cast on the same Mitsuba scene the radio uses (Sionna RT's `scene.mi_scene`).
 
-All `beams x azimuths` rays of one sweep are cast with ONE `mi_scene.ray_intersect_preliminary` call (about 1-2 ms
-of CPU for 32 x 512); the incidence angle comes from a table of triangle normals, not from Mitsuba's full surface
-interaction (5x the CPU time). It runs in whatever Mitsuba variant the scene was built in (Sionna's `llvm_ad_mono_polarized`); no
-variant switch is needed.
+All `beams x azimuths` rays of one sweep are cast with ONE `mi_scene.ray_intersect_preliminary` call (about 1.5 ms
+of CPU for 32 x 512; a whole sweep with its numpy post-processing ~6-8 ms of CPU). The incidence angle comes from
+a table of triangle normals rather than from Mitsuba's full surface interaction (5x the CPU time of the cast).
+It runs in whatever Mitsuba variant the scene was built in (Sionna's `llvm_ad_mono_polarized`): no variant switch.
 
 Object ids (docs/data_format.md): a vehicle id `0 <= id < 10000`, a static object id `>= 10000`, `-1` for the
 ground. A hit shape is mapped to our id through a `ShapeIdTable` built once per scene: the Dr.Jit registry index
-of each shape (what `reinterpret_array(UInt32, si.shape)` returns for a hit) -> object id. Shape names are turned
-into ids by `parse_object_id` (names carrying `obj_<id>`, ground names -> -1) or by a mapping given by the caller.
-The table must be rebuilt if shapes are added to or removed from the scene (moving vertices keeps it valid).
+of each shape (what `reinterpret_array(UInt32, hit.shape)` returns for a hit) -> object id. Shape names are turned
+into ids by `parse_object_id` (`obj_<id>`, `static-<id>`, `vehicle-<id>`; ground names -> -1) or by a mapping
+given by the caller. Rebuild the table if shapes are added or removed (moving vertices keeps it valid: the
+vehicles' triangle normals are re-read before every sweep).
 
 Sensor geometry: the LiDAR sits `mount_height_m` above the agent origin (centre of the footprint, on the ground);
 the sensor frame is the agent frame shifted up, so points are returned in the AGENT frame (x forward, y left,
 z up). Returns of the vehicle carrying the sensor (`self_object_id`) are dropped, as a real sensor masks them.
 
 Intensity: `reflectivity(class) * |cos(incidence)| * min(1, (r_ref / r)^2)` times the weather's wet-surface
-scale, in [0, 1].
+scale, in [0, 1]. Weather: random dropouts, two-way extinction in rain and extra range noise (`weather.py`).
 """
 
 from __future__ import annotations
