@@ -150,7 +150,7 @@ def _small_sensors() -> dict[str, Any]:
 
 
 PRESETS: dict[str, dict[str, Any]] = {
-    # seed 21: the smoke episode's line of sight is lost to a truck after 1.1 s (a blockage event)
+    # seed 21: the smoke episode's line of sight is lost to a crossing truck after 0.6 s (a blockage event)
     "smoke": {
         "seed": 21,
         "num_episodes": 1,

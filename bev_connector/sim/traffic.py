@@ -6,9 +6,13 @@ ahead on its path and drives at its own desired speed. An intersection is reserv
 (requested within braking distance, granted tall vehicles first, then by id), so crossing vehicles do not drive
 through each other.
 
-Scenarios create the paper's situation (a blocker the ego cannot see yet, which a helper can): tall vehicles are
-spawned behind the ego on its own lane, around the corner of the ego's next intersection (hidden by the corner
-buildings), and elsewhere at random; helpers are spawned just behind some of them, so they see them.
+Scenarios aim at the paper's situation (blockages, and blockers a helper sees): the ego always approaches the
+RSU's intersection with the RSU on its far side, so the link crosses the cross street's near lane low enough for a
+truck or bus to cut it; a train of trucks and buses on that cross street (from the ego's left, driving straight on)
+is timed to cross one after another from about when the ego arrives, hidden by the corner buildings until they
+enter the intersection; one tall vehicle follows the ego and others drive anywhere; helpers follow the last
+blockers placed, so their LiDARs see them. Measured on `small`: the ego's own LiDAR still hits almost every blocker
+at t (docs/simulator.md says why).
 """
 
 from __future__ import annotations
@@ -40,7 +44,12 @@ class TrafficConfig:
     Args:
         num_helpers: cooperative vehicles besides the ego (agent indices 1..num_helpers).
         num_background_cars: extra non-cooperative cars.
-        num_tall: extra non-cooperative tall vehicles (van, truck or bus), the likely blockers.
+        num_tall: extra non-cooperative tall vehicles (van, truck or bus): one follows the ego, the rest drive
+            anywhere.
+        num_timed_crossers: trucks and buses on the cross street of the ego's next intersection (from the ego's
+            left where the grid has that arm, else from its right), timed to cross it straight on one after
+            another from about when the ego arrives (as many as fit on that arm).
+        crosser_interval_s: time between the timed crossers' arrivals at that intersection.
         helpers_near_blockers: how many helpers are spawned right behind a tall vehicle (they see it).
         min_gap_m: bumper-to-bumper gap kept to the vehicle ahead.
         antenna_height_above_roof_m: the ego's antenna sits this much above its roof centre.
@@ -48,16 +57,26 @@ class TrafficConfig:
 
     num_helpers: int = 5
     num_background_cars: int = 4
-    num_tall: int = 5
+    num_tall: int = 3
+    num_timed_crossers: int = 6
+    crosser_interval_s: float = 1.8
     helpers_near_blockers: int = 2
     min_gap_m: float = 3.0
     antenna_height_above_roof_m: float = 0.1
 
     def __post_init__(self) -> None:
-        for name in ("num_helpers", "num_background_cars", "num_tall", "helpers_near_blockers"):
+        for name in (
+            "num_helpers",
+            "num_background_cars",
+            "num_tall",
+            "num_timed_crossers",
+            "helpers_near_blockers",
+        ):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 0:
                 raise ValueError(f"traffic.{name} must be an int >= 0, got {value!r}")
+        if self.crosser_interval_s <= 0:
+            raise ValueError(f"traffic.crosser_interval_s must be > 0, got {self.crosser_interval_s}")
         if self.min_gap_m <= 0:
             raise ValueError(f"traffic.min_gap_m must be > 0, got {self.min_gap_m}")
 
@@ -71,10 +90,20 @@ class Route:
         heading: index into `_DIRECTIONS` (0 E, 1 N, 2 W, 3 S).
         seed: seed of the generator that picks the turns (two routes with one seed turn alike).
         back_m: extend the route this far backwards in its first lane (so a vehicle can start behind `node`).
+        straight_turns: the first this many intersections are crossed straight on where the grid allows.
     """
 
-    def __init__(self, town: Town, node: tuple[int, int], heading: int, seed: int, back_m: float = 0.0):
+    def __init__(
+        self,
+        town: Town,
+        node: tuple[int, int],
+        heading: int,
+        seed: int,
+        back_m: float = 0.0,
+        straight_turns: int = 0,
+    ):
         self.town = town
+        self.straight_turns = straight_turns
         self.start_node, self.start_heading, self.seed, self.back_m = node, heading, seed, back_m
         self.rng = np.random.default_rng(seed)
         cfg = town.config
@@ -111,6 +140,9 @@ class Route:
         if not options:
             options = [(self.heading + 2) % 4]
         new_heading = int(options[self.rng.integers(len(options))])
+        if self.straight_turns > 0:
+            self.straight_turns -= 1
+            new_heading = self.heading if self.heading in options else new_heading
         entry = self.points[-1]
         s_in = self.length()
         exit_point = self._lane_point(self.node, new_heading, self.half_road)
@@ -230,7 +262,8 @@ def spawn_vehicles(town: Town, config: TrafficConfig, rng: np.random.Generator) 
     def add_random(cls: str, role: str, tries: int = 30) -> Vehicle | None:
         for _ in range(tries):
             node, heading = _random_edge(rng, town)
-            v = add(cls, role, new_route(node, heading), back_m + float(rng.uniform(0, edge_len)))
+            # not right at the intersection's entry: a vehicle there could meet one spawned inside it
+            v = add(cls, role, new_route(node, heading), back_m + float(rng.uniform(0, edge_len - 6.0)))
             if v is not None:
                 return v
         return None
@@ -241,16 +274,16 @@ def spawn_vehicles(town: Town, config: TrafficConfig, rng: np.random.Generator) 
         gap = (leader.size[0] + VEHICLE_SIZES[cls][0]) / 2 + float(rng.uniform(4.0, 10.0))
         return add(cls, role, Route(town, r.start_node, r.start_heading, r.seed, r.back_m), leader.s - gap)
 
-    # Ego: on a segment leading into or out of the RSU's intersection, so it passes the RSU.
+    # Ego: on a segment leading into the RSU's intersection, so it passes the RSU.
     ci, cj = town.rsu_intersection
-    # Mostly approach so that the RSU stands on the far side of the intersection: the link then crosses the
-    # cross street, where crossing traffic cuts it.
+    # Approach so that the RSU stands on the far side of the intersection: the link then crosses the cross
+    # street's near lane, low enough there for a truck or bus to cut it.
     rsu_offset = town.rsu_position[:2] - town.intersection_xy(ci, cj)
     far_side = [h for h in range(4) if float(np.dot(_DIRECTIONS[h], rsu_offset)) > 0]
-    heading = int(rng.choice(far_side)) if rng.random() < 0.8 else int(rng.integers(4))
+    heading = int(rng.choice(far_side))
     d = _DIRECTIONS[heading]
-    node = (ci - d[0], cj - d[1]) if rng.random() < 0.75 else (ci, cj)
-    ego = add("car", "ego", new_route(node, heading), back_m + float(rng.uniform(0.35, 0.7) * edge_len))
+    node = (ci - d[0], cj - d[1])
+    ego = add("car", "ego", new_route(node, heading), back_m + float(rng.uniform(0.45, 0.75) * edge_len))
     assert ego is not None  # the first vehicle cannot overlap anything
 
     blockers: list[Vehicle] = []
@@ -259,26 +292,38 @@ def spawn_vehicles(town: Town, config: TrafficConfig, rng: np.random.Generator) 
         v = add_behind(ego, str(rng.choice(TALL_CLASSES)), "background")
         if v is not None:
             blockers.append(v)
-    # 2) tall vehicles around the corners of the ego's next intersection, driving into it ("around a corner"),
-    #    timed to cross it about when the ego gets there: hidden from the ego by the corner buildings until then.
+    # 2) tall vehicles on the cross street of the ego's next intersection, driving into it ("around a corner"),
+    #    timed to cross it one after another from about when the ego gets there: hidden from the ego by the
+    #    corner buildings (and by the vehicles ahead of them) until they enter the intersection.
     nxt = (node[0] + d[0], node[1] + d[1])
     count = len(town.road_positions_m)
     entry_s = back_m + edge_len  # arc length of the next intersection's entry on every fresh route
     ego_arrival_s = max(0.5, (entry_s - ego.s) / (0.85 * ego.desired_speed))
-    for turn in (1, -1):
-        h_cross = (heading + turn) % 4
+    sides = [
+        (heading + turn) % 4
+        for turn in (-1, 1)  # from the ego's left (near lane: the link is low there), else from its right
+        if 0 <= nxt[0] - _DIRECTIONS[(heading + turn) % 4][0] < count
+        and 0 <= nxt[1] - _DIRECTIONS[(heading + turn) % 4][1] < count
+    ]
+    for k in range(config.num_timed_crossers if sides else 0):
+        h_cross = sides[0]
         dc = _DIRECTIONS[h_cross]
         start = (nxt[0] - dc[0], nxt[1] - dc[1])
-        if 0 <= start[0] < count and 0 <= start[1] < count and len(blockers) < config.num_tall:
-            cls = str(rng.choice(("truck", "bus")))  # tall enough to cut the link right in front of the ego
-            desired = float(rng.uniform(*VEHICLE_SPEEDS[cls]))
-            arrival = ego_arrival_s + float(rng.uniform(-1.5, 1.5))
-            s_abs = max(0.0, entry_s - 0.85 * desired * arrival)
-            v = add(cls, "background", new_route(start, h_cross), s_abs, desired)
-            if v is not None:
-                blockers.append(v)
+        cls = "truck" if rng.random() < 0.75 else "bus"  # tall enough to cut the link in front of the ego
+        low, high = VEHICLE_SPEEDS[cls]
+        desired = float(rng.uniform((low + high) / 2, high))  # brisk: short blockages with clear gaps between
+        arrival = ego_arrival_s + config.crosser_interval_s * (k - 0.5) + float(rng.uniform(-0.5, 0.5))
+        s_abs = max(0.0, entry_s - 0.85 * desired * max(1.0, arrival))
+        for _ in range(4):  # step back until it fits behind the crossers already placed on that arm
+            route = Route(town, start, h_cross, int(rng.integers(2**31)), back_m=back_m, straight_turns=1)
+            v = add(cls, "background", route, s_abs, desired)
+            if v is not None or s_abs <= 0:
+                break
+            s_abs = max(0.0, s_abs - 8.0)
+        if v is not None:
+            blockers.append(v)
     # 3) the rest anywhere
-    while len(blockers) < config.num_tall:
+    while len(blockers) < config.num_tall + config.num_timed_crossers:
         v = add_random(str(rng.choice(TALL_CLASSES)), "background")
         if v is None:
             break

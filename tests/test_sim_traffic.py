@@ -1,0 +1,48 @@
+"""Traffic scenarios of the `small` preset: no vehicles drive through each other, and the timed tall crossers
+cut the RSU-ego segment in every episode (checked on the geometry alone, without the ray tracer)."""
+
+from __future__ import annotations
+
+import numpy as np
+from sim_test_configs import segment_hits_box
+
+from bev_connector.sim.config import preset_config
+from bev_connector.sim.town import build_town
+from bev_connector.sim.traffic import TALL_CLASSES, simulate_traffic
+
+
+def _corners(box: np.ndarray) -> np.ndarray:
+    """`[4, 2]` footprint corners of a `cx, cy, cz, l, w, h, yaw` box."""
+    c, s = np.cos(box[6]), np.sin(box[6])
+    local = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]]) * box[3:5] / 2
+    return box[:2] + local @ np.array([[c, s], [-s, c]])
+
+
+def _footprints_overlap(a: np.ndarray, b: np.ndarray) -> bool:
+    """Separating-axis test of two rotated rectangles."""
+    ca, cb = _corners(a), _corners(b)
+    for yaw in (a[6], a[6] + np.pi / 2, b[6], b[6] + np.pi / 2):
+        axis = np.array([np.cos(yaw), np.sin(yaw)])
+        pa, pb = ca @ axis, cb @ axis
+        if pa.max() < pb.min() or pb.max() < pa.min():
+            return False
+    return True
+
+
+def test_small_preset_traffic_has_no_overlaps_and_tall_vehicles_cut_the_link():
+    config = preset_config("small")
+    for episode in range(3):
+        town = build_town(config.town, config.rng(episode, "town"))
+        traffic = simulate_traffic(town, config.traffic, 40, config.rng(episode, "traffic"))
+        boxes = traffic.boxes.astype(np.float64)
+        for t in range(0, len(boxes), 2):
+            for i in range(boxes.shape[1]):
+                for j in range(i + 1, boxes.shape[1]):
+                    assert not _footprints_overlap(boxes[t, i], boxes[t, j]), (episode, t, i, j)
+        tall = [k for k, name in enumerate(traffic.vehicle_classes) if name in TALL_CLASSES]
+        cut = [
+            any(segment_hits_box(town.rsu_position, traffic.ego_antenna[t], boxes[t, k]) for k in tall)
+            for t in range(len(boxes))
+        ]
+        # the link is cut at some frames and clear at others: blockage onsets exist in every episode
+        assert any(cut) and not all(cut), episode
