@@ -13,32 +13,16 @@ from pathlib import Path
 import datasets
 import numpy as np
 import PIL.Image
-from datasets import Array2D, Array3D, Features, Image, Sequence, Value
+from datasets import Array2D, Features
 
 from bev_connector.encoder.grid import pose_to_matrix
+from bev_connector.sim.writer import features
 
 IMAGE_SIZE = 32
 NUM_CAMERAS = 3
 
-AGENT_FRAME_FEATURES = Features(
-    {
-        "key": Value("string"),
-        "episode_id": Value("int32"),
-        "frame_index": Value("int32"),
-        "agent_index": Value("int32"),
-        "vehicle_id": Value("int32"),
-        "weather": Value("string"),
-        "pose": Sequence(Value("float32"), length=6),
-        "pose_true": Sequence(Value("float32"), length=6),
-        "shared": Value("bool"),
-        "images": Sequence(Image()),
-        "camera_names": Sequence(Value("string")),
-        "intrinsics": Array3D(shape=(None, 3, 3), dtype="float32"),
-        "extrinsics": Array3D(shape=(None, 4, 4), dtype="float32"),
-        "lidar_points": Array2D(shape=(None, 4), dtype="float32"),
-        "lidar_object_ids": Sequence(Value("int32")),
-    }
-)
+# The simulator's own declared features, so the synthetic rows cannot drift from the real layout.
+AGENT_FRAME_FEATURES = features()[0]
 
 
 def camera_rig(image_size: int = IMAGE_SIZE) -> tuple[np.ndarray, np.ndarray]:

@@ -390,12 +390,13 @@ def test_auto_classes_know_the_connector():
         type(AutoConfig.for_model("bev_connector", bev_channels=8, temporal_num_heads=2))
         is BevConnectorConfig
     )
-    # Importing the module twice does not trip the registration.
-    import importlib
+    # Importing the module twice does not trip the registration. In a fresh interpreter: a reload here would
+    # replace the classes for every later test (isinstance checks elsewhere would then fail).
+    import subprocess
+    import sys
 
-    import bev_connector.modeling_bev_connector as module
-
-    importlib.reload(module)
+    code = "import importlib, bev_connector.modeling_bev_connector as m; importlib.reload(m)"
+    subprocess.run([sys.executable, "-c", code], check=True)
 
 
 def test_dropping_the_last_text_feed_forward_leaves_the_query_outputs_unchanged():
