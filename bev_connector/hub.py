@@ -1,9 +1,9 @@
 """Model cards and Hub upload for trained connectors.
 
 A connector checkpoint is a `save_pretrained` folder (connector weights + config naming the backbone) plus a
-`README.md` model card rendered from `hub_cards/model_card.md` with `huggingface_hub.ModelCard`. The backbone's
-weights never go into it. Loading goes through `BevInjectedModel.from_pretrained(path_or_hub_id, backbone)`, which
-treats a Hub id and a local folder alike.
+`README.md` model card rendered with `huggingface_hub.ModelCard` from the template shipped in the package,
+`bev_connector/hub_cards/model_card.md`. The backbone's weights never go into it. Loading goes through
+`BevInjectedModel.from_pretrained(path_or_hub_id, backbone)`, which treats a Hub id and a local folder alike.
 """
 
 from __future__ import annotations
@@ -18,26 +18,14 @@ from huggingface_hub import EvalResult, HfApi, ModelCard, ModelCardData
 
 from .backbone_loading import EMBEDDED_SMOLLM2, SMOLLM2_HUB_ID, TINY_PREFIX
 from .configuration_bev_connector import BevConnectorConfig
+from .hub_cards import MODEL_CARD_TEMPLATE, read_card_template
 
 LIBRARY_NAME = "bev-connector"
 DEFAULT_TAGS = ("bev-connector", "v2i", "v2x", "bird's-eye-view", "mmwave", "link-prediction", "multimodal")
-MODEL_CARD_TEMPLATE = "model_card.md"
 # What a connector repository holds: weights, config(s), card. Nothing of the backbone, no trainer state.
 CONNECTOR_FILE_PATTERNS = ("README.md", "config.json", "*.safetensors", "*.safetensors.index.json")
 TRAINER_FILES = ("trainer_state.json", "training_args.bin", "optimizer.pt", "scheduler.pt", "rng_state.pth")
 TASK_NAMES = {"los": "LoS/NLoS", "availability": "link availability", "blockage": "blockage risk"}
-
-
-def hub_cards_folder() -> Path:
-    """The `hub_cards/` folder with the card templates (beside the package in a checkout)."""
-    candidates = [
-        Path(__file__).resolve().parent / "hub_cards",
-        Path(__file__).resolve().parents[1] / "hub_cards",
-    ]
-    for folder in candidates:
-        if (folder / MODEL_CARD_TEMPLATE).is_file():
-            return folder
-    raise ValueError(f"no {MODEL_CARD_TEMPLATE} template found in {[str(c) for c in candidates]}")
 
 
 def base_model_hub_id(backbone_name_or_path: str | None) -> str | None:
@@ -112,7 +100,7 @@ def render_model_card(
     tags: Sequence[str] = (),
     license: str = "apache-2.0",
 ) -> ModelCard:
-    """Render the connector's model card from `hub_cards/model_card.md`.
+    """Render the connector's model card from the packaged template `bev_connector/hub_cards/model_card.md`.
 
     Args:
         config: the trained connector's config; `config.backbone_name_or_path` names the base model.
@@ -168,8 +156,9 @@ def render_model_card(
         "use_ego_cross_attention",
     ):  # fmt: skip
         template_kwargs[field] = getattr(config, field)
-    template_path = hub_cards_folder() / MODEL_CARD_TEMPLATE
-    return ModelCard.from_template(card_data, template_path=str(template_path), **template_kwargs)
+    return ModelCard.from_template(
+        card_data, template_str=read_card_template(MODEL_CARD_TEMPLATE), **template_kwargs
+    )
 
 
 def write_model_card(folder: str | os.PathLike[str], config: BevConnectorConfig, **card_kwargs: Any) -> Path:

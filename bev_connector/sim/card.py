@@ -1,22 +1,12 @@
-"""Dataset card of a simulated dataset, rendered from `hub_cards/dataset_card.md` with huggingface_hub."""
+"""Dataset card of a simulated dataset, rendered with huggingface_hub from the template shipped in the
+package, `bev_connector/hub_cards/dataset_card.md`."""
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
+from ..hub_cards import DATASET_CARD_TEMPLATE, read_card_template
 from .config import SimulationConfig
-
-DATASET_CARD_TEMPLATE = "dataset_card.md"
-
-
-def dataset_card_template() -> Path:
-    """Path of the template (beside the package in a checkout, or inside it when installed)."""
-    here = Path(__file__).resolve()
-    for folder in (here.parents[1] / "hub_cards", here.parents[2] / "hub_cards"):
-        if (folder / DATASET_CARD_TEMPLATE).is_file():
-            return folder / DATASET_CARD_TEMPLATE
-    raise FileNotFoundError(f"no hub_cards/{DATASET_CARD_TEMPLATE} found near {here}")
 
 
 def _fmt_share(value: float | None) -> str:
@@ -52,7 +42,7 @@ def render_dataset_card(config: SimulationConfig, summary: dict[str, Any]):
     vers = versions()
     return DatasetCard.from_template(
         card_data,
-        template_path=str(dataset_card_template()),
+        template_str=read_card_template(DATASET_CARD_TEMPLATE),
         pretty_name=card_data.pretty_name,
         preset=config.preset,
         num_helpers=config.traffic.num_helpers,
