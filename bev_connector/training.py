@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from accelerate.utils import DistributedType
 from torch import nn
 from torch.distributed.checkpoint.state_dict import StateDictOptions, set_model_state_dict
 from transformers import EvalPrediction, Trainer
@@ -124,6 +125,23 @@ def build_compute_metrics(task_names: Sequence[str]) -> Callable[[EvalPrediction
     return compute_metrics
 
 
+def _refuse_silent_fsdp_fallback(distributed_type: DistributedType, fsdp_in_training_args: bool) -> None:
+    """Raise when FSDP was asked for (an FSDP accelerate config, or `--fsdp`) but accelerate did not set it up.
+
+    accelerate (checked with 1.16) turns on FSDP only for accelerator devices (GPU, NPU, XPU, ...): on the CPU
+    its processes become MULTI_CPU and the FSDP settings are dropped without a word, so the run would train as
+    DDP while the user believes the backbone is sharded.
+    """
+    from_launcher = os.environ.get("ACCELERATE_USE_FSDP", "false").lower() in ("1", "true")
+    if (from_launcher or fsdp_in_training_args) and distributed_type != DistributedType.FSDP:
+        raise ValueError(
+            f"FSDP was requested (ACCELERATE_USE_FSDP={os.environ.get('ACCELERATE_USE_FSDP')!r}, "
+            f"fsdp={fsdp_in_training_args}) but accelerate set up {distributed_type.value}: accelerate enables "
+            "FSDP on GPUs (and other accelerators) only, never on the CPU. On the CPU launch with "
+            "recipes/accelerate/cpu_ddp.yaml instead"
+        )
+
+
 class ConnectorTrainer(Trainer):
     """A `Trainer` for a `BevInjectedModel` that trains, saves and reloads the connector only.
 
@@ -137,6 +155,7 @@ class ConnectorTrainer(Trainer):
     def __init__(self, *args: Any, candidate_token_ids: torch.Tensor | None = None, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self.candidate_token_ids = candidate_token_ids
+        _refuse_silent_fsdp_fallback(self.accelerator.distributed_type, bool(self.args.fsdp))
         _, prefix = find_connector(self.model)  # fail early on a model that is not BEV-injected
         others = [n for n, p in self.model.named_parameters() if p.requires_grad and not n.startswith(prefix)]
         if others:

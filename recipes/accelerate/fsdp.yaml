@@ -2,7 +2,12 @@
 # copy per GPU does not fit. The connector sits in the root unit; only its parameters require grad, so only
 # they get gradients and optimizer state. Checkpoints: the recipe saves the connector from the gathered
 # FULL_STATE_DICT and loads it back with torch.distributed.checkpoint's set_model_state_dict.
-# Not exercised by the CPU test-suite (FSDP needs GPUs); prefer multi_gpu_ddp.yaml when the backbone fits.
+# GPUs only. Tried on the CPU (2 processes, gloo, tiny recipe): accelerate 1.16 makes CPU processes MULTI_CPU
+# and drops the FSDP settings silently (its state enables FSDP only for GPU/NPU/XPU-like devices), so the run
+# trained as DDP; torch's fully_shard itself runs on CPU/gloo, but not through accelerate. The recipe
+# refuses that launch with a ValueError (tests/test_train_fsdp.py); on a CPU use cpu_ddp.yaml. The FSDP path
+# (sharding, FULL_STATE_DICT saving, resuming) is therefore not exercised by the CPU test-suite.
+# Prefer multi_gpu_ddp.yaml when the backbone fits on one GPU.
 compute_environment: LOCAL_MACHINE
 distributed_type: FSDP
 num_machines: 1
