@@ -40,11 +40,16 @@ def test_town_materials_are_defined_at_the_carrier():
         assert any(low <= frequency_ghz <= high for low, high in ranges), material
     assert len(set(np.round(town.static_boxes[:, 5]))) > 5  # varied heights
     assert np.all(town.static_ids >= 10000) and len(set(town.static_ids)) == len(town.static_ids)
-    # the RSU stands on its pole near the central intersection, above every vehicle
+    # the RSU stands on its pole, above cars and vans, on the far sidewalk of the cross street of its approach,
+    # down the arm to that approach's right
     pole = town.static_boxes[town.static_classes.index("pole")]
-    assert np.allclose(pole[:2], town.rsu_position[:2]) and town.rsu_position[2] > pole[5] > 4.0
-    centre = town.intersection_xy(*town.rsu_intersection)
-    assert np.linalg.norm(town.rsu_position[:2] - centre) < config.town.road_width_m
+    assert np.allclose(pole[:2], town.rsu_position[:2]) and town.rsu_position[2] > pole[5] > 2.4
+    offset = town.rsu_position[:2] - town.intersection_xy(*town.rsu_intersection)
+    ahead, right = town.rsu_approach, np.array([town.rsu_approach[1], -town.rsu_approach[0]])
+    assert (
+        config.town.road_width_m / 2 < offset @ ahead < config.town.road_width_m / 2 + config.town.sidewalk_m
+    )
+    assert np.isclose(offset @ right, config.town.rsu_arm_offset_m)
 
 
 def test_radio_scene_moves_vehicles_and_maps_shapes_to_ids():
@@ -54,8 +59,9 @@ def test_radio_scene_moves_vehicles_and_maps_shapes_to_ids():
     config = preset_config("smoke")
     town = build_town(config.town, config.rng(0, "town"))
     rsu = town.rsu_position
-    # a receiver 20 m down the street from the RSU, and one van parked clear of the path
-    receiver = rsu + np.array([20.0 * np.sign(-rsu[0] or 1.0), 0.0, -4.9])
+    # a receiver 1.5 m above the ground 20 m along the RSU's sidewalk, and one van parked clear of the path
+    along = -np.array([town.rsu_approach[1], -town.rsu_approach[0]])
+    receiver = np.array([*(rsu[:2] + 20.0 * along), 1.5])
     away = np.array([[rsu[0], rsu[1] + 40.0, 1.2, 5.2, 2.0, 2.4, 0.0]], dtype=np.float32)
     scene = build_episode_scene(town, away, np.array([7]), config.radio.frequency_hz)
     assert set(scene.shape_object_ids.tolist()) >= {-1, 7, *town.static_ids.tolist()}

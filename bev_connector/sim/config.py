@@ -150,9 +150,9 @@ def _small_sensors() -> dict[str, Any]:
 
 
 PRESETS: dict[str, dict[str, Any]] = {
-    # seed 21: the smoke episode's line of sight is lost to a crossing truck after 0.6 s (a blockage event)
+    # seed 47: the smoke episode's line of sight is lost to a crossing bus for 0.2 s after 1.4 s (a blockage event)
     "smoke": {
-        "seed": 21,
+        "seed": 47,
         "num_episodes": 1,
         "num_frames": 20,
         "weather_counts": {"noon": 1},

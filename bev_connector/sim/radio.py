@@ -37,9 +37,10 @@ class RadioConfig:
 
     Args:
         frequency_hz: carrier frequency (28 GHz by default; the materials must be defined there).
-        tx_power_dbm: RSU transmit power. The defaults (10 dBm, 10 dBi, 0 dBi: 20 dBm EIRP, a small cell) put a
-            vehicle-blocked link at the town's 10-60 m distances around the -80 dBm availability threshold, so
-            availability is not the same question as LoS.
+        tx_power_dbm: RSU transmit power. The defaults (0 dBm, 10 dBi, 0 dBi: 10 dBm EIRP, a low-power small
+            cell) put the blocked link at the scenarios' 10-40 m distances around the -80 dBm availability
+            threshold: measured on `small`, every LoS frame is available and about 30 % of the NLoS frames are
+            (a truck's metal side or a façade reflects enough), so availability is not the same question as LoS.
         tx_gain_dbi: RSU antenna gain toward the road (added to the isotropic ray-traced channel).
         rx_gain_dbi: vehicle roof antenna gain.
         max_depth: maximum number of interactions per path.
@@ -51,7 +52,7 @@ class RadioConfig:
     """
 
     frequency_hz: float = 28e9
-    tx_power_dbm: float = 10.0
+    tx_power_dbm: float = 0.0
     tx_gain_dbi: float = 10.0
     rx_gain_dbi: float = 0.0
     max_depth: int = 3

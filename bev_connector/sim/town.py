@@ -33,8 +33,15 @@ class TownConfig:
         sidewalk_m: gap between the carriageway and a building façade.
         building_height_m: (min, max) building height.
         outer_ring_depth_m: depth of the building ring outside the outermost roads (0 disables it).
-        rsu_height_m: height of the RSU antenna above the ground (it sits on a pole just below it).
-        rsu_corner_offset_m: how far the pole stands from the road centre lines, on the corner of an intersection.
+        rsu_height_m: height of the RSU antenna above the ground (it sits on a pole just below it), like a unit
+            on a traffic-signal pole; low enough that a truck crossing the far lane of the cross street in front
+            of the ego cuts the link.
+        rsu_corner_offset_m: how far the pole stands from the cross street's centre line, on its far sidewalk
+            (seen from the ego's approach).
+        rsu_arm_offset_m: how far down the cross street's arm to the right of the approach the pole stands
+            (from the other road's centre line; equal to `rsu_corner_offset_m` puts it on the corner). Down the
+            arm, the link crosses the cross street outside the intersection, where traffic of both directions
+            passes at once.
     """
 
     num_roads: int = 3
@@ -44,8 +51,9 @@ class TownConfig:
     sidewalk_m: float = 2.0
     building_height_m: tuple[float, float] = (8.0, 35.0)
     outer_ring_depth_m: float = 20.0
-    rsu_height_m: float = 5.0
+    rsu_height_m: float = 4.0
     rsu_corner_offset_m: float = 6.5
+    rsu_arm_offset_m: float = 14.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.num_roads, int) or self.num_roads < 2:
@@ -64,6 +72,16 @@ class TownConfig:
             )
         if self.rsu_height_m <= 1.0:
             raise ValueError(f"town.rsu_height_m must be > 1 m, got {self.rsu_height_m}")
+        if not self.road_width_m / 2 < self.rsu_corner_offset_m < self.road_width_m / 2 + self.sidewalk_m:
+            raise ValueError(
+                "town.rsu_corner_offset_m must put the pole on the sidewalk, in "
+                f"({self.road_width_m / 2}, {self.road_width_m / 2 + self.sidewalk_m}), got {self.rsu_corner_offset_m}"
+            )
+        if not self.rsu_corner_offset_m <= self.rsu_arm_offset_m <= self.block_pitch_m / 2:
+            raise ValueError(
+                "town.rsu_arm_offset_m must be in [rsu_corner_offset_m, block_pitch_m / 2] = "
+                f"[{self.rsu_corner_offset_m}, {self.block_pitch_m / 2}], got {self.rsu_arm_offset_m}"
+            )
 
 
 @dataclass
@@ -79,6 +97,8 @@ class Town:
         static_materials: `[K]` ITU material names.
         rsu_position: `[3]` RSU antenna position.
         rsu_intersection: `(i, j)` of the intersection the RSU watches.
+        rsu_approach: `[2]` unit vector of the approach the RSU is placed for: the pole stands
+            `rsu_corner_offset_m` ahead of the intersection's centre along it and `rsu_arm_offset_m` to its right.
     """
 
     config: TownConfig
@@ -89,6 +109,7 @@ class Town:
     static_materials: list[str]
     rsu_position: np.ndarray
     rsu_intersection: tuple[int, int]
+    rsu_approach: np.ndarray
     ground_extent_m: float = field(default=0.0)
 
     def intersection_xy(self, i: int, j: int) -> np.ndarray:
@@ -123,7 +144,7 @@ def build_town(config: TownConfig, rng: np.random.Generator) -> Town:
         rng: the episode's generator (the town is a pure function of its state).
 
     Returns:
-        The `Town`; the RSU stands on a corner of the intersection nearest the centre.
+        The `Town`; the RSU stands by the intersection nearest the centre.
     """
     half_span = (config.num_roads - 1) * config.block_pitch_m / 2
     roads = np.linspace(-half_span, half_span, config.num_roads)
@@ -158,10 +179,12 @@ def build_town(config: TownConfig, rng: np.random.Generator) -> Town:
             for footprint in _split_block(rng, x_lo, x_hi, y_lo, y_hi):
                 add_building(*footprint)
 
-    # RSU: on a corner of the central intersection, on the sidewalk.
+    # RSU: at the central intersection, on the far sidewalk of the cross street of a random approach, down the
+    # arm to that approach's right.
     centre = config.num_roads // 2
-    corner = rng.choice([-1.0, 1.0], size=2)
-    rsu_xy = roads[[centre, centre]] + corner * config.rsu_corner_offset_m
+    approach = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])[rng.integers(4)]
+    right = np.array([approach[1], -approach[0]])
+    rsu_xy = roads[[centre, centre]] + approach * config.rsu_corner_offset_m + right * config.rsu_arm_offset_m
     pole_height = config.rsu_height_m - 0.3  # the antenna is mounted just above the pole's top
     boxes.append([rsu_xy[0], rsu_xy[1], pole_height / 2, 0.3, 0.3, pole_height, 0.0])
     classes.append("pole")
@@ -177,5 +200,6 @@ def build_town(config: TownConfig, rng: np.random.Generator) -> Town:
         static_materials=materials,
         rsu_position=np.array([rsu_xy[0], rsu_xy[1], config.rsu_height_m], dtype=np.float64),
         rsu_intersection=(centre, centre),
+        rsu_approach=approach,
         ground_extent_m=float(half_span + setback + ring + 10.0),
     )

@@ -6,22 +6,24 @@ ahead on its path and drives at its own desired speed. An intersection is reserv
 (requested within braking distance, granted tall vehicles first, then by id), so crossing vehicles do not drive
 through each other.
 
-Scenarios aim at the paper's situation (blockages, and blockers a helper sees): the ego always approaches the
-RSU's intersection with the RSU on its far side, so the link crosses the cross street's near lane low enough for a
-truck or bus to cut it; a train of trucks and buses on that cross street (from the ego's left, driving straight on)
-is timed to cross one after another from about when the ego arrives, hidden by the corner buildings until they
-enter the intersection; one tall vehicle follows the ego and others drive anywhere; helpers follow the last
-blockers placed, so their LiDARs see them. Measured on `small`: the ego's own LiDAR still hits almost every blocker
-at t (docs/simulator.md says why).
+Scenarios aim at the paper's situation (blockages, and blockers only a helper sees): the ego always takes the
+approach the RSU was placed for (`Town.rsu_approach`), so the RSU stands on the far side of the cross street, down
+its arm to the ego's right, and the link crosses both lanes of that arm just outside the intersection, low enough
+for a truck or bus to cut it. Two timed trains cross there: trucks and buses from the ego's left, driving straight
+on, that leave the intersection in the arm's near lane, and trucks from the right in its far lane, each timed to
+reach the link just after a near-lane one has cleared it. From the ego, a far-lane truck is hidden behind the
+near-lane vehicle it passes at the moment it cuts the link; the helpers that follow the far-lane trucks see it.
+One tall vehicle follows the ego and others drive anywhere. docs/simulator.md gives the measured shares.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
-from .town import Town
+from .town import Town, TownConfig
 
 VEHICLE_CLASSES = ("car", "van", "truck", "bus")
 # length, width, height (m) and (min, max) desired speed (m/s) per class
@@ -46,11 +48,16 @@ class TrafficConfig:
         num_background_cars: extra non-cooperative cars.
         num_tall: extra non-cooperative tall vehicles (van, truck or bus): one follows the ego, the rest drive
             anywhere.
-        num_timed_crossers: trucks and buses on the cross street of the ego's next intersection (from the ego's
-            left where the grid has that arm, else from its right), timed to cross it straight on one after
-            another from about when the ego arrives (as many as fit on that arm).
+        num_timed_crossers: trucks and buses on the cross street of the ego's next intersection, from the ego's
+            left, timed to cross it straight on one after another from about when the ego arrives (as many as
+            fit on that arm).
         crosser_interval_s: time between the timed crossers' arrivals at that intersection.
-        helpers_near_blockers: how many helpers are spawned right behind a tall vehicle (they see it).
+        num_far_lane_crossers: trucks coming from the ego's right in the far lane of the RSU's arm, the k-th
+            timed to reach the link `far_lane_delay_s` after the k-th near-lane crosser entered the intersection.
+        far_lane_delay_s: that delay: about the time a near-lane crosser takes to cross the intersection and
+            clear the link.
+        helpers_near_blockers: how many helpers are spawned right behind a far-lane truck (they see it), the
+            first to arrive first, or behind the last placed tall vehicles when there are fewer far-lane trucks.
         min_gap_m: bumper-to-bumper gap kept to the vehicle ahead.
         antenna_height_above_roof_m: the ego's antenna sits this much above its roof centre.
     """
@@ -60,7 +67,9 @@ class TrafficConfig:
     num_tall: int = 3
     num_timed_crossers: int = 6
     crosser_interval_s: float = 1.8
-    helpers_near_blockers: int = 2
+    num_far_lane_crossers: int = 4
+    far_lane_delay_s: float = 2.4
+    helpers_near_blockers: int = 3
     min_gap_m: float = 3.0
     antenna_height_above_roof_m: float = 0.1
 
@@ -70,6 +79,7 @@ class TrafficConfig:
             "num_background_cars",
             "num_tall",
             "num_timed_crossers",
+            "num_far_lane_crossers",
             "helpers_near_blockers",
         ):
             value = getattr(self, name)
@@ -77,6 +87,8 @@ class TrafficConfig:
                 raise ValueError(f"traffic.{name} must be an int >= 0, got {value!r}")
         if self.crosser_interval_s <= 0:
             raise ValueError(f"traffic.crosser_interval_s must be > 0, got {self.crosser_interval_s}")
+        if self.far_lane_delay_s < 0:
+            raise ValueError(f"traffic.far_lane_delay_s must be >= 0, got {self.far_lane_delay_s}")
         if self.min_gap_m <= 0:
             raise ValueError(f"traffic.min_gap_m must be > 0, got {self.min_gap_m}")
 
@@ -104,6 +116,7 @@ class Route:
     ):
         self.town = town
         self.straight_turns = straight_turns
+        self.straight_turns_at_start = straight_turns
         self.start_node, self.start_heading, self.seed, self.back_m = node, heading, seed, back_m
         self.rng = np.random.default_rng(seed)
         cfg = town.config
@@ -113,10 +126,11 @@ class Route:
         self.heading = heading
         start = self._lane_point(node, heading, self.half_road - back_m)
         self.points = [start]
-        # (node, s_in, s_out): arc lengths where the route enters and leaves each intersection it crosses
-        self.visits: list[tuple[tuple[int, int], float, float]] = []
+        # (node, s_in, s_out, heading_in, heading_out): arc lengths where the route enters and leaves each
+        # intersection it crosses, and its movement there
+        self.visits: list[tuple[tuple[int, int], float, float, int, int]] = []
         if back_m > 0:
-            self.visits.append((node, max(0.0, back_m - cfg.road_width_m), back_m))
+            self.visits.append((node, max(0.0, back_m - cfg.road_width_m), back_m, heading, heading))
         self._append_straight()
 
     def _lane_point(self, node: tuple[int, int], heading: int, along: float) -> np.ndarray:
@@ -153,7 +167,7 @@ class Route:
             for u in np.linspace(0, 1, 8)[1:-1]:
                 self.points.append((1 - u) ** 2 * entry + 2 * u * (1 - u) * corner + u**2 * exit_point)
         self.points.append(exit_point)
-        self.visits.append((self.node, s_in, self.length()))
+        self.visits.append((self.node, s_in, self.length(), self.heading, new_heading))
         self.heading = new_heading
         self._append_straight()
 
@@ -235,6 +249,55 @@ def _overlaps(candidate: Vehicle, others: list[Vehicle]) -> bool:
     return False
 
 
+def _arm_exists(town: Town, node: tuple[int, int], heading: int) -> bool:
+    """Whether the grid has the road that arrives at `node` driving `heading` (its start node is inside)."""
+    count = len(town.road_positions_m)
+    start = node[0] - _DIRECTIONS[heading][0], node[1] - _DIRECTIONS[heading][1]
+    return 0 <= start[0] < count and 0 <= start[1] < count
+
+
+def _link_crossings(cfg: TownConfig) -> tuple[float, float]:
+    """Where the link crosses the RSU's arm for the ego waiting at the stop line: `(near_clear_r, far_reach_r)`,
+    distances down the arm from the intersection's centre at which a near-lane vehicle's rear has left the link
+    (the lane's far edge) and a far-lane vehicle's front first touches it (the lane's near edge)."""
+    ego_back = cfg.road_width_m / 2 + VEHICLE_SIZES["car"][0] / 2 + 0.5  # ego centre behind the centre line
+
+    def crossing(f: float) -> float:  # f: offset of a line parallel to the arm, towards the RSU's side
+        u = (f + ego_back) / (cfg.rsu_corner_offset_m + ego_back)
+        return cfg.lane_offset_m + u * (cfg.rsu_arm_offset_m - cfg.lane_offset_m)
+
+    half_lane = cfg.lane_offset_m / 2
+    return crossing(-cfg.lane_offset_m + half_lane), crossing(cfg.lane_offset_m - half_lane)
+
+
+def _add_crosser(
+    town: Town,
+    node: tuple[int, int],
+    heading: int,
+    cls: str,
+    arrival_s: float,
+    entry_s: float,
+    back_m: float,
+    rng: np.random.Generator,
+    add: Callable[..., Vehicle | None],
+) -> Vehicle | None:
+    """A vehicle driving `heading` into `node` and straight across it, timed so that its front reaches the
+    intersection's entry at about `arrival_s` (stepping back until it fits behind the vehicles already on that
+    arm)."""
+    start = node[0] - _DIRECTIONS[heading][0], node[1] - _DIRECTIONS[heading][1]
+    low, high = VEHICLE_SPEEDS[cls]
+    desired = float(rng.uniform((low + high) / 2, high))  # brisk: short blockages with clear gaps between
+    half = VEHICLE_SIZES[cls][0] / 2
+    s_abs = max(0.0, entry_s - half - 0.85 * desired * max(1.0, arrival_s))
+    for _ in range(4):
+        route = Route(town, start, heading, int(rng.integers(2**31)), back_m=back_m, straight_turns=1)
+        v = add(cls, "background", route, s_abs, desired)
+        if v is not None or s_abs <= 0:
+            return v
+        s_abs = max(0.0, s_abs - 8.0)
+    return None
+
+
 def spawn_vehicles(town: Town, config: TrafficConfig, rng: np.random.Generator) -> list[Vehicle]:
     """Place the ego, the helpers and the background traffic (scenario-biased, seeded).
 
@@ -272,15 +335,12 @@ def spawn_vehicles(town: Town, config: TrafficConfig, rng: np.random.Generator) 
         # Same route seed as the leader: the follower makes the same turns and stays behind it.
         r = leader.route
         gap = (leader.size[0] + VEHICLE_SIZES[cls][0]) / 2 + float(rng.uniform(4.0, 10.0))
-        return add(cls, role, Route(town, r.start_node, r.start_heading, r.seed, r.back_m), leader.s - gap)
+        route = Route(town, r.start_node, r.start_heading, r.seed, r.back_m, r.straight_turns_at_start)
+        return add(cls, role, route, leader.s - gap)
 
-    # Ego: on a segment leading into the RSU's intersection, so it passes the RSU.
+    # Ego: on the approach the RSU was placed for (the RSU on the far side of the cross street, to its right).
     ci, cj = town.rsu_intersection
-    # Approach so that the RSU stands on the far side of the intersection: the link then crosses the cross
-    # street's near lane, low enough there for a truck or bus to cut it.
-    rsu_offset = town.rsu_position[:2] - town.intersection_xy(ci, cj)
-    far_side = [h for h in range(4) if float(np.dot(_DIRECTIONS[h], rsu_offset)) > 0]
-    heading = int(rng.choice(far_side))
+    heading = int(np.flatnonzero((_DIRECTIONS == np.round(town.rsu_approach)).all(axis=1))[0])
     d = _DIRECTIONS[heading]
     node = (ci - d[0], cj - d[1])
     ego = add("car", "ego", new_route(node, heading), back_m + float(rng.uniform(0.45, 0.75) * edge_len))
@@ -292,48 +352,56 @@ def spawn_vehicles(town: Town, config: TrafficConfig, rng: np.random.Generator) 
         v = add_behind(ego, str(rng.choice(TALL_CLASSES)), "background")
         if v is not None:
             blockers.append(v)
-    # 2) tall vehicles on the cross street of the ego's next intersection, driving into it ("around a corner"),
-    #    timed to cross it one after another from about when the ego gets there: hidden from the ego by the
-    #    corner buildings (and by the vehicles ahead of them) until they enter the intersection.
+    # 2) tall vehicles on the cross street of the ego's next intersection, driving into it from the ego's left
+    #    ("around a corner"), timed to cross it one after another from about when the ego gets there: hidden
+    #    from the ego by the corner buildings (and by the vehicles ahead of them) until they enter it; they
+    #    leave it in the near lane of the RSU's arm, under the link.
     nxt = (node[0] + d[0], node[1] + d[1])
-    count = len(town.road_positions_m)
     entry_s = back_m + edge_len  # arc length of the next intersection's entry on every fresh route
     ego_arrival_s = max(0.5, (entry_s - ego.s) / (0.85 * ego.desired_speed))
-    sides = [
-        (heading + turn) % 4
-        for turn in (-1, 1)  # from the ego's left (near lane: the link is low there), else from its right
-        if 0 <= nxt[0] - _DIRECTIONS[(heading + turn) % 4][0] < count
-        and 0 <= nxt[1] - _DIRECTIONS[(heading + turn) % 4][1] < count
-    ]
-    for k in range(config.num_timed_crossers if sides else 0):
-        h_cross = sides[0]
-        dc = _DIRECTIONS[h_cross]
-        start = (nxt[0] - dc[0], nxt[1] - dc[1])
+    near_crossers: list[Vehicle] = []
+    for k in range(config.num_timed_crossers if _arm_exists(town, nxt, (heading - 1) % 4) else 0):
         cls = "truck" if rng.random() < 0.75 else "bus"  # tall enough to cut the link in front of the ego
-        low, high = VEHICLE_SPEEDS[cls]
-        desired = float(rng.uniform((low + high) / 2, high))  # brisk: short blockages with clear gaps between
         arrival = ego_arrival_s + config.crosser_interval_s * (k - 0.5) + float(rng.uniform(-0.5, 0.5))
-        s_abs = max(0.0, entry_s - 0.85 * desired * max(1.0, arrival))
-        for _ in range(4):  # step back until it fits behind the crossers already placed on that arm
-            route = Route(town, start, h_cross, int(rng.integers(2**31)), back_m=back_m, straight_turns=1)
-            v = add(cls, "background", route, s_abs, desired)
-            if v is not None or s_abs <= 0:
-                break
-            s_abs = max(0.0, s_abs - 8.0)
+        v = _add_crosser(town, nxt, (heading - 1) % 4, cls, arrival, entry_s, back_m, rng, add)
         if v is not None:
-            blockers.append(v)
-    # 3) the rest anywhere
-    while len(blockers) < config.num_tall + config.num_timed_crossers:
+            near_crossers.append(v)
+    blockers += near_crossers
+    # 3) trucks from the ego's right in the far lane of the RSU's arm, each mirroring a near-lane crosser (same
+    #    speeds, start distance chosen) so that its front reaches the link just after that crosser's rear has
+    #    cleared it: at that moment the near-lane vehicle still hides it from the ego.
+    far_blockers: list[Vehicle] = []
+    if near_crossers and _arm_exists(town, nxt, (heading + 1) % 4):
+        near_clear_r, far_reach_r = _link_crossings(town.config)
+        half_road = town.config.road_width_m / 2
+        far_half = VEHICLE_SIZES["truck"][0] / 2
+        for near in near_crossers[: config.num_far_lane_crossers]:
+            # distance the near-lane crosser drives until its rear has cleared the link
+            to_clear = entry_s + half_road + near_clear_r + near.size[0] / 2 - near.s
+            lag = near.desired_speed * float(rng.uniform(0.3, 0.7))
+            s_abs = entry_s - (far_reach_r - half_road) - far_half - to_clear - lag
+            start = nxt[0] - _DIRECTIONS[(heading + 1) % 4][0], nxt[1] - _DIRECTIONS[(heading + 1) % 4][1]
+            route = Route(
+                town, start, (heading + 1) % 4, int(rng.integers(2**31)), back_m=back_m, straight_turns=1
+            )
+            v = add("truck", "background", route, s_abs, near.desired_speed)
+            if v is not None:
+                far_blockers.append(v)
+    blockers += far_blockers
+    # 4) the rest anywhere
+    target = config.num_tall + config.num_timed_crossers + config.num_far_lane_crossers
+    while len(blockers) < target:
         v = add_random(str(rng.choice(TALL_CLASSES)), "background")
         if v is None:
             break
         blockers.append(v)
 
-    # Helpers: some right behind a blocker the ego is unlikely to see (the newest ones), the rest anywhere.
+    # Helpers: some right behind a far-lane truck (the ego cannot see it when it blocks), the rest anywhere.
+    followed = far_blockers + [b for b in blockers[::-1] if b not in far_blockers]
     for k in range(config.num_helpers):
         v = None
-        if k < min(config.helpers_near_blockers, len(blockers)):
-            v = add_behind(blockers[-1 - k], "car", "helper")
+        if k < min(config.helpers_near_blockers, len(followed)):
+            v = add_behind(followed[k], "car", "helper")
         if v is None:
             v = add_random("car", "helper")
         if v is None:
@@ -375,46 +443,59 @@ def _leader_gap(vehicle: Vehicle, boxes: np.ndarray, look_ahead_m: float) -> flo
     return float(steps[int(np.argmax(hit.any(axis=1)))] - vehicle.size[0] / 2)
 
 
-def _intersection_limits(vehicles: list[Vehicle], holders: dict[tuple[int, int], int]) -> np.ndarray:
-    """One vehicle per intersection at a time: update the reservations and return, per vehicle, the free
-    distance before an intersection it may not enter yet (inf when it may go on).
+def _compatible(a: tuple[int, int], b: tuple[int, int]) -> bool:
+    """Whether two movements `(heading_in, heading_out)` may share an intersection: only opposite straights
+    (their lanes are 2 x `lane_offset_m` apart). Turns share with nothing: a 12 m bus turning on the tight corner
+    path sweeps across the other lane. Two vehicles of one arm are kept apart by their gap keeping."""
+    (a_in, a_out), (b_in, b_out) = a, b
+    if a_in == b_in:
+        return True
+    return a_in == a_out and b_in == b_out and b_in == (a_in + 2) % 4
+
+
+def _intersection_limits(
+    vehicles: list[Vehicle], holders: dict[tuple[int, int], dict[int, tuple[int, int]]]
+) -> np.ndarray:
+    """Intersections are shared only by compatible movements (`_compatible`): update the reservations and
+    return, per vehicle, the free distance before an intersection it may not enter yet (inf when it may go on).
 
     A vehicle requests the intersection ahead once it is within braking distance (+3 m) of it; requests are
-    granted in right-of-way order (tall vehicles first, then by id: they keep crossing the ego's link) when no
-    other vehicle holds it; the holder releases it when its rear has left. No wait cycles: a holder never waits
-    for a reservation it does not need.
+    granted in right-of-way order (tall vehicles first, then by id: they keep crossing the ego's link) when the
+    movement is compatible with every current holder's; a holder releases it when its rear has left. No wait
+    cycles: a holder never waits for a reservation it does not need.
+
+    Args:
+        vehicles: every vehicle.
+        holders: `node -> {vehicle index: (heading_in, heading_out)}`, updated in place.
     """
     limits = np.full(len(vehicles), np.inf)
     order = sorted(range(len(vehicles)), key=lambda k: _priority(vehicles[k]))
     for k in order:
         v = vehicles[k]
         half = v.size[0] / 2
-        for node, _, s_out in v.route.visits:
-            if holders.get(node) == k and v.s - half > s_out:
-                del holders[node]
+        for node, _, s_out, _, _ in v.route.visits:
+            if k in holders.get(node, {}) and v.s - half > s_out:
+                del holders[node][k]
     for k in order:
         v = vehicles[k]
         half = v.size[0] / 2
-        for node, s_in, s_out in v.route.visits:
+        for node, s_in, s_out, heading_in, heading_out in v.route.visits:
             if s_out <= v.s - half:
                 continue  # already left
             distance = s_in - (v.s + half)
-            holder = holders.get(node)
+            held = holders.setdefault(node, {})
+            movement = (heading_in, heading_out)
+            free = all(_compatible(movement, m) for j, m in held.items() if j != k)
             if distance <= 0:  # inside (spawned there or entered): take it if free, never stop inside
-                if holder is None:
-                    holders[node] = k
+                if free:
+                    held[k] = movement
             elif distance <= v.speed**2 / 8.0 + 3.0:
-                if holder is None or holder == k:
-                    holders[node] = k
+                if k in held or free:
+                    held[k] = movement
                 else:
                     limits[k] = distance - 0.5
             break  # only the next intersection matters
     return limits
-
-
-def _priority(vehicle: Vehicle) -> tuple[int, int]:
-    """Right of way: tall vehicles first, then by id."""
-    return (0 if vehicle.vehicle_class in TALL_CLASSES else 1, vehicle.vehicle_id)
 
 
 def simulate_traffic(
@@ -431,7 +512,7 @@ def simulate_traffic(
     count = len(vehicles)
     boxes = np.zeros((num_frames, count, 7), dtype=np.float32)
     speeds = np.zeros((num_frames, count), dtype=np.float32)
-    holders: dict[tuple[int, int], int] = {}
+    holders: dict[tuple[int, int], dict[int, tuple[int, int]]] = {}
     for v in vehicles:
         v.route.ensure_length(v.s + 12.0 * DT_S * num_frames + 60.0)
     for t in range(num_frames):
