@@ -94,7 +94,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--frames", type=int, default=20)
     parser.add_argument("--size", type=int, default=128)
-    parser.add_argument("--spp", type=int, default=8)
+    parser.add_argument("--spp", type=int, default=4)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--weathers", nargs="+", default=list(WEATHERS))
     args = parser.parse_args()

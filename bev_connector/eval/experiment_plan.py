@@ -176,21 +176,22 @@ PRESETS: dict[str, ExperimentPreset] = {
     "small": ExperimentPreset(
         name="small",
         simulate_preset="small",
-        # 15 episodes of 3 s (11 train / 2 validation / 2 test by episode) instead of the simulator's 8 x 60
-        # frames, whose single test episode would leave no honest interval; the weathers keep its 2:1:1 ratio
-        simulate_overrides={"num_episodes": 15, "num_frames": 30},
+        # 20 episodes of 4 s (16 train / 2 validation / 2 test by episode) instead of the simulator's 8 x 60
+        # frames, whose single test episode would leave no honest interval; 4 s hold the first crossers' blockages;
+        # the weathers keep its 2:1:1 ratio
+        simulate_overrides={"num_episodes": 20, "num_frames": 40},
         simulate_workers=2,
         backbone="smollm2",
         recipe_config="recipes/configs/smollm2.yaml",
-        # a CPU budget: 40 optimizer steps of batch 8 per connector (the recipe's SmolLM2 config takes 300), so
-        # the learning rate is 5e-4 instead of 1e-4 (set before any result was seen); checkpoint chosen on the
-        # validation loss
+        # a CPU budget: 160 optimizer steps of batch 8 per connector (about one epoch; the recipe's SmolLM2 config
+        # takes 300), so the learning rate is 1e-3 instead of 1e-4 (40 steps at 5e-4 left every answer "Yes" on
+        # the validation split); checkpoint chosen on the validation loss
         training={
-            "max_steps": 40,
-            "learning_rate": 5e-4,
+            "max_steps": 160,
+            "learning_rate": 1e-3,
             "per_device_train_batch_size": 8,
-            "eval_steps": 20,
-            "save_steps": 20,
+            "eval_steps": 40,
+            "save_steps": 40,
             "max_eval_samples": 96,
             "logging_steps": 10,
         },

@@ -83,7 +83,8 @@ class CameraConfig:
     Attributes:
         width, height: image size in pixels (default 128 x 128).
         fov_deg: horizontal field of view of every camera.
-        spp: samples per pixel (default 8).
+        spp: samples per pixel (default 4: the lighting is summed in closed form, so the samples only
+            anti-alias edges; 8 costs about 1.5x the camera time, measured with benchmarks/bench_sensors.py).
         cameras: the views, in `camera_names` order.
         roof_clearance_m: camera height above the vehicle's roof.
         front_inset_m: camera distance behind the front edge of the roof.
@@ -92,7 +93,7 @@ class CameraConfig:
     width: int = 128
     height: int = 128
     fov_deg: float = 70.0
-    spp: int = 8
+    spp: int = 4
     cameras: tuple[CameraSpec, ...] = DEFAULT_CAMERAS
     roof_clearance_m: float = 0.15
     front_inset_m: float = 0.0
