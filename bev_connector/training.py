@@ -3,8 +3,10 @@
 `ConnectorTrainer` is a `Trainer` whose checkpoints hold the connector only (config + safetensors): the default
 saving either fails on tied embeddings or silently writes the whole frozen LLM into every checkpoint. Resuming and
 best-checkpoint selection read those connector-only folders back. The optimizer is built by the stock Trainer
-from the parameters that require grad, which are the connector's only, so no optimizer state is ever allocated for
-the frozen backbone (also under DDP, FSDP and DeepSpeed ZeRO).
+from the parameters that require grad, which are the connector's only, so no optimizer state is allocated for the
+frozen backbone (checked on one process and under 2-process CPU DDP; FSDP and DeepSpeed build the optimizer the
+same way but need GPUs and are not exercised here, and an FSDP launch on the CPU is refused rather than silently
+run as DDP).
 
 During evaluation it also scores the first answer token of each sample between the two classes' first tokens
 (e.g. "Yes" against "No"): that is the log-likelihood decision between the two answers at the token where they
