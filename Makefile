@@ -23,8 +23,9 @@ $(STAMP): pyproject.toml
 
 # The demo trains in one process, so it uses every core: a SmolLM2 step (batch 8) takes 3.2 s at 2 threads
 # and 5.2 s at 1 on a 2-core machine (benchmarks/bench_train_step.py); the simulator's workers set their own.
+# getconf, not nproc: GNU nproc reports OMP_NUM_THREADS (exported as 1 above) instead of the cores.
 demo: $(STAMP)
-	OMP_NUM_THREADS=$${DEMO_THREADS:-$$(nproc)} $(BIN)/python examples/demo.py
+	OMP_NUM_THREADS=$${DEMO_THREADS:-$$(getconf _NPROCESSORS_ONLN)} $(BIN)/python examples/demo.py
 
 test: $(STAMP)
 	$(BIN)/python -m pytest tests
