@@ -67,6 +67,10 @@ class BevConnectorConfig(PretrainedConfig):
             deviation of its embedding table; `attach()` can set it from the backbone). The scale is learned.
         backbone_name_or_path (`str`, *optional*):
             The backbone this connector was trained on, recorded for the model card and reloading.
+        system_prompt (`str`, *optional*):
+            The system message of the chat prompts the connector was trained with (`None`: the chat template's
+            default). The training recipe records it; evaluation, `predict` and `bev-connector ask` use it unless
+            given another, since a connector answers reliably only under the prompt it was trained on.
         use_temporal_fusion (`bool`, defaults to `True`):
             Temporal self-attention over the window. Off: only the current frame of each agent is used.
         use_multi_agent_warp (`bool`, defaults to `True`):
@@ -113,6 +117,7 @@ class BevConnectorConfig(PretrainedConfig):
         llm_hidden_size: int = 4096,
         target_embedding_std: float = 0.02,
         backbone_name_or_path: str | None = None,
+        system_prompt: str | None = None,
         use_temporal_fusion: bool = True,
         use_multi_agent_warp: bool = True,
         use_helpers: bool = True,
@@ -144,6 +149,7 @@ class BevConnectorConfig(PretrainedConfig):
         self.llm_hidden_size = llm_hidden_size
         self.target_embedding_std = float(target_embedding_std)
         self.backbone_name_or_path = backbone_name_or_path
+        self.system_prompt = system_prompt
         self.use_temporal_fusion = use_temporal_fusion
         self.use_multi_agent_warp = use_multi_agent_warp
         self.use_helpers = use_helpers

@@ -46,6 +46,8 @@ RECIPE_DEFAULTS: dict[str, Any] = {
 }
 # Set by attach() from the backbone, never by a config.
 CONNECTOR_FIELDS_FROM_BACKBONE = ("llm_hidden_size", "backbone_name_or_path")
+# Set by the recipe from DataArguments (the prompt the data is built with), not a connector flag of its own.
+CONNECTOR_FIELDS_FROM_DATA = ("system_prompt",)
 
 
 @dataclass
@@ -111,7 +113,7 @@ def _connector_arguments_class() -> type:
     hints = typing.get_type_hints(BevConnectorConfig.__init__)
     fields = []
     for name in inspect.signature(BevConnectorConfig.__init__).parameters:
-        if name in ("self", "kwargs") or name in CONNECTOR_FIELDS_FROM_BACKBONE:
+        if name in ("self", "kwargs") or name in CONNECTOR_FIELDS_FROM_BACKBONE + CONNECTOR_FIELDS_FROM_DATA:
             continue
         hint = hints[name]
         optional = hint if type(None) in typing.get_args(hint) else hint | None

@@ -187,3 +187,22 @@ def _layer_calls_per_step(model, smoke: Path) -> int:
     finally:
         hook.remove()
     return len(calls)
+
+
+def test_the_training_prompt_is_saved_and_evaluation_uses_it(smoke, tmp_path):
+    from bev_connector import BevConnectorConfig
+    from bev_connector.data.dataset import BevInstructionDataset
+
+    prompt = "You predict the RSU link."
+    result = _train(smoke, tmp_path / "run", "--max_steps", "1", "--eval_strategy", "no", "--save_strategy", "no",
+                    "--load_best_model_at_end", "False", "--system_prompt", prompt)  # fmt: skip
+    config = BevConnectorConfig.from_pretrained(result.output_dir)
+    assert config.system_prompt == prompt
+    _, tokenizer = load_backbone("tiny:llama", seed=0)
+    # Without a prompt of its own, a dataset built for the saved connector is tokenised under the training one.
+    trained_on = BevInstructionDataset(
+        smoke, "train", tokenizer, config, cache=CACHE_NAME, system_prompt=prompt
+    )
+    default = BevInstructionDataset(smoke, "train", tokenizer, config, cache=CACHE_NAME)
+    other = BevInstructionDataset(smoke, "train", tokenizer, config, cache=CACHE_NAME, system_prompt="Hi.")
+    assert default.input_ids == trained_on.input_ids != other.input_ids

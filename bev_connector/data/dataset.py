@@ -132,7 +132,8 @@ class BevInstructionDataset(Dataset):
         num_helpers: keep helpers `1..num_helpers` and mask the others (0 = ego only); `None` keeps all.
         max_samples: keep at most this many samples (a seeded random subset).
         seed: seed of that subset.
-        system_prompt: system message for chat templates (`None`: the template's own default).
+        system_prompt: system message for chat templates (`None`: the connector config's `system_prompt`, the
+            one it was trained with, or the template's own default when that is `None` too).
         layout: `"placeholder"` (the connector's tokens replace `<bev>` tokens in the chat prompt) or `"prefix"`.
 
     Items (see `BevDataCollator`): `input_ids` `[L]`, `prompt_length`, `instruction_input_ids` `[L_i]`, `bev`
@@ -195,6 +196,8 @@ class BevInstructionDataset(Dataset):
         unknown = sorted(set(self.task) - set(TASKS))
         if unknown:
             raise ValueError(f"split {split!r} holds unknown tasks {unknown}; known tasks are {list(TASKS)}")
+        if system_prompt is None:
+            system_prompt = getattr(config, "system_prompt", None)
         self._tokenise(tokenizer, columns["instruction"], columns["answer"], system_prompt, layout)
 
     def _tokenise(

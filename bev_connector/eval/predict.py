@@ -90,7 +90,8 @@ def predict(
         task: the task used to parse the answer; defaults to `sample["task"]`. Give it when you ask a free-form
             question of a known task; with no task the answer is returned unparsed (`label=None`).
         max_new_tokens: generation budget.
-        system_prompt: system message for chat templates (the same one the connector was trained with).
+        system_prompt: system message for chat templates; defaults to the one the connector was trained with
+            (`model.config.system_prompt`).
     """
     from ..data.templates import parse_answer
 
@@ -103,6 +104,8 @@ def predict(
             "predict needs an instruction: pass instruction= or a sample with an 'instruction' field"
         )
     task = task if task is not None else sample.get("task")
+    if system_prompt is None:
+        system_prompt = getattr(model.config, "system_prompt", None)
     start = time.perf_counter()
     item = _query_item(model, tokenizer, sample, instruction, system_prompt)
     was_training = model.training
