@@ -138,7 +138,22 @@ def _connector_arguments_class() -> type:
 
 
 ConnectorArguments = _connector_arguments_class()
-ARGUMENT_CLASSES = (ModelArguments, DataArguments, ConnectorArguments, TrainingArguments)
+
+
+@dataclass
+class ConnectorTrainingArguments(TrainingArguments):
+    """`transformers.TrainingArguments` plus the connector recipe's loss option."""
+
+    verdict_loss_weight: float = field(
+        default=1.0,
+        metadata={
+            "help": "Weight of each answer's first token (the Yes/No verdict) against 1 for every other answer "
+            "token; 1 is the plain language-model loss. The evaluation loss stays unweighted."
+        },
+    )
+
+
+ARGUMENT_CLASSES = (ModelArguments, DataArguments, ConnectorArguments, ConnectorTrainingArguments)
 
 
 def load_yaml_config(path: str | Path) -> dict[str, Any]:

@@ -97,6 +97,32 @@ def first_token_class_scores(
     return scores.masked_fill(candidates < 0, float("nan"))
 
 
+def verdict_weighted_loss(logits: torch.Tensor, labels: torch.Tensor, verdict_weight: float) -> torch.Tensor:
+    """Next-token cross-entropy over the answer with the first answer token (the verdict) weighted up.
+
+    Every answer starts with its verdict word ("Yes" / "No"), followed by a reason sentence whose tokens are
+    mostly template text. With equal weights the verdict is one token in about fifteen, so a short training
+    budget is spent on the reason's wording before the decision; `verdict_weight` gives the verdict token that
+    many times the weight of each other answer token.
+
+    Args:
+        logits: `[B, L, V]` over the assembled sequence (the model output's `logits`).
+        labels: `[B, L]` aligned with `logits` (the model output's `labels`), `-100` where no loss is taken.
+        verdict_weight: weight of each row's first answer token; 1.0 is the plain mean token loss.
+
+    Returns:
+        The scalar weighted mean over the answer tokens of the batch.
+    """
+    targets = labels[:, 1:]
+    is_answer = targets != IGNORE_INDEX
+    first = is_answer & ~torch.nn.functional.pad(is_answer, (1, 0))[:, :-1]  # the first answer token per row
+    weights = is_answer.float() + (verdict_weight - 1.0) * first.float()
+    token_loss = torch.nn.functional.cross_entropy(
+        logits[:, :-1].float().transpose(1, 2), targets, ignore_index=IGNORE_INDEX, reduction="none"
+    )  # [B, L - 1]
+    return (token_loss * weights).sum() / weights.sum().clamp(min=1.0)
+
+
 def build_compute_metrics(task_names: Sequence[str]) -> Callable[[EvalPrediction], dict[str, float]]:
     """`compute_metrics` for `ConnectorTrainer`: accuracy per task from the first-token scores.
 
@@ -157,6 +183,12 @@ class ConnectorTrainer(Trainer):
     def __init__(self, *args: Any, candidate_token_ids: torch.Tensor | None = None, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self.candidate_token_ids = candidate_token_ids
+        self.verdict_loss_weight = float(getattr(self.args, "verdict_loss_weight", 1.0))
+        if self.verdict_loss_weight <= 0:
+            raise ValueError(f"verdict_loss_weight must be > 0, got {self.verdict_loss_weight}")
+        if self.verdict_loss_weight != 1.0:
+            # the weighted loss is a per-batch mean, so the Trainer must divide it by the accumulation steps
+            self.loss_is_scaled_for_ga = False
         _refuse_silent_fsdp_fallback(self.accelerator.distributed_type, bool(self.args.fsdp))
         _, prefix = find_connector(self.model)  # fail early on a model that is not BEV-injected
         others = [n for n, p in self.model.named_parameters() if p.requires_grad and not n.startswith(prefix)]
@@ -176,6 +208,10 @@ class ConnectorTrainer(Trainer):
     ) -> Any:
         # BevInjectedModel.train() keeps the frozen backbone in eval mode whenever the Trainer calls it.
         inputs = {k: v for k, v in inputs.items() if k not in METADATA_KEYS}
+        if self.verdict_loss_weight != 1.0:
+            outputs = model(**inputs)
+            loss = verdict_weighted_loss(outputs.logits, outputs.labels, self.verdict_loss_weight)
+            return (loss, outputs) if return_outputs else loss
         return super().compute_loss(
             model, inputs, return_outputs=return_outputs, num_items_in_batch=num_items_in_batch
         )

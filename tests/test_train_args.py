@@ -89,3 +89,13 @@ def test_shipped_configs_parse(name, tmp_path):
         assert training.activation_checkpointing and model.backbone_dtype == "bfloat16"
         assert training.num_train_epochs == 15 and training.per_device_train_batch_size == 16
         assert training.learning_rate == 1e-4 and training.warmup_steps == 0.05
+
+
+def test_verdict_loss_weight_is_a_training_flag(tmp_path):
+    *_, training = parse_recipe_args(["--output_dir", str(tmp_path)])
+    assert training.verdict_loss_weight == 1.0  # the plain language-model loss unless asked
+    config = _write(tmp_path, "verdict_loss_weight: 4\n")
+    *_, training = parse_recipe_args(["--config", config, "--output_dir", str(tmp_path)])
+    assert training.verdict_loss_weight == 4.0
+    *_, training = parse_recipe_args(["--config", config, "--verdict_loss_weight", "8"])
+    assert training.verdict_loss_weight == 8.0

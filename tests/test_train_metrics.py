@@ -9,7 +9,7 @@ import pytest
 import torch
 from transformers import EvalPrediction
 
-from bev_connector.training import build_compute_metrics, first_token_class_scores
+from bev_connector.training import build_compute_metrics, first_token_class_scores, verdict_weighted_loss
 
 M = -100
 
@@ -42,3 +42,35 @@ def test_compute_metrics_per_task_accuracy_and_majority_rate():
     assert metrics["accuracy_blockage"] == 0.5 and metrics["n_blockage"] == 2
     assert "accuracy_availability" not in metrics  # its only row could not be scored
     assert metrics["macro_accuracy"] == 0.5
+
+
+def test_verdict_weighted_loss_on_hand_built_logits():
+    # Two rows, vocab 3; the answer of row 0 is text positions 1..2, of row 1 position 2 only.
+    labels = torch.tensor([[M, 1, 2], [M, M, 0]])
+    logits = torch.zeros(2, 3, 3)
+    logits[0, 0] = torch.tensor([0.0, math.log(3.0), 0.0])  # predicts position 1: p(1) = 3/5
+    logits[0, 1] = torch.tensor([0.0, 0.0, 0.0])  # predicts position 2: p(2) = 1/3
+    logits[1, 1] = torch.tensor([math.log(2.0), 0.0, 0.0])  # p(0) = 2/4
+    first_0, second_0, first_1 = -math.log(3 / 5), -math.log(1 / 3), -math.log(1 / 2)
+    plain = (first_0 + second_0 + first_1) / 3
+    weighted = (4 * first_0 + second_0 + 4 * first_1) / 9
+    assert verdict_weighted_loss(logits, labels, 1.0).item() == pytest.approx(plain, rel=1e-6)
+    assert verdict_weighted_loss(logits, labels, 4.0).item() == pytest.approx(weighted, rel=1e-6)
+
+
+def test_verdict_weighted_loss_at_weight_one_is_the_models_own_loss():
+    from injection_helpers import ANSWERS, INSTRUCTIONS, TINY_CONNECTOR, bev_batch
+
+    from bev_connector import attach, encode_examples
+    from bev_connector.tiny_models import build_tiny_backbone
+
+    backbone, tokenizer = build_tiny_backbone("llama")
+    torch.manual_seed(0)
+    model = attach(backbone, tokenizer=tokenizer, **TINY_CONNECTOR)
+    text = encode_examples(
+        tokenizer, INSTRUCTIONS, ANSWERS, num_injected_tokens=model.config.num_injected_tokens
+    )
+    out = model(**text, **bev_batch(model.config, batch=len(INSTRUCTIONS)))
+    assert verdict_weighted_loss(out.logits, out.labels, 1.0).item() == pytest.approx(
+        out.loss.item(), rel=1e-5
+    )
