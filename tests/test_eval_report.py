@@ -85,6 +85,16 @@ def test_write_report_writes_markdown_and_plots(tmp_path):
         assert paths[name].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_report_of_a_run_without_noon_trained_systems_links_no_missing_plot(tmp_path):
+    results = _results()
+    results["fig4"]["systems"] = {}  # e.g. the demo, which trains no Fig. 4 system
+    paths = write_report(results, tmp_path)
+    assert "fig4" not in paths and not (tmp_path / "fig4_weather.png").exists()
+    text = paths["report"].read_text()
+    assert "(not run: no noon-trained system in this run)" in text and "fig4_weather.png" not in text
+    assert "fig3_helpers.png" in text
+
+
 def test_every_planned_run_is_a_valid_connector_config():
     for name in PRESETS:
         preset = get_preset(name)

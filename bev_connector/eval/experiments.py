@@ -233,13 +233,17 @@ class ExperimentRunner:
 
     @staticmethod
     def _repo_file(relative: str | None) -> str | None:
-        """A recipe config of the repository (`recipes/configs/...`), as an absolute path."""
+        """A recipe config of the repository (`recipes/configs/...`): relative to the working directory when it
+        lies below it (so recorded commands hold no machine's paths), otherwise absolute."""
         if relative is None:
             return None
         path = REPO_ROOT / relative
         if not path.is_file():
             raise ValueError(f"recipe config {relative!r} not found at {path}")
-        return str(path)
+        try:
+            return str(path.relative_to(Path.cwd()))
+        except ValueError:
+            return str(path)
 
     def run_dir(self, run: RunSpec) -> Path:
         return self.out / "runs" / run.name

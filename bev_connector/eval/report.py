@@ -132,8 +132,8 @@ def format_fig3(results: Mapping[str, Any]) -> str:
 def format_fig4(results: Mapping[str, Any]) -> str:
     """Fig. 4 as a table: macro-average accuracy per test weather of the noon-trained systems."""
     fig4 = results.get("fig4")
-    if not fig4:
-        return "(not run)"
+    if not fig4 or not fig4.get("systems"):
+        return "(not run: no noon-trained system in this run)"
     weathers = sorted({weather for by_weather in fig4["systems"].values() for weather in by_weather})
     lines = [_row(["system (trained on noon)", *weathers]), _row(["---"] * (1 + len(weathers)))]
     for name, by_weather in fig4["systems"].items():
@@ -266,18 +266,18 @@ def format_report(results: Mapping[str, Any]) -> str:
         "",
         format_fig3(results),
         "",
-        "![Fig. 3](fig3_helpers.png)",
-        "",
     ]
+    if fig3.get("points"):
+        lines += ["![Fig. 3](fig3_helpers.png)", ""]
     fig4 = results.get("fig4") or {}
     lines += [
         f"## Fig. 4: zero-shot weather shift ({fig4.get('decoding', '-')} decoding)",
         "",
         format_fig4(results),
         "",
-        "![Fig. 4](fig4_weather.png)",
-        "",
     ]
+    if fig4.get("systems"):
+        lines += ["![Fig. 4](fig4_weather.png)", ""]
     if results.get("notes"):
         lines += ["## Notes", ""] + [f"- {note}" for note in results["notes"]] + [""]
     return "\n".join(lines)
