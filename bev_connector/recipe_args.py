@@ -2,7 +2,7 @@
 
 Precedence, lowest first: the recipe's defaults (the paper's protocol, `RECIPE_DEFAULTS`), the YAML file given
 with `--config`, then command-line flags. Every YAML key must be a field of one of the four dataclasses
-(`ModelArguments`, `DataArguments`, `ConnectorArguments`, `transformers.TrainingArguments`); an unknown key is
+(`ModelArguments`, `DataArguments`, `ConnectorArguments`, `ConnectorTrainingArguments`, i.e. `transformers.TrainingArguments` plus the loss option); an unknown key is
 a `ValueError` naming it.
 """
 
