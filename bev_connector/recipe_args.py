@@ -2,8 +2,8 @@
 
 Precedence, lowest first: the recipe's defaults (the paper's protocol, `RECIPE_DEFAULTS`), the YAML file given
 with `--config`, then command-line flags. Every YAML key must be a field of one of the four dataclasses
-(`ModelArguments`, `DataArguments`, `ConnectorArguments`, `ConnectorTrainingArguments`, i.e. `transformers.TrainingArguments` plus the loss option); an unknown key is
-a `ValueError` naming it.
+(`ModelArguments`, `DataArguments`, `ConnectorArguments`, `ConnectorTrainingArguments`: the
+`transformers.TrainingArguments` plus the loss option); an unknown key is a `ValueError` naming it.
 """
 
 from __future__ import annotations
