@@ -516,7 +516,7 @@ class ExperimentRunner:
             )
         weathers = split_episodes(self.dataset_dir, by="weather")
         missing = sorted({"noon", "night", "rain"} - set(weathers.get("test", {})))
-        if missing:
+        if missing and any(run.purpose == "Fig. 4" for run in self.runs):
             self.notes.append(f"the test split has no {', '.join(missing)} episodes: Fig. 4 lacks those bars")
         self.runs = [self._adapt_to_splits(run, weathers) for run in self.runs]
         self.runs = [run for run in self.runs if run is not None]

@@ -172,6 +172,11 @@ def plot_fig3(results: Mapping[str, Any], path: str | Path) -> Path | None:
     for index, task in enumerate(TASKS):
         values = [100 * point["accuracy"].get(task, math.nan) for point in points]
         axis.plot(counts, values, ".--", color=f"C{index + 1}", alpha=0.8, label=f"{TASK_TITLES[task]} acc")
+    # the floor every system must beat: the training split's most frequent label per task
+    majority = results.get("systems", {}).get("majority", {}).get("evaluations", {}).get("reference", {})
+    floor = majority.get("metrics", {}).get("overall", {}).get("macro_accuracy")
+    if floor is not None:
+        axis.axhline(100 * floor, color="0.4", linestyle=":", label="majority class, macro-avg")
     axis.set_xlabel("helpers sharing their BEV")
     axis.set_ylabel("accuracy (%)")
     axis.set_xticks(counts)
