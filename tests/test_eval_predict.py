@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from bev_connector.data.templates import parse_answer
-from bev_connector.eval.predict import Prediction, predict
+from bev_connector.eval.predict import Prediction, _query_item, predict
 from bev_connector.eval.scoring import generate_texts
 from bev_connector.injection import attach
 from bev_connector.prompting import encode_examples
@@ -74,3 +74,23 @@ def test_predict_refuses_incomplete_samples(model_and_sample):
         predict(model, {k: v for k, v in sample.items() if k != "instruction"})
     with pytest.raises(ValueError, match="poses"):
         predict(model, {k: v for k, v in sample.items() if k != "poses"})
+
+
+def test_queries_are_asked_under_the_prompt_the_connector_was_trained_with(model_and_sample):
+    model, tokenizer, sample = model_and_sample
+    instruction, tokens = sample["instruction"], model.config.num_injected_tokens
+
+    def prompt_ids(system):
+        return encode_examples(tokenizer, [instruction], num_injected_tokens=tokens, system=system)[
+            "input_ids"
+        ][0]
+
+    assert not torch.equal(prompt_ids("You predict the RSU link."), prompt_ids(None))
+    model.config.system_prompt = "You predict the RSU link."
+    try:
+        assert torch.equal(_query_item(model, tokenizer, sample, instruction, None)["input_ids"],
+                           prompt_ids("You predict the RSU link."))  # fmt: skip
+        assert torch.equal(_query_item(model, tokenizer, sample, instruction, "Other.")["input_ids"],
+                           prompt_ids("Other."))  # fmt: skip
+    finally:
+        model.config.system_prompt = None

@@ -49,7 +49,10 @@ class Prediction:
 def _query_item(
     model: nn.Module, tokenizer: Any, sample: Mapping[str, Any], instruction: str, system_prompt: str | None
 ) -> dict[str, Any]:
-    """A scoring item (see `bev_connector.eval.scoring`) asking `instruction` about `sample`'s BEV window."""
+    """A scoring item (see `bev_connector.eval.scoring`) asking `instruction` about `sample`'s BEV window, under
+    `system_prompt` or, when that is None, the one the connector was trained with."""
+    if system_prompt is None:
+        system_prompt = getattr(model.config, "system_prompt", None)
     for key in ("bev", "poses", "agent_mask"):
         if key not in sample:
             raise ValueError(f"sample needs {key!r} (bev [A, T, C, H, W], poses [A, T, 6], agent_mask [A])")
@@ -104,8 +107,6 @@ def predict(
             "predict needs an instruction: pass instruction= or a sample with an 'instruction' field"
         )
     task = task if task is not None else sample.get("task")
-    if system_prompt is None:
-        system_prompt = getattr(model.config, "system_prompt", None)
     start = time.perf_counter()
     item = _query_item(model, tokenizer, sample, instruction, system_prompt)
     was_training = model.training
