@@ -149,6 +149,9 @@ def render_model_card(
         "metrics_table": _metrics_table(metrics),
         "training_summary": training_summary or "See the training command below.",
         "train_command": train_command,
+        "system_prompt_note": f"trained under the system message `{config.system_prompt}`."
+        if getattr(config, "system_prompt", None)
+        else "trained under the chat template's default system message (none was set).",
     }
     for field in (
         "bev_channels", "bev_height", "bev_width", "bev_range_m", "modality", "temporal_window", "num_frames",

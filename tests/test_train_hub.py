@@ -39,6 +39,10 @@ def test_card_metadata_metrics_and_loading_instructions():
     assert 'BevInjectedModel.from_pretrained("acme/bev-smollm2", backbone)' in card.text
     assert 'load_backbone("smollm2")' in card.text
     assert "1,234" in card.text
+    assert "chat template's default system message" in card.text
+    config.system_prompt = "You predict the RSU link."
+    card = render_model_card(config, repo_id_or_path="acme/bev-smollm2")
+    assert "trained under the system message `You predict the RSU link.`" in card.text
 
 
 def test_tiny_backbones_have_no_base_model_on_the_hub():
