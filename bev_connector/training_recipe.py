@@ -179,9 +179,9 @@ def run_training(
     cache = open_feature_cache(data_args.dataset_dir, data_args.cache_name)
     model, tokenizer = build_model(model_args, connector_args.overrides(), cache)
     config = find_connector(model)[0].config
-    if data_args.system_prompt is None and model_args.connector_path is not None:
-        data_args.system_prompt = config.system_prompt  # go on under the prompt it was trained with
-    config.system_prompt = data_args.system_prompt  # saved with the connector: evaluation reads it back
+    if data_args.system_prompt is not None:
+        # saved with the connector; without one, the datasets use the config's (a loaded connector's own)
+        config.system_prompt = data_args.system_prompt
     datasets = build_datasets(data_args, tokenizer, config, cache, training_args.seed)
     candidates = datasets["train"].class_first_tokens()
     trainer = ConnectorTrainer(

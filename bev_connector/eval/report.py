@@ -173,8 +173,8 @@ def plot_fig3(results: Mapping[str, Any], path: str | Path) -> Path | None:
         values = [100 * point["accuracy"].get(task, math.nan) for point in points]
         axis.plot(counts, values, ".--", color=f"C{index + 1}", alpha=0.8, label=f"{TASK_TITLES[task]} acc")
     # the floor every system must beat: the training split's most frequent label per task
-    majority = results.get("systems", {}).get("majority", {}).get("evaluations", {}).get("reference", {})
-    floor = majority.get("metrics", {}).get("overall", {}).get("macro_accuracy")
+    majority = system_evaluation(results, "majority", fig3.get("decoding", "likelihood"))
+    floor = majority["metrics"]["overall"].get("macro_accuracy") if majority else None
     if floor is not None:
         axis.axhline(100 * floor, color="0.4", linestyle=":", label="majority class, macro-avg")
     axis.set_xlabel("helpers sharing their BEV")
