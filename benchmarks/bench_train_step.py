@@ -89,12 +89,15 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=1)
     parser.add_argument("--threads", type=int, default=int(os.environ.get("OMP_NUM_THREADS", "1")))
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--backbone_dtype", default="float32", help="dtype of the frozen backbone (float32 or bfloat16)"
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
 
     start = time.perf_counter()
-    backbone, tokenizer = load_backbone(args.backbone)
+    backbone, tokenizer = load_backbone(args.backbone, dtype=args.backbone_dtype)
     load_seconds = time.perf_counter() - start
     if args.dataset_dir:
         from bev_connector.data.dataset import connector_fields_from_cache, open_feature_cache

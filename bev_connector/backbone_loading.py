@@ -25,6 +25,8 @@ SMOLLM2_GGUF_FILE = "SmolLM2-135M-Instruct.Q4_1.gguf"
 SMOLLM2_HUB_ID = "HuggingFaceTB/SmolLM2-135M-Instruct"  # what the GGUF was quantised from (model cards)
 TINY_PREFIX = "tiny:"
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
+# bfloat16 where its matrix multiplies run in hardware, float32 elsewhere (emulated bfloat16 is slower than float32)
+BFLOAT16_IF_NATIVE = "bfloat16_if_native"
 
 
 def smollm2_folder() -> Path:
@@ -45,14 +47,32 @@ def smollm2_folder() -> Path:
     return folder
 
 
+def has_native_bfloat16() -> bool:
+    """Whether bfloat16 matrix multiplies run in hardware here: a CUDA GPU with bfloat16, or a CPU with AMX-BF16 or
+    AVX512-BF16 (oneDNN uses them). On such a CPU a frozen SmolLM2 step runs about 2x faster in bfloat16 than in
+    float32 (`benchmarks/bench_train_step.py --backbone_dtype`); without them bfloat16 is emulated and slower."""
+    if torch.cuda.is_available():
+        return torch.cuda.is_bf16_supported()
+    cpu = torch.cpu
+    return bool(
+        getattr(cpu, "_is_amx_tile_supported", lambda: False)()
+        or getattr(cpu, "_is_avx512_bf16_supported", lambda: False)()
+    )
+
+
 def resolve_dtype(dtype: str | torch.dtype | None) -> torch.dtype | None:
-    """`"float32"`, `"bfloat16"`, `"float16"`, a `torch.dtype` or `None` (the checkpoint's own) -> `torch.dtype`."""
+    """`"float32"`, `"bfloat16"`, `"float16"`, `"bfloat16_if_native"` (bfloat16 where `has_native_bfloat16()`, else
+    float32), a `torch.dtype` or `None`/`"auto"` (the checkpoint's own) -> `torch.dtype` or `None`."""
     if dtype is None or isinstance(dtype, torch.dtype):
         return dtype
     if dtype == "auto":
         return None
+    if dtype == BFLOAT16_IF_NATIVE:
+        return torch.bfloat16 if has_native_bfloat16() else torch.float32
     if dtype not in DTYPES:
-        raise ValueError(f"backbone dtype must be one of {sorted(DTYPES)} or 'auto', got {dtype!r}")
+        raise ValueError(
+            f"backbone dtype must be one of {sorted(DTYPES)}, {BFLOAT16_IF_NATIVE!r} or 'auto', got {dtype!r}"
+        )
     return DTYPES[dtype]
 
 
@@ -92,7 +112,8 @@ def load_backbone(
 
     Args:
         name_or_path: `"smollm2"`, `"tiny:<family>"`, a Hub id or a local folder.
-        dtype: weights' dtype (`"float32"`, `"bfloat16"`, `"float16"`, `"auto"`/`None` for the checkpoint's own).
+        dtype: weights' dtype (`"float32"`, `"bfloat16"`, `"float16"`, `"bfloat16_if_native"`, `"auto"`/`None` for
+            the checkpoint's own); see `resolve_dtype`.
         seed: seed of the random initialisation of tiny backbones (ignored otherwise).
         attn_implementation: forwarded to `from_pretrained` (e.g. `"sdpa"`, `"eager"`).
         trust_remote_code: forwarded to `from_pretrained`.

@@ -60,7 +60,13 @@ class ModelArguments:
             "help": "'smollm2' (embedded GGUF), 'tiny:<family>' (random tiny model), a Hub id or a folder."
         },
     )
-    backbone_dtype: str = field(default="float32", metadata={"help": "float32, bfloat16, float16 or auto."})
+    backbone_dtype: str = field(
+        default="float32",
+        metadata={
+            "help": "float32, bfloat16, float16, bfloat16_if_native (bfloat16 where the CPU or GPU runs it in "
+            "hardware, else float32) or auto."
+        },
+    )
     backbone_seed: int = field(default=0, metadata={"help": "Seed of a tiny backbone's random weights."})
     attn_implementation: str | None = field(default=None, metadata={"help": "e.g. sdpa or eager."})
     trust_remote_code: bool = field(default=False, metadata={"help": "Forwarded to from_pretrained."})

@@ -60,6 +60,7 @@ class ExperimentPreset:
         simulate_overrides: simulator settings changed for this experiment preset (e.g. more, shorter episodes).
         simulate_workers: parallel simulator processes.
         backbone: frozen LLM (`load_backbone` name: `tiny:<family>`, `smollm2`, a Hub id or folder).
+        backbone_dtype: its weights' dtype at training and evaluation (`load_backbone`'s `dtype`).
         recipe_config: YAML of the training recipe (under `recipes/configs/`), or `None` for its defaults.
         training: recipe flags shared by every run (steps, batch size, evaluation cadence, ...).
         connector: `BevConnectorConfig` overrides shared by every run (sizes of the connector).
@@ -84,6 +85,7 @@ class ExperimentPreset:
     simulate_overrides: dict[str, Any] = field(default_factory=dict)
     simulate_workers: int = 1
     backbone: str = "smollm2"
+    backbone_dtype: str = "float32"
     recipe_config: str | None = None
     training: dict[str, Any] = field(default_factory=dict)
     connector: dict[str, Any] = field(default_factory=dict)
@@ -182,6 +184,7 @@ PRESETS: dict[str, ExperimentPreset] = {
         simulate_overrides={"num_episodes": 20, "num_frames": 40},
         simulate_workers=2,
         backbone="smollm2",
+        backbone_dtype="bfloat16_if_native",
         recipe_config="recipes/configs/smollm2.yaml",
         # a CPU budget: 160 optimizer steps of batch 8 per connector (about one epoch; the recipe's SmolLM2 config
         # takes 300), so the learning rate is 1e-3 instead of 1e-4 (40 steps at 5e-4 left every answer "Yes" on
@@ -207,6 +210,7 @@ PRESETS: dict[str, ExperimentPreset] = {
         name="paper",
         simulate_preset="paper",
         backbone="smollm2",
+        backbone_dtype="bfloat16_if_native",
         recipe_config="recipes/configs/smollm2.yaml",
         training={"num_train_epochs": 15, "per_device_train_batch_size": 16},
         encoder_config="recipes/configs/encoder_small.yaml",

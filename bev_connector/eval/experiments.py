@@ -216,6 +216,7 @@ class ExperimentRunner:
             argv += ["--config", self._repo_file(preset.recipe_config)]
         values: dict[str, Any] = {
             "backbone": preset.backbone,
+            "backbone_dtype": preset.backbone_dtype,
             "dataset_dir": str(self.dataset_dir),
             "cache_name": cache_name,
             "output_dir": str(self.run_dir(run) / "connector"),
@@ -273,7 +274,10 @@ class ExperimentRunner:
             from ..backbone_loading import load_backbone
 
             self.log(f"evaluation: loading backbone {self.preset.backbone}")
-            self._backbone = load_backbone(self.preset.backbone, seed=self.preset.seed)
+            # the dtype the connectors were trained against
+            self._backbone = load_backbone(
+                self.preset.backbone, dtype=self.preset.backbone_dtype, seed=self.preset.seed
+            )
         return self._backbone
 
     def evaluate_runs(self, caches: dict[str, str]) -> dict[str, dict[str, Any]]:
@@ -410,9 +414,11 @@ class ExperimentRunner:
         }
 
     def _setup(self) -> dict[str, Any]:
+        from ..backbone_loading import resolve_dtype
+
         preset = self.preset
         return {
-            "backbone (frozen)": preset.backbone,
+            "backbone (frozen)": f"{preset.backbone} ({resolve_dtype(preset.backbone_dtype)})",
             "test split": "held-out test episodes; model selection on the validation split only",
             "LLM decodings": "likelihood = best-scoring candidate verdict; generation = greedy text parsed by "
             "parse_answer (unparsed = wrong)",
