@@ -166,7 +166,7 @@ def plot_fig3(results: Mapping[str, Any], path: str | Path) -> Path | None:
     macro = [100 * point["macro_accuracy"] for point in points]
     low = [100 * point["interval"][0] for point in points]
     high = [100 * point["interval"][1] for point in points]
-    figure, axis = plt.subplots(figsize=(5.0, 3.4), dpi=120)
+    figure, axis = plt.subplots(figsize=(6.6, 3.4), dpi=120)
     axis.fill_between(counts, low, high, alpha=0.2, color="C0", label="95% CI (episodes)")
     axis.plot(counts, macro, "o-", color="C0", label="macro-avg acc")
     for index, task in enumerate(TASKS):
@@ -182,7 +182,8 @@ def plot_fig3(results: Mapping[str, Any], path: str | Path) -> Path | None:
     axis.set_xticks(counts)
     axis.set_title(f"Accuracy vs helpers ({fig3['mode']})", fontsize=9)
     axis.grid(alpha=0.3)
-    axis.legend(fontsize=7)
+    # beside the axes: inside, the legend would cover whichever curve sits in its corner
+    axis.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))
     figure.tight_layout()
     path = Path(path)
     figure.savefig(path)
