@@ -111,5 +111,8 @@ def test_ask_answers_one_test_sample_like_the_evaluation(experiment, capsys):
     assert answer["latency_s"] > 0 and answer["latency_median_s"] > 0
     # one query through `ask` gives the text the batched evaluation generated for the same sample
     assert answer["answer"] == evaluation["generation"]["texts"][sample_id]
+    assert answer["backbone_dtype"] == "float32"
+    assert main([*argv, "--dtype", "bfloat16"]) == 0
+    assert json.loads(capsys.readouterr().out)["backbone_dtype"] == "bfloat16"
     with pytest.raises(ValueError, match="sample_id"):
         main([*argv[:5], "--sample-id", "999/0/los/0"])

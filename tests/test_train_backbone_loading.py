@@ -64,7 +64,9 @@ def test_bfloat16_if_native_follows_the_hardware_and_a_bfloat16_backbone_trains_
     model = attach(backbone, tokenizer=tokenizer, **TINY_CONNECTOR)
     assert all(p.dtype == torch.float32 for p in model.connector.parameters())
     batch = {
-        **encode_examples(tokenizer, INSTRUCTIONS, ANSWERS, num_injected_tokens=model.config.num_injected_tokens),
+        **encode_examples(
+            tokenizer, INSTRUCTIONS, ANSWERS, num_injected_tokens=model.config.num_injected_tokens
+        ),
         **bev_batch(model.config),
     }
     backbone_before, connector_before = checksum(model.backbone), checksum(model.connector)

@@ -17,6 +17,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--backbone", default=None, help="backbone name (default: the one the connector names)"
     )
     parser.add_argument("--backbone-seed", type=int, default=0, help="seed of a tiny random backbone")
+    parser.add_argument(
+        "--dtype",
+        default="float32",
+        help="backbone weights' dtype: float32, bfloat16, float16, auto, or bfloat16_if_native (bfloat16 where "
+        "the CPU or GPU multiplies it in hardware, e.g. to match a connector trained by the SmolLM2 recipe)",
+    )
     parser.add_argument("--cache", default=None, help="feature cache name under DATASET/bev_cache/")
     parser.add_argument("--num-helpers", type=int, default=None, help="mask all helpers after the first N")
     parser.add_argument("--max-new-tokens", type=int, default=32)
@@ -29,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
 
     if args.repeat < 1:
         raise ValueError(f"--repeat must be >= 1, got {args.repeat}")
-    model, tokenizer = load_connector_model(args.connector, args.backbone, args.backbone_seed)
+    model, tokenizer = load_connector_model(args.connector, args.backbone, args.backbone_seed, args.dtype)
     sample = load_sample(args.dataset, args.sample_id, model.config, args.cache, args.num_helpers)
     predictions = [
         predict(
@@ -57,6 +63,7 @@ def run(args: argparse.Namespace) -> int:
         "latency_median_s": statistics.median(latencies),
         "num_queries": len(latencies),
         "helpers_shared": int(sample["agent_mask"][1:].sum()),
+        "backbone_dtype": str(next(model.backbone.parameters()).dtype).removeprefix("torch."),
     }
     if args.json:
         print(json.dumps(result, indent=2))

@@ -205,7 +205,7 @@ def load_connector_model(
         backbone: backbone name for `bev_connector.backbone_loading.load_backbone`; defaults to the one the
             connector's config records (`backbone_name_or_path`, e.g. `"smollm2"` or `"tiny:llama"`).
         backbone_seed: the seed of a tiny random backbone (must be the one the connector was trained with).
-        dtype: the backbone's weights' dtype.
+        dtype: the backbone's weights' dtype (`load_backbone`'s: `"float32"`, `"bfloat16"`, `"bfloat16_if_native"`, ...).
     """
     from ..backbone_loading import load_backbone
     from ..injection import BevInjectedModel
