@@ -54,3 +54,22 @@ def checksum(module: nn.Module) -> str:
         digest.update(name.encode())
         digest.update(tensor.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
     return digest.hexdigest()
+
+
+def assert_steps_move_the_connector_only(model: nn.Module, batch: dict, steps: int = 3) -> None:
+    """A few AdamW steps on `model(**batch).loss`: finite loss and connector gradients, no backbone gradient, the
+    backbone bit-for-bit unchanged and the connector moved."""
+    backbone_before, connector_before = checksum(model.backbone), checksum(model.connector)
+    optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-2)
+    model.train()
+    for _ in range(steps):
+        loss = model(**batch).loss
+        assert torch.isfinite(loss)
+        loss.backward()
+        assert all(p.grad is None for p in model.backbone.parameters())
+        grads = [p.grad for p in model.connector.parameters() if p.grad is not None]
+        assert grads and all(torch.isfinite(g).all() for g in grads)
+        optimizer.step()
+        optimizer.zero_grad()
+    assert checksum(model.backbone) == backbone_before
+    assert checksum(model.connector) != connector_before

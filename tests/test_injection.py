@@ -4,7 +4,13 @@ from __future__ import annotations
 
 import pytest
 import torch
-from injection_helpers import ANSWERS, INSTRUCTIONS, TINY_CONNECTOR, bev_batch, checksum
+from injection_helpers import (
+    ANSWERS,
+    INSTRUCTIONS,
+    TINY_CONNECTOR,
+    assert_steps_move_the_connector_only,
+    bev_batch,
+)
 
 from bev_connector import BevInjectedModel, attach, encode_examples, format_prompt
 from bev_connector.tiny_models import build_tiny_backbone
@@ -52,20 +58,7 @@ def test_attach_freezes_the_backbone_and_reads_its_hidden_size(family_model):
 def test_optimizer_steps_move_the_connector_only(family, layout):
     model, tokenizer = attached(family)
     batch = {**encode(model, tokenizer, layout), **bev_batch(model.config)}
-    backbone_before, connector_before = checksum(model.backbone), checksum(model.connector)
-    optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-2)
-    model.train()
-    for _ in range(3):
-        loss = model(**batch).loss
-        assert torch.isfinite(loss)
-        loss.backward()
-        assert all(p.grad is None for p in model.backbone.parameters())
-        grads = [p.grad for p in model.connector.parameters() if p.grad is not None]
-        assert grads and all(torch.isfinite(g).all() for g in grads)
-        optimizer.step()
-        optimizer.zero_grad()
-    assert checksum(model.backbone) == backbone_before
-    assert checksum(model.connector) != connector_before
+    assert_steps_move_the_connector_only(model, batch)
 
 
 def test_placeholder_layout_splices_the_connector_tokens():

@@ -4,7 +4,13 @@ from __future__ import annotations
 
 import pytest
 import torch
-from injection_helpers import ANSWERS, INSTRUCTIONS, TINY_CONNECTOR, bev_batch, checksum
+from injection_helpers import (
+    ANSWERS,
+    INSTRUCTIONS,
+    TINY_CONNECTOR,
+    assert_steps_move_the_connector_only,
+    bev_batch,
+)
 
 from bev_connector import attach, encode_examples
 from bev_connector.backbone_loading import (
@@ -57,7 +63,7 @@ def test_embedded_smollm2_is_found_in_the_wheel_and_dtypes_are_checked():
 def test_bfloat16_if_native_follows_the_hardware_and_a_bfloat16_backbone_trains_the_float32_connector():
     expected = torch.bfloat16 if has_native_bfloat16() else torch.float32
     assert resolve_dtype("bfloat16_if_native") is expected
-    # The CPU recipe's mixed case: frozen bfloat16 LLM, float32 connector (its gradients and AdamW state stay fp32).
+    # The CPU recipe's mixed case: a frozen bfloat16 LLM feeding gradients to a float32 connector.
     backbone, tokenizer = load_backbone("tiny:llama", dtype="bfloat16")
     assert all(p.dtype == torch.bfloat16 for p in backbone.parameters())
     torch.manual_seed(0)
@@ -69,16 +75,4 @@ def test_bfloat16_if_native_follows_the_hardware_and_a_bfloat16_backbone_trains_
         ),
         **bev_batch(model.config),
     }
-    backbone_before, connector_before = checksum(model.backbone), checksum(model.connector)
-    optimizer = torch.optim.AdamW(model.connector.parameters(), lr=1e-2)
-    model.train()
-    for _ in range(2):
-        loss = model(**batch).loss
-        assert torch.isfinite(loss)
-        loss.backward()
-        grads = [p.grad for p in model.connector.parameters() if p.grad is not None]
-        assert grads and all(g.dtype == torch.float32 and torch.isfinite(g).all() for g in grads)
-        optimizer.step()
-        optimizer.zero_grad()
-    assert checksum(model.backbone) == backbone_before
-    assert checksum(model.connector) != connector_before
+    assert_steps_move_the_connector_only(model, batch, steps=2)
