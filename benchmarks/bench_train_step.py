@@ -2,6 +2,7 @@
 
     OMP_NUM_THREADS=1 python benchmarks/bench_train_step.py                       # SmolLM2-135M, synthetic BEV
     OMP_NUM_THREADS=1 python benchmarks/bench_train_step.py --dataset_dir DIR     # real samples + feature cache
+    python benchmarks/bench_train_step.py --dataset_dir DIR --backbone_dtype bfloat16_if_native --attn_implementation eager
     python benchmarks/bench_train_step.py --backbone tiny:llama --steps 3          # quick check
 
 One step is cut where the connector hands its tokens to the LLM:
@@ -92,12 +93,19 @@ def main() -> None:
     parser.add_argument(
         "--backbone_dtype", default="float32", help="dtype of the frozen backbone (float32 or bfloat16)"
     )
+    parser.add_argument(
+        "--attn_implementation",
+        default=None,
+        help="the backbone's attention kernels: sdpa (default) or eager",
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
 
     start = time.perf_counter()
-    backbone, tokenizer = load_backbone(args.backbone, dtype=args.backbone_dtype)
+    backbone, tokenizer = load_backbone(
+        args.backbone, dtype=args.backbone_dtype, attn_implementation=args.attn_implementation
+    )
     load_seconds = time.perf_counter() - start
     if args.dataset_dir:
         from bev_connector.data.dataset import connector_fields_from_cache, open_feature_cache
@@ -152,6 +160,8 @@ def main() -> None:
     frozen = [p for p in model.backbone.parameters()]
     summary = {
         "backbone": args.backbone,
+        "backbone_dtype": str(next(backbone.parameters()).dtype).removeprefix("torch."),
+        "attn_implementation": backbone.config._attn_implementation,
         "device": "cpu",
         "threads": args.threads,
         "batch_size": len(items),

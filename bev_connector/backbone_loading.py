@@ -137,6 +137,8 @@ def load_backbone(
             )
         sizes = {"hidden_size": int(hidden)} if hidden else {}
         model, tokenizer = build_tiny_backbone(family, seed, **sizes)
+        if attn_implementation is not None:
+            model.set_attn_implementation(attn_implementation)
         if torch_dtype is not None:
             model = model.to(torch_dtype)
     else:

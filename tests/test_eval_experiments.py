@@ -70,6 +70,8 @@ def test_recorded_commands_reproduce_the_runs(experiment):
         assert argv[:2] == ["python", "recipes/train.py"]
         assert "--test_split" not in argv  # the recipe never sees the test split
         model_args, data_args, connector_args, training_args = parse_recipe_args(argv[2:])
+        # trained under the numerics the evaluation loads the backbone with
+        assert model_args.attn_implementation == get_preset("smoke").attn_implementation == "eager"
         assert training_args.output_dir == str(out / "runs" / name / "connector")
         saved = json.loads((out / "runs" / name / "connector" / "config.json").read_text())
         for field, value in connector_args.overrides().items():

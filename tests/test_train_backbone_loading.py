@@ -76,3 +76,33 @@ def test_bfloat16_if_native_follows_the_hardware_and_a_bfloat16_backbone_trains_
         **bev_batch(model.config),
     }
     assert_steps_move_the_connector_only(model, batch, steps=2)
+
+
+def test_the_attention_implementation_is_applied_and_eager_trains_like_sdpa():
+    """The CPU presets train with eager attention (faster backward than SDPA): same loss, same connector grads."""
+    grads = {}
+    for implementation in ("sdpa", "eager"):
+        backbone, tokenizer = load_backbone("tiny:llama", attn_implementation=implementation)
+        assert backbone.config._attn_implementation == implementation
+        torch.manual_seed(0)
+        model = attach(backbone, tokenizer=tokenizer, **TINY_CONNECTOR)
+        # answers of different lengths pad the batch: the two kernels must mask the padding the same way
+        answers = [ANSWERS[0], ANSWERS[0] + " It stays clear for the next 3 time steps."]
+        batch = {
+            **encode_examples(
+                tokenizer, INSTRUCTIONS, answers, num_injected_tokens=model.config.num_injected_tokens
+            ),
+            **bev_batch(model.config),
+        }
+        assert not batch["attention_mask"].all()
+        loss = model(**batch).loss
+        loss.backward()
+        grads[implementation] = (
+            loss.detach(),
+            [p.grad for p in model.connector.parameters() if p.requires_grad],
+        )
+    (loss_sdpa, grads_sdpa), (loss_eager, grads_eager) = grads["sdpa"], grads["eager"]
+    torch.testing.assert_close(loss_eager, loss_sdpa, rtol=1e-5, atol=1e-6)
+    assert any(g.abs().sum() > 0 for g in grads_sdpa)
+    for a, b in zip(grads_eager, grads_sdpa, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)

@@ -61,6 +61,8 @@ class ExperimentPreset:
         simulate_workers: parallel simulator processes.
         backbone: frozen LLM (`load_backbone` name: `tiny:<family>`, `smollm2`, a Hub id or folder).
         backbone_dtype: its weights' dtype at training and evaluation (`load_backbone`'s `dtype`).
+        attn_implementation: the backbone's attention kernels at training and evaluation (`"eager"`, `"sdpa"`;
+            `None`: transformers' default, SDPA).
         recipe_config: YAML of the training recipe (under `recipes/configs/`), or `None` for its defaults.
         training: recipe flags shared by every run (steps, batch size, evaluation cadence, ...).
         connector: `BevConnectorConfig` overrides shared by every run (sizes of the connector).
@@ -86,6 +88,7 @@ class ExperimentPreset:
     simulate_workers: int = 1
     backbone: str = "smollm2"
     backbone_dtype: str = "float32"
+    attn_implementation: str | None = None
     recipe_config: str | None = None
     training: dict[str, Any] = field(default_factory=dict)
     connector: dict[str, Any] = field(default_factory=dict)
@@ -137,6 +140,7 @@ PRESETS: dict[str, ExperimentPreset] = {
             "radio": {"samples_per_src": 10_000},
         },
         backbone="tiny:llama",
+        attn_implementation="eager",  # as the small preset, so the tests run its path
         recipe_config="recipes/configs/tiny.yaml",
         training={
             "max_steps": 4,
@@ -185,6 +189,9 @@ PRESETS: dict[str, ExperimentPreset] = {
         simulate_workers=2,
         backbone="smollm2",
         backbone_dtype="bfloat16_if_native",
+        # on a CPU, SDPA's bfloat16 attention backward costs a third of the LLM's training step at these ~100-token
+        # sequences; eager attention trains 1.3x faster (benchmarks/bench_train_step.py --attn_implementation)
+        attn_implementation="eager",
         recipe_config="recipes/configs/smollm2.yaml",
         # a CPU budget: 160 optimizer steps of batch 8 per connector (about one epoch; the recipe's SmolLM2 config
         # takes 300), so the learning rate is 1e-3 instead of 1e-4 (40 steps at 5e-4 left every answer "Yes" on

@@ -226,6 +226,8 @@ class ExperimentRunner:
             **run.connector,
             **run.data,
         }
+        if preset.attn_implementation is not None:
+            values["attn_implementation"] = preset.attn_implementation
         if preset.system_prompt is not None:
             values["system_prompt"] = preset.system_prompt
         for key, value in values.items():
@@ -274,9 +276,12 @@ class ExperimentRunner:
             from ..backbone_loading import load_backbone
 
             self.log(f"evaluation: loading backbone {self.preset.backbone}")
-            # the dtype the connectors were trained against
+            # the numerics the connectors were trained against
             self._backbone = load_backbone(
-                self.preset.backbone, dtype=self.preset.backbone_dtype, seed=self.preset.seed
+                self.preset.backbone,
+                dtype=self.preset.backbone_dtype,
+                seed=self.preset.seed,
+                attn_implementation=self.preset.attn_implementation,
             )
         return self._backbone
 
@@ -418,7 +423,8 @@ class ExperimentRunner:
 
         preset = self.preset
         return {
-            "backbone (frozen)": f"{preset.backbone} ({resolve_dtype(preset.backbone_dtype)})",
+            "backbone (frozen)": f"{preset.backbone} ({resolve_dtype(preset.backbone_dtype)}, "
+            f"{preset.attn_implementation or 'sdpa'} attention)",
             "test split": "held-out test episodes; model selection on the validation split only",
             "LLM decodings": "likelihood = best-scoring candidate verdict; generation = greedy text parsed by "
             "parse_answer (unparsed = wrong)",
