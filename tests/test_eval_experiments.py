@@ -96,6 +96,9 @@ def test_a_rerun_resumes_without_recomputing(experiment):
     assert (
         again["systems"]["bev_injection"]["evaluations"] == results["systems"]["bev_injection"]["evaluations"]
     )
+    # the stage times measured by the first invocation survive the rerun that recomputed nothing
+    assert "train/bev_injection" in results["stage_timings_s"] and "simulate" in results["stage_timings_s"]
+    assert again["stage_timings_s"] == results["stage_timings_s"]
 
 
 def test_ask_answers_one_test_sample_like_the_evaluation(experiment, capsys):

@@ -413,10 +413,27 @@ class ExperimentRunner:
             },
             "commands": self.commands,
             "timings_s": self.timings,
+            "stage_timings_s": self._stage_timings(),
             "notes": self.notes,
             "preset_config": _preset_dict(preset),
             "environment": {"python": platform.python_version(), "platform": platform.platform()},
         }
+
+    def _stage_timings(self) -> dict[str, float]:
+        """Every stage's time, as measured by the invocation that ran it: a resumed run keeps the earlier
+        invocations' figures (from the previous `results.json`) and adds or replaces the stages it ran itself."""
+        stages: dict[str, float] = {}
+        previous = self.out / RESULTS_FILE
+        if previous.is_file():
+            try:
+                earlier = json.loads(previous.read_text())
+            except json.JSONDecodeError:
+                earlier = {}
+            # a results file written before stage timings were kept holds one invocation's timings only
+            stages.update(earlier.get("stage_timings_s", earlier.get("timings_s", {})))
+        stages.update(self.timings)
+        stages.pop("total_this_invocation", None)
+        return stages
 
     def _setup(self) -> dict[str, Any]:
         from ..backbone_loading import resolve_dtype
