@@ -189,8 +189,9 @@ PRESETS: dict[str, ExperimentPreset] = {
         simulate_workers=2,
         backbone="smollm2",
         backbone_dtype="bfloat16_if_native",
-        # on a CPU, SDPA's bfloat16 attention backward costs a third of the LLM's training step at these ~100-token
-        # sequences; eager attention trains 1.3x faster (benchmarks/bench_train_step.py --attn_implementation)
+        # on a CPU, SDPA's bfloat16 attention backward is about a quarter of the LLM's share of a training step at
+        # these ~100-token sequences; eager attention runs the LLM backward 1.5x faster
+        # (benchmarks/bench_train_step.py --attn_implementation)
         attn_implementation="eager",
         recipe_config="recipes/configs/smollm2.yaml",
         # a CPU budget: 160 optimizer steps of batch 8 per connector (about one epoch; the recipe's SmolLM2 config

@@ -7,7 +7,7 @@
 # model
 backbone: smollm2
 backbone_dtype: bfloat16_if_native   # bfloat16 where the CPU runs it in hardware (AMX / AVX512-BF16), else float32
-attn_implementation: eager          # on a CPU, 1.3x faster training than SDPA, whose bfloat16 backward is slow here
+attn_implementation: eager          # on a CPU its bfloat16 backward is 1.5x faster than SDPA's at these lengths
 
 # data
 train_split: train
