@@ -60,9 +60,10 @@ class ExperimentPreset:
         simulate_overrides: simulator settings changed for this experiment preset (e.g. more, shorter episodes).
         simulate_workers: parallel simulator processes.
         backbone: frozen LLM (`load_backbone` name: `tiny:<family>`, `smollm2`, a Hub id or folder).
-        backbone_dtype: its weights' dtype at training and evaluation (`load_backbone`'s `dtype`).
-        attn_implementation: the backbone's attention kernels at training and evaluation (`"eager"`, `"sdpa"`;
-            `None`: transformers' default, SDPA).
+        backbone_dtype: its weights' dtype (`load_backbone`'s `dtype`), overriding the recipe config's; `None`: the
+            recipe config's. The evaluation loads the backbone as the recipe trains it.
+        attn_implementation: the backbone's attention kernels (`"eager"`, `"sdpa"`), overriding the recipe
+            config's; `None`: the recipe config's.
         recipe_config: YAML of the training recipe (under `recipes/configs/`), or `None` for its defaults.
         training: recipe flags shared by every run (steps, batch size, evaluation cadence, ...).
         connector: `BevConnectorConfig` overrides shared by every run (sizes of the connector).
@@ -87,7 +88,7 @@ class ExperimentPreset:
     simulate_overrides: dict[str, Any] = field(default_factory=dict)
     simulate_workers: int = 1
     backbone: str = "smollm2"
-    backbone_dtype: str = "float32"
+    backbone_dtype: str | None = None
     attn_implementation: str | None = None
     recipe_config: str | None = None
     training: dict[str, Any] = field(default_factory=dict)
@@ -140,7 +141,7 @@ PRESETS: dict[str, ExperimentPreset] = {
             "radio": {"samples_per_src": 10_000},
         },
         backbone="tiny:llama",
-        attn_implementation="eager",  # as the small preset, so the tests run its path
+        attn_implementation="eager",  # as the SmolLM2 recipe config, so the tests run its path
         recipe_config="recipes/configs/tiny.yaml",
         training={
             "max_steps": 4,
@@ -188,11 +189,7 @@ PRESETS: dict[str, ExperimentPreset] = {
         simulate_overrides={"num_episodes": 20, "num_frames": 40},
         simulate_workers=2,
         backbone="smollm2",
-        backbone_dtype="bfloat16_if_native",
-        # on a CPU, SDPA's bfloat16 attention backward is about a quarter of the LLM's share of a training step at
-        # these ~100-token sequences; eager attention runs the LLM backward 1.5x faster
-        # (benchmarks/bench_train_step.py --attn_implementation)
-        attn_implementation="eager",
+        # its dtype (bfloat16 where native) and attention kernels (eager) are the SmolLM2 recipe config's
         recipe_config="recipes/configs/smollm2.yaml",
         # a CPU budget: 160 optimizer steps of batch 8 per connector (about one epoch; the recipe's SmolLM2 config
         # takes 300), so the learning rate is 1e-3 instead of 1e-4 (40 steps at 5e-4 left every answer "Yes" on
@@ -218,7 +215,6 @@ PRESETS: dict[str, ExperimentPreset] = {
         name="paper",
         simulate_preset="paper",
         backbone="smollm2",
-        backbone_dtype="bfloat16_if_native",
         recipe_config="recipes/configs/smollm2.yaml",
         training={"num_train_epochs": 15, "per_device_train_batch_size": 16},
         encoder_config="recipes/configs/encoder_small.yaml",

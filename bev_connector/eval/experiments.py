@@ -216,7 +216,6 @@ class ExperimentRunner:
             argv += ["--config", self._repo_file(preset.recipe_config)]
         values: dict[str, Any] = {
             "backbone": preset.backbone,
-            "backbone_dtype": preset.backbone_dtype,
             "dataset_dir": str(self.dataset_dir),
             "cache_name": cache_name,
             "output_dir": str(self.run_dir(run) / "connector"),
@@ -226,8 +225,9 @@ class ExperimentRunner:
             **run.connector,
             **run.data,
         }
-        if preset.attn_implementation is not None:
-            values["attn_implementation"] = preset.attn_implementation
+        for key in ("backbone_dtype", "attn_implementation"):  # else the recipe config's
+            if getattr(preset, key) is not None:
+                values[key] = getattr(preset, key)
         if preset.system_prompt is not None:
             values["system_prompt"] = preset.system_prompt
         for key, value in values.items():
@@ -276,14 +276,22 @@ class ExperimentRunner:
             from ..backbone_loading import load_backbone
 
             self.log(f"evaluation: loading backbone {self.preset.backbone}")
-            # the numerics the connectors were trained against
+            # the backbone, dtype and kernels the connectors were trained against
+            args = self.backbone_arguments()
             self._backbone = load_backbone(
-                self.preset.backbone,
-                dtype=self.preset.backbone_dtype,
-                seed=self.preset.seed,
-                attn_implementation=self.preset.attn_implementation,
+                args.backbone,
+                dtype=args.backbone_dtype,
+                seed=args.backbone_seed,
+                attn_implementation=args.attn_implementation,
             )
         return self._backbone
+
+    def backbone_arguments(self) -> Any:
+        """The recipe's `ModelArguments` (its YAML config and the runner's flags), shared by every run."""
+        from ..recipe_args import parse_recipe_args
+
+        run = self.runs[0] if self.runs else plan_runs(self.preset)[0]
+        return parse_recipe_args(self.recipe_argv(run, run.cache))[0]
 
     def evaluate_runs(self, caches: dict[str, str]) -> dict[str, dict[str, Any]]:
         """`{system: {"likelihood": [records], "generation": [...], "helpers": {k: [records]}}}` on the test split."""
@@ -439,9 +447,10 @@ class ExperimentRunner:
         from ..backbone_loading import resolve_dtype
 
         preset = self.preset
+        args = self.backbone_arguments()
         return {
-            "backbone (frozen)": f"{preset.backbone} ({resolve_dtype(preset.backbone_dtype)}, "
-            f"{preset.attn_implementation or 'sdpa'} attention)",
+            "backbone (frozen)": f"{args.backbone} ({resolve_dtype(args.backbone_dtype)}, "
+            f"{args.attn_implementation or 'sdpa'} attention)",
             "test split": "held-out test episodes; model selection on the validation split only",
             "LLM decodings": "likelihood = best-scoring candidate verdict; generation = greedy text parsed by "
             "parse_answer (unparsed = wrong)",
