@@ -75,7 +75,9 @@ def synthetic_items(tokenizer, config, batch_size: int, seed: int) -> list[dict]
 def dataset_items(args, tokenizer, config) -> list[dict]:
     from bev_connector.data.dataset import BevInstructionDataset
 
-    dataset = BevInstructionDataset(args.dataset_dir, "train", tokenizer, config, system_prompt=SYSTEM_PROMPT)
+    dataset = BevInstructionDataset(
+        args.dataset_dir, "train", tokenizer, config, cache=args.cache_name, system_prompt=SYSTEM_PROMPT
+    )
     return [dataset[i] for i in range(min(args.batch_size, len(dataset)))]
 
 
@@ -85,6 +87,9 @@ def main() -> None:
     )
     parser.add_argument("--backbone", default="smollm2")
     parser.add_argument("--dataset_dir", default=None, help="use real samples + cache instead of random BEV")
+    parser.add_argument(
+        "--cache_name", default=None, help="feature cache under DIR/bev_cache/ (default: the only one there)"
+    )
     parser.add_argument("--batch_size", type=int, default=8)
     parser.add_argument("--steps", type=int, default=5)
     parser.add_argument("--warmup", type=int, default=1)
@@ -110,7 +115,10 @@ def main() -> None:
     if args.dataset_dir:
         from bev_connector.data.dataset import connector_fields_from_cache, open_feature_cache
 
-        fields = {**connector_fields_from_cache(open_feature_cache(args.dataset_dir)), **CONNECTOR}
+        fields = {
+            **connector_fields_from_cache(open_feature_cache(args.dataset_dir, args.cache_name)),
+            **CONNECTOR,
+        }
     else:
         fields = {"bev_channels": 32, "bev_height": 64, "bev_width": 64, **CONNECTOR}
     model = attach(backbone, tokenizer=tokenizer, **fields)

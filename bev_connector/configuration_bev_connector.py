@@ -83,6 +83,12 @@ class BevConnectorConfig(PretrainedConfig):
             projected (the paper's "w/o Q-Former" ablation); the instruction does not shape the BEV tokens.
         use_ego_cross_attention (`bool`, defaults to `True`):
             `F'_ego = F_ego + CrossAttn(F_ego, F_bev)`. Off: `F'_ego = F_ego`.
+        use_link_geometry (`bool`, defaults to `False`):
+            Draw the ego -> RSU segment on the ego grid (`bev_connector.link_geometry.link_maps`: 2 channels, from
+            the ego's current pose and the RSU's world position) and fuse it with the agents' maps in the
+            aggregator, so the connector knows which cells the link crosses, and inject one more token, `F_link`:
+            the aggregated map sampled along that segment. The forward then needs `rsu_position [B, 3]`. The
+            training recipe's configs turn it on.
         modality (`str`, defaults to `"camera+lidar"`):
             Which sensors the frozen encoder used for the BEV features this connector reads: `"camera+lidar"`,
             `"camera"` or `"lidar"`. Recorded so that features and connector match.
@@ -123,6 +129,7 @@ class BevConnectorConfig(PretrainedConfig):
         use_helpers: bool = True,
         use_qformer: bool = True,
         use_ego_cross_attention: bool = True,
+        use_link_geometry: bool = False,
         modality: str = "camera+lidar",
         dropout: float = 0.0,
         initializer_range: float = 0.02,
@@ -155,6 +162,7 @@ class BevConnectorConfig(PretrainedConfig):
         self.use_helpers = use_helpers
         self.use_qformer = use_qformer
         self.use_ego_cross_attention = use_ego_cross_attention
+        self.use_link_geometry = use_link_geometry
         self.modality = modality
         self.dropout = dropout
         self.initializer_range = initializer_range
@@ -173,8 +181,9 @@ class BevConnectorConfig(PretrainedConfig):
 
     @property
     def num_injected_tokens(self) -> int:
-        """Tokens the connector injects into the LLM: `g*g` ego tokens + `N_q` BEV tokens."""
-        return self.ego_token_grid**2 + self.num_query_tokens
+        """Tokens the connector injects into the LLM: `g*g` ego tokens + `N_q` BEV tokens (+ 1 link token with
+        `use_link_geometry`)."""
+        return self.ego_token_grid**2 + self.num_query_tokens + int(self.use_link_geometry)
 
     def validate(self) -> None:
         """Raise a `ValueError` naming the first field whose value cannot work."""
@@ -190,6 +199,7 @@ class BevConnectorConfig(PretrainedConfig):
                 raise ValueError(f"BevConnectorConfig.{name} must be a positive integer, got {value!r}")
         switches = [
             "use_temporal_fusion", "use_multi_agent_warp", "use_helpers", "use_qformer", "use_ego_cross_attention",
+            "use_link_geometry",
         ]  # fmt: skip
         for name in switches:
             if not isinstance(getattr(self, name), bool):

@@ -234,6 +234,7 @@ class BevInjectedModel(nn.Module):
         instruction_attention_mask: torch.Tensor | None = None,
         labels: torch.LongTensor | None = None,
         token_aligned: dict[str, torch.Tensor] | None = None,
+        rsu_position: torch.Tensor | None = None,
     ) -> tuple[AssembledInputs, BevConnectorOutput]:
         """Run the connector and assemble the backbone's `inputs_embeds`, masks, positions and labels.
 
@@ -244,6 +245,7 @@ class BevInjectedModel(nn.Module):
             instruction_input_ids, instruction_attention_mask: `[B, L]` the instruction (tokenised for the backbone).
             labels: `[B, S]` aligned with `input_ids` (`-100` where no loss is taken).
             token_aligned: extra backbone inputs whose dim 1 runs over `input_ids` (Mllama's `cross_attention_mask`).
+            rsu_position: `[B, 3]` the RSU antenna's world position (for a connector with `use_link_geometry`).
         """
         if not isinstance(bev, torch.Tensor) or bev.ndim != 6:
             raise ValueError(
@@ -314,6 +316,7 @@ class BevInjectedModel(nn.Module):
             if instruction_embeds is None
             else instruction_embeds.to(connector_device),
             instruction_mask=None if instruction_mask is None else instruction_mask.to(connector_device),
+            rsu_position=None if rsu_position is None else rsu_position.to(connector_device),
         )
         injected = connector_output.inputs_embeds.to(device)
         prefix_embeds = prefix_mask = None
@@ -344,6 +347,7 @@ class BevInjectedModel(nn.Module):
         instruction_input_ids: torch.LongTensor | None = None,
         instruction_attention_mask: torch.Tensor | None = None,
         labels: torch.LongTensor | None = None,
+        rsu_position: torch.Tensor | None = None,
         **backbone_kwargs: Any,
     ) -> BevInjectedOutput:
         """Inject the connector's tokens and run the frozen backbone.
@@ -352,6 +356,8 @@ class BevInjectedModel(nn.Module):
             input_ids, attention_mask, labels: `[B, S]` (see the class docstring for the two layouts).
             bev: `[B, A, T, C, H, W]`; poses: `[B, A, T, 6]`; agent_mask: `[B, A]` bool.
             instruction_input_ids, instruction_attention_mask: `[B, L]`, optional.
+            rsu_position: `[B, 3]` the RSU antenna's world position; needed by a connector with
+                `use_link_geometry`.
             **backbone_kwargs: passed to the backbone, e.g. a VLM's own image inputs (Mllama: `pixel_values`,
                 `aspect_ratio_ids`, `aspect_ratio_mask`, `cross_attention_mask` aligned with `input_ids`;
                 Llava: `pixel_values`), `logits_to_keep`, or the Trainer's `num_items_in_batch`.
@@ -379,6 +385,7 @@ class BevInjectedModel(nn.Module):
             instruction_attention_mask,
             labels,
             token_aligned,
+            rsu_position=rsu_position,
         )
         outputs = self.backbone(
             inputs_embeds=assembled.inputs_embeds,
@@ -408,6 +415,7 @@ class BevInjectedModel(nn.Module):
         agent_mask: torch.Tensor | None = None,
         instruction_input_ids: torch.LongTensor | None = None,
         instruction_attention_mask: torch.Tensor | None = None,
+        rsu_position: torch.Tensor | None = None,
         **generate_kwargs: Any,
     ) -> torch.LongTensor:
         """Generate an answer through the backbone's `generate()` from the assembled `inputs_embeds`.
@@ -443,6 +451,7 @@ class BevInjectedModel(nn.Module):
             instruction_attention_mask,
             None,
             token_aligned,
+            rsu_position=rsu_position,
         )
         return self.backbone.generate(
             inputs_embeds=assembled.inputs_embeds,

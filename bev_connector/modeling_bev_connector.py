@@ -34,6 +34,7 @@ from transformers.utils import ModelOutput
 
 from . import geometry
 from .configuration_bev_connector import BevConnectorConfig
+from .link_geometry import LINK_CHANNELS, LINK_POINTS, link_maps, rsu_in_agent_frame, sample_along_link
 
 __all__ = [
     "BevConnectorOutput",
@@ -49,13 +50,16 @@ class BevConnectorOutput(ModelOutput):
 
     Args:
         inputs_embeds (`torch.FloatTensor` of shape `[B, N_inj, llm_hidden_size]`):
-            The tokens to inject into the LLM, `[F'_ego; F_bev]` with `N_inj = g*g + N_q`.
+            The tokens to inject into the LLM, `[F'_ego; F_bev]` with `N_inj = g*g + N_q`, or `[F'_ego; F_bev;
+            F_link]` with `N_inj = g*g + N_q + 1` when the connector draws the link (`use_link_geometry`).
         attention_mask (`torch.LongTensor` of shape `[B, N_inj]`):
             Ones: every injected token is attended to.
         ego_tokens (`torch.FloatTensor` of shape `[B, g*g, llm_hidden_size]`):
             `F'_ego`, projected (the first `g*g` rows of `inputs_embeds`).
         bev_tokens (`torch.FloatTensor` of shape `[B, N_q, llm_hidden_size]`):
-            `F_bev`, projected (the last `N_q` rows of `inputs_embeds`).
+            `F_bev`, projected (the `N_q` rows of `inputs_embeds` after the ego tokens).
+        link_tokens (`torch.FloatTensor` of shape `[B, 1, llm_hidden_size]`, *optional*):
+            `F_link`, projected (the last row of `inputs_embeds`), with `use_link_geometry`.
         aggregated_bev (`torch.FloatTensor` of shape `[B, aggregator_channels, H, W]`):
             `B_agg`, the fused multi-agent map in the ego frame (for inspection and plots).
     """
@@ -65,6 +69,7 @@ class BevConnectorOutput(ModelOutput):
     ego_tokens: torch.FloatTensor | None = None
     bev_tokens: torch.FloatTensor | None = None
     aggregated_bev: torch.FloatTensor | None = None
+    link_tokens: torch.FloatTensor | None = None
 
 
 def planar_sincos_embedding(rows: int, cols: int, dim: int, *, device, dtype) -> torch.Tensor:
@@ -335,6 +340,35 @@ class EgoTokens(nn.Module):
         return self.norm(tokens + position)
 
 
+class LinkToken(nn.Module):
+    """`F_link`: the aggregated map read along the ego -> RSU segment, as one token.
+
+    `B_agg` is sampled at `LINK_POINTS` points evenly spaced on the segment (bilinear, zero off the grid); the
+    samples, in order from the ego outwards, and the segment's length over `bev_range_m` are projected to the
+    Q-Former width. Pooling or attention over the whole map averages the few cells the line of sight crosses with
+    every other cell; this token reads exactly those cells, which decide LoS and an imminent blockage.
+    """
+
+    def __init__(self, config: BevConnectorConfig) -> None:
+        super().__init__()
+        self.bev_range_m = config.bev_range_m
+        self.projection = FanInScaledLinear(
+            LINK_POINTS * config.aggregator_channels + 1, config.qformer_hidden_size
+        )
+        self.norm = nn.LayerNorm(config.qformer_hidden_size)
+
+    def forward(
+        self, aggregated: torch.Tensor, ego_pose: torch.Tensor, rsu_position: torch.Tensor
+    ) -> torch.Tensor:
+        """`B_agg [B, C_agg, H, W]`, ego pose `[B, 6]`, RSU `[B, 3]` -> `[B, 1, D_q]`."""
+        samples = sample_along_link(aggregated, ego_pose, rsu_position, LINK_POINTS, self.bev_range_m)
+        length = (
+            rsu_in_agent_frame(ego_pose, rsu_position)[:, :2].norm(dim=-1, keepdim=True) / self.bev_range_m
+        )
+        features = torch.cat([samples.flatten(1), length.to(samples.dtype)], dim=1)
+        return self.norm(self.projection(features))[:, None]
+
+
 class EgoCrossAttention(nn.Module):
     """`F'_ego = F_ego + CrossAttn(F_ego, F_bev)` (pre-norm multi-head attention)."""
 
@@ -411,13 +445,14 @@ class BevInjectionConnector(BevInjectionConnectorPreTrainedModel):
 
     Submodules (their names are the keys of `component_parameter_counts`): `temporal_fusion` (if
     `use_temporal_fusion`), `aggregator`, `qformer` (if `use_qformer`) or `bev_pooling` (otherwise),
-    `ego_tokens`, `ego_cross_attention` (if `use_ego_cross_attention`), `projection`.
+    `ego_tokens`, `ego_cross_attention` (if `use_ego_cross_attention`), `link_token` (if `use_link_geometry`),
+    `projection`.
     """
 
     def __init__(self, config: BevConnectorConfig) -> None:
         super().__init__(config)
         self.temporal_fusion = TemporalSelfAttention(config) if config.use_temporal_fusion else None
-        in_channels = config.bev_channels
+        in_channels = config.bev_channels + (LINK_CHANNELS if config.use_link_geometry else 0)
         if config.use_helpers:
             # Each helper slot brings its warped map and its valid-area mask.
             in_channels += (config.max_agents - 1) * (config.bev_channels + 1)
@@ -426,6 +461,7 @@ class BevInjectionConnector(BevInjectionConnectorPreTrainedModel):
         self.bev_pooling = None if config.use_qformer else PooledBevTokens(config)
         self.ego_tokens = EgoTokens(config)
         self.ego_cross_attention = EgoCrossAttention(config) if config.use_ego_cross_attention else None
+        self.link_token = LinkToken(config) if config.use_link_geometry else None
         self.projection = TokenProjection(config)
         self.post_init()
 
@@ -521,6 +557,21 @@ class BevInjectionConnector(BevInjectionConnectorPreTrainedModel):
             raise ValueError("instruction_mask was given without instruction_embeds")
         return agent_mask
 
+    @staticmethod
+    def _validate_rsu_position(rsu_position: torch.Tensor | None, batch: int) -> torch.Tensor:
+        if rsu_position is None:
+            raise ValueError(
+                "this connector draws the link (use_link_geometry=True): pass rsu_position, the RSU antenna's "
+                f"world position [B, 3] = [{batch}, 3] (the dataset's episodes.rsu_position)"
+            )
+        if not isinstance(rsu_position, torch.Tensor) or tuple(rsu_position.shape) != (batch, 3):
+            raise ValueError(
+                f"rsu_position must be a tensor of shape [B, 3] = [{batch}, 3], got {_shape(rsu_position)}"
+            )
+        if not rsu_position.is_floating_point() or not torch.isfinite(rsu_position).all():
+            raise ValueError("rsu_position must hold finite floating-point metres")
+        return rsu_position.float()
+
     # ---------------------------------------------------------------------------------------------- stages
     def _fuse_time(self, frames: torch.Tensor, poses: torch.Tensor) -> torch.Tensor:
         """Temporal fusion of each agent's window in its own current frame.
@@ -550,19 +601,27 @@ class BevInjectionConnector(BevInjectionConnectorPreTrainedModel):
         return self.temporal_fusion(aligned, valid, current)
 
     def _aggregate(
-        self, fused: torch.Tensor, poses_now: torch.Tensor, agent_mask: torch.Tensor
+        self,
+        fused: torch.Tensor,
+        poses_now: torch.Tensor,
+        agent_mask: torch.Tensor,
+        rsu_position: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Warp helpers into the ego frame and fuse all agents with the ConvFuser.
+        """Warp helpers into the ego frame and fuse all agents (and the link's geometry) with the ConvFuser.
 
         Args:
             fused: `[B, A_used, C, H, W]` temporally fused maps (agent 0 the ego).
             poses_now: `[B, A_used, 6]` float32 world poses at the current time.
             agent_mask: `[B, A_used]` bool.
+            rsu_position: `[B, 3]` world position of the RSU antenna (with `use_link_geometry`).
 
         Returns:
             `B_agg [B, aggregator_channels, H, W]` in the ego frame.
         """
         ego = fused[:, 0]
+        if self.config.use_link_geometry:
+            link = link_maps(poses_now[:, 0], rsu_position, self.config.bev_height, self.config.bev_range_m)
+            ego = torch.cat([ego, link.to(ego.dtype)], dim=1)
         if not self.config.use_helpers:
             return self.aggregator(ego)
         b, a, c, h, w = fused.shape
@@ -592,6 +651,7 @@ class BevInjectionConnector(BevInjectionConnectorPreTrainedModel):
         agent_mask: torch.Tensor,
         instruction_embeds: torch.Tensor | None = None,
         instruction_mask: torch.Tensor | None = None,
+        rsu_position: torch.Tensor | None = None,
         return_dict: bool | None = True,
     ) -> BevConnectorOutput | tuple[torch.Tensor, ...]:
         """Turn collaborative BEV maps into tokens for the frozen LLM.
@@ -606,14 +666,20 @@ class BevInjectionConnector(BevInjectionConnectorPreTrainedModel):
                 tokens (`L <= max_instruction_tokens`), read by the Q-Former (ignored when `use_qformer` is
                 off). Optional.
             instruction_mask: `[B, L]`, 1 for real instruction tokens, 0 for padding.
+            rsu_position: `[B, 3]` world position `(x, y, z)` of the RSU antenna, in the poses' world frame;
+                needed with `use_link_geometry` (ignored otherwise).
             return_dict: return a `BevConnectorOutput` (default) or a tuple.
 
         Returns:
-            `BevConnectorOutput` with `inputs_embeds [B, g*g + N_q, llm_hidden_size]`, `attention_mask [B, N_inj]`,
-            `ego_tokens [B, g*g, llm_hidden_size]`, `bev_tokens [B, N_q, llm_hidden_size]`, `aggregated_bev`.
+            `BevConnectorOutput` with `inputs_embeds [B, N_inj, llm_hidden_size]` (`N_inj = g*g + N_q`, + 1 with
+            `use_link_geometry`), `attention_mask [B, N_inj]`, `ego_tokens [B, g*g, llm_hidden_size]`,
+            `bev_tokens [B, N_q, llm_hidden_size]`, `link_tokens [B, 1, llm_hidden_size]` (or `None`),
+            `aggregated_bev`.
         """
         agent_mask = self._validate_inputs(bev, poses, agent_mask, instruction_embeds, instruction_mask)
         cfg = self.config
+        if cfg.use_link_geometry:
+            rsu_position = self._validate_rsu_position(rsu_position, bev.shape[0]).to(bev.device)
         current = cfg.current_frame_index
         agent_mask = agent_mask.to(bev.device)
         used = bev.shape[1] if cfg.use_helpers else 1
@@ -625,7 +691,7 @@ class BevInjectionConnector(BevInjectionConnectorPreTrainedModel):
 
         b, a = frames.shape[:2]
         fused = self._fuse_time(frames.flatten(0, 1), poses.flatten(0, 1)).view(b, a, *frames.shape[3:])
-        aggregated = self._aggregate(fused, poses[:, :, current], present)
+        aggregated = self._aggregate(fused, poses[:, :, current], present, rsu_position)
 
         if self.qformer is not None:
             bev_tokens = self.qformer(aggregated, instruction_embeds, instruction_mask)
@@ -635,15 +701,19 @@ class BevInjectionConnector(BevInjectionConnectorPreTrainedModel):
         if self.ego_cross_attention is not None:
             ego_tokens = self.ego_cross_attention(ego_tokens, bev_tokens)
 
-        inputs_embeds = self.projection(torch.cat([ego_tokens, bev_tokens], dim=1))
-        num_ego = ego_tokens.shape[1]
+        tokens = [ego_tokens, bev_tokens]
+        if self.link_token is not None:
+            tokens.append(self.link_token(aggregated, poses[:, 0, current], rsu_position))
+        inputs_embeds = self.projection(torch.cat(tokens, dim=1))
+        num_ego, num_bev = ego_tokens.shape[1], bev_tokens.shape[1]
         attention_mask = torch.ones(inputs_embeds.shape[:2], dtype=torch.long, device=inputs_embeds.device)
         output = BevConnectorOutput(
             inputs_embeds=inputs_embeds,
             attention_mask=attention_mask,
             ego_tokens=inputs_embeds[:, :num_ego],
-            bev_tokens=inputs_embeds[:, num_ego:],
+            bev_tokens=inputs_embeds[:, num_ego : num_ego + num_bev],
             aggregated_bev=aggregated,
+            link_tokens=inputs_embeds[:, num_ego + num_bev :] if self.link_token is not None else None,
         )
         return output if return_dict or return_dict is None else output.to_tuple()
 
@@ -659,6 +729,7 @@ COMPONENTS = (
     "bev_pooling",
     "ego_tokens",
     "ego_cross_attention",
+    "link_token",
     "projection",
 )
 
@@ -672,7 +743,7 @@ def component_parameter_counts(model_or_config: BevInjectionConnector | BevConne
 
     Returns:
         `{"temporal_fusion", "aggregator", "qformer", "bev_pooling", "ego_tokens", "ego_cross_attention",
-        "projection", "total"}` -> number of parameters (0 for a component the config switches off).
+        "link_token", "projection", "total"}` -> number of parameters (0 for a component the config switches off).
     """
     if isinstance(model_or_config, BevConnectorConfig):
         with torch.device("meta"):

@@ -153,7 +153,13 @@ def test_parameter_counts_follow_the_switches():
     full = component_parameter_counts(tiny_config())
     assert sum(v for k, v in full.items() if k != "total") == full["total"]
     assert full["total"] == sum(p.numel() for p in build(tiny_config()).parameters())
-    assert full["bev_pooling"] == 0 and all(full[k] > 0 for k in full if k != "bev_pooling")
+    assert full["bev_pooling"] == full["link_token"] == 0
+    assert all(full[k] > 0 for k in full if k not in ("bev_pooling", "link_token"))
+    linked = component_parameter_counts(tiny_config(use_link_geometry=True))
+    # the link token's projection (16 samples of B_agg + the length) and LayerNorm; 2 more ConvFuser channels
+    width, channels = tiny_config().qformer_hidden_size, tiny_config().aggregator_channels
+    assert linked["link_token"] == (16 * channels + 1) * width + width + 2 * width
+    assert linked["aggregator"] - full["aggregator"] == 2 * 9 * channels
     counts = {name: component_parameter_counts(tiny_config(**o)) for name, o in ABLATIONS.items()}
     assert counts["use_temporal_fusion"]["temporal_fusion"] == 0
     assert counts["use_helpers"]["aggregator"] < full["aggregator"]

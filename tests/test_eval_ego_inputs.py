@@ -10,6 +10,7 @@ import torch
 
 from bev_connector.encoder.window import FramesMeta
 from bev_connector.eval.ego_inputs import ego_windows
+from bev_connector.link_geometry import link_maps
 
 
 def _cache(num_episodes: int = 2, num_frames: int = 5, num_agents: int = 3):
@@ -58,3 +59,23 @@ def test_no_samples_is_refused():
     empty = {key: [] for key in _samples()}
     with pytest.raises(ValueError, match="no samples"):
         ego_windows(_cache(), empty, num_frames=3)
+
+
+def test_the_link_is_drawn_on_every_frame_from_that_frames_pose():
+    cache = _cache()
+    # the ego drives north-east: x grows by 2 m per frame, yaw turns by 0.1 rad per frame
+    ego_rows = cache.frames_meta.agent_index == 0
+    cache.frames_meta.pose[ego_rows, 0] = 2.0 * cache.frames_meta.frame_index[ego_rows]
+    cache.frames_meta.pose[ego_rows, 5] = 0.1 * cache.frames_meta.frame_index[ego_rows]
+    rsu = {0: np.array([10.0, 6.0, 4.0], np.float32), 1: np.array([-8.0, 0.0, 4.0], np.float32)}
+    windows = ego_windows(cache, _samples(), num_frames=3, rsu_positions=rsu, bev_range_m=8.0)
+    inputs = windows.inputs()
+    assert inputs.shape == (4, 3, 2 + 2, 4, 4)
+    assert torch.equal(inputs[:, :, :2], ego_windows(cache, _samples(), num_frames=3).inputs())
+    # sample 0: episode 0, frames 1, 2, 3; each frame's link comes from the ego's pose at that frame
+    poses = torch.tensor([[2.0 * f, 0, 0, 0, 0, 0.1 * f] for f in (1, 2, 3)])
+    expected = link_maps(poses, torch.from_numpy(rsu[0]).expand(3, 3), 4, 8.0)
+    torch.testing.assert_close(inputs[0, :, 2:].float(), expected, atol=1e-3, rtol=0)
+    assert not torch.equal(inputs[0, 0, 2:], inputs[0, 2, 2:])
+    with pytest.raises(ValueError, match="bev_range_m"):
+        ego_windows(cache, _samples(), num_frames=3, rsu_positions=rsu)

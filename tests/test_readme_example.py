@@ -29,4 +29,4 @@ def test_readme_python_api_example_runs(tmp_path, monkeypatch, capsys):
     model = namespace["model"]
     assert type(model).__name__ == "BevInjectedModel" and not model.training
     printed = capsys.readouterr().out
-    assert "trainable parameters, 8 injected tokens" in printed
+    assert "trainable parameters, 9 injected tokens" in printed  # 2 x 2 ego + 4 BEV + 1 link token

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import datasets
+import numpy as np
 import pytest
 import torch
 from smoke_dataset import CACHE_NAME, smoke_dataset
@@ -42,6 +44,11 @@ def test_items_hold_prompt_answer_instruction_and_the_cached_window(smoke, token
     assert len(dataset) == len(samples)
     cache = open_feature_cache(smoke)
     placeholder = add_placeholder_token(tokenizer)
+    episodes = datasets.load_from_disk(str(smoke / "episodes"))
+    rsu = {
+        e: np.asarray(p, np.float32)
+        for e, p in zip(episodes["episode_id"], episodes["rsu_position"], strict=True)
+    }
     for index in (0, len(dataset) - 1):
         item, sample = dataset[index], samples[index]
         ids, length = item["input_ids"].tolist(), item["prompt_length"]
@@ -60,6 +67,7 @@ def test_items_hold_prompt_answer_instruction_and_the_cached_window(smoke, token
         assert bool(item["agent_mask"][0])
         assert item["task"] == sample["task"] and item["class_label"] == sample["label"]
         assert TASKS[item["task_index"]] == sample["task"]
+        assert torch.equal(item["rsu_position"], torch.from_numpy(rsu[sample["episode_id"]]))
 
 
 def test_helpers_beyond_num_helpers_are_masked(smoke, tokenizer, config):

@@ -25,12 +25,23 @@ def _pad(sequences: Sequence[torch.Tensor], value: int, side: str) -> torch.Tens
     return out
 
 
+def stack_rsu_positions(items: Sequence[dict[str, Any]]) -> dict[str, torch.Tensor]:
+    """`{"rsu_position": [B, 3]}` when every item has one, `{}` when none has; a mix is a `ValueError`."""
+    have = [item.get("rsu_position") is not None for item in items]
+    if not any(have):
+        return {}
+    if not all(have):
+        raise ValueError("some items carry rsu_position and some do not: give it for every item or none")
+    return {"rsu_position": torch.stack([torch.as_tensor(item["rsu_position"]).float() for item in items])}
+
+
 @dataclass
 class BevDataCollator:
     """Collate items of [`BevInstructionDataset`] into one batch for `BevInjectedModel.forward`.
 
     Each item holds `input_ids` `[L]` (prompt followed by answer), `prompt_length` (int), `instruction_input_ids`
-    `[L_i]`, `bev` `[A, T, C, H, W]`, `poses` `[A, T, 6]`, `agent_mask` `[A]` and the metadata fields
+    `[L_i]`, `bev` `[A, T, C, H, W]`, `poses` `[A, T, 6]`, `agent_mask` `[A]`, optionally `rsu_position` `[3]`
+    (every item or none), and the metadata fields
     `task_index`, `class_label` (ints), `sample_id`, `task`, `weather` (str).
 
     Returns a dict with
@@ -38,6 +49,7 @@ class BevDataCollator:
         `labels` `[B, L]`: the token ids of the answer, `-100` on prompt and padding positions,
         `instruction_input_ids` `[B, L_i]` and `instruction_attention_mask` `[B, L_i]` (right-padded),
         `bev` `[B, A, T, C, H, W]` (float32), `poses` `[B, A, T, 6]` (float32), `agent_mask` `[B, A]` (bool),
+        `rsu_position` `[B, 3]` (float32) when the items carry it,
         and, with `keep_metadata=True`, `task_index` `[B]` and `class_label` `[B]` (long) and `sample_id`, `task`,
         `weather` (lists of str).
 
@@ -85,6 +97,7 @@ class BevDataCollator:
             "poses": torch.stack([torch.as_tensor(item["poses"]).float() for item in items]),
             "agent_mask": torch.stack([torch.as_tensor(item["agent_mask"]).bool() for item in items]),
         }
+        batch.update(stack_rsu_positions(items))
         if self.keep_metadata:
             for key in ("task_index", "class_label"):
                 batch[key] = torch.tensor([int(item[key]) for item in items], dtype=torch.long)

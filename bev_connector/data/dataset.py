@@ -97,6 +97,21 @@ def connector_fields_from_cache(cache: BevFeatureCache) -> dict[str, Any]:
     }
 
 
+def load_rsu_positions(dataset_dir: str | os.PathLike[str]) -> dict[int, np.ndarray]:
+    """`{episode_id: [3] float32}` the RSU antenna's world position of every episode (`DIR/episodes`)."""
+    folder = Path(dataset_dir) / "episodes"
+    if not (folder / "state.json").is_file():
+        raise ValueError(
+            f"dataset_dir {str(dataset_dir)!r} has no episodes/ table (it holds the RSU positions): is it a "
+            "`bev-connector simulate` output?"
+        )
+    table = datasets.Dataset.load_from_disk(str(folder)).select_columns(["episode_id", "rsu_position"])[:]
+    return {
+        int(e): np.asarray(p, dtype=np.float32)
+        for e, p in zip(table["episode_id"], table["rsu_position"], strict=True)
+    }
+
+
 def check_cache_matches(cache: BevFeatureCache, config: BevConnectorConfig) -> None:
     """Raise a `ValueError` naming the field where the cache and the connector disagree."""
     for name, value in connector_fields_from_cache(cache).items():
@@ -137,8 +152,9 @@ class BevInstructionDataset(Dataset):
         layout: `"placeholder"` (the connector's tokens replace `<bev>` tokens in the chat prompt) or `"prefix"`.
 
     Items (see `BevDataCollator`): `input_ids` `[L]`, `prompt_length`, `instruction_input_ids` `[L_i]`, `bev`
-    `[A, T, C, H, W]` (float16), `poses` `[A, T, 6]`, `agent_mask` `[A]`, `task_index`, `class_label`, and the
-    strings `sample_id`, `task`, `weather`.
+    `[A, T, C, H, W]` (float16), `poses` `[A, T, 6]`, `agent_mask` `[A]`, `rsu_position` `[3]` (the RSU
+    antenna's world position, from `DIR/episodes`), `task_index`, `class_label`, and the strings `sample_id`,
+    `task`, `weather`.
     """
 
     def __init__(
@@ -193,6 +209,7 @@ class BevInstructionDataset(Dataset):
         self.task: list[str] = columns["task"]
         self.weather: list[str] = columns["weather"]
         self.label = np.asarray(columns["label"], dtype=np.int64)
+        self.rsu_position = load_rsu_positions(dataset_dir)
         unknown = sorted(set(self.task) - set(TASKS))
         if unknown:
             raise ValueError(f"split {split!r} holds unknown tasks {unknown}; known tasks are {list(TASKS)}")
@@ -262,6 +279,7 @@ class BevInstructionDataset(Dataset):
             "bev": torch.from_numpy(window.bev),
             "poses": torch.from_numpy(window.poses),
             "agent_mask": agent_mask,
+            "rsu_position": torch.from_numpy(self.rsu_position[int(self.episode_id[index])]),
             "task_index": TASKS.index(self.task[index]),
             "class_label": int(self.label[index]),
             "sample_id": self.sample_id[index],

@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from ..encoder.window import FramesMeta, gather_windows
+from ..link_geometry import link_maps
 
 
 @dataclass
@@ -77,8 +78,13 @@ def ego_windows(
     num_frames: int,
     temporal_window: str = "causal",
     frames_meta: FramesMeta | None = None,
+    rsu_positions: Mapping[int, np.ndarray] | None = None,
+    bev_range_m: float | None = None,
 ) -> EgoWindows:
     """Gather the ego's window `[T, C, H, W]` of every sample from a BEV feature cache.
+
+    With `rsu_positions`, each frame's map also gets the link's geometry as the connectors do
+    (`bev_connector.link_geometry.link_maps` from the ego's pose at that frame): `[T, C + 2, H, W]`.
 
     Args:
         cache: a `BevFeatureCache` (or anything with `.features [N, C, H, W]` and `.frames_meta`).
@@ -86,6 +92,8 @@ def ego_windows(
         num_frames: `T`.
         temporal_window: `"causal"` or `"symmetric"` (see `bev_connector.encoder.window.window_frames`).
         frames_meta: defaults to `cache.frames_meta`.
+        rsu_positions: `{episode_id: [3]}` the RSU antenna's world position (`load_rsu_positions`), or `None`.
+        bev_range_m: half-width of the cache's grid (needed with `rsu_positions`).
     """
     columns = {key: list(samples[key]) for key in SAMPLE_COLUMNS}
     if not columns["sample_id"]:
@@ -104,5 +112,13 @@ def ego_windows(
         num_agents=1,
     )
     bev = torch.from_numpy(np.ascontiguousarray(window.bev[:, 0]))  # [F, T, C, H, W], the ego only
+    if rsu_positions is not None:
+        if bev_range_m is None:
+            raise ValueError("ego_windows: bev_range_m is needed to draw the link (rsu_positions given)")
+        f, t, _, h, _ = bev.shape
+        poses = torch.from_numpy(np.ascontiguousarray(window.poses[:, 0])).reshape(f * t, 6)
+        rsu = torch.from_numpy(np.stack([rsu_positions[e] for e, _ in distinct]))  # [F, 3]
+        link = link_maps(poses, rsu.repeat_interleave(t, dim=0), h, bev_range_m).view(f, t, -1, h, h)
+        bev = torch.cat([bev, link.to(bev.dtype)], dim=2)
     frame_of_sample = torch.as_tensor([position[(int(e), int(f))] for e, f in keys], dtype=torch.long)
     return EgoWindows(bev=bev, frame_of_sample=frame_of_sample, samples=columns)

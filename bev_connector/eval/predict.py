@@ -56,6 +56,10 @@ def _query_item(
     for key in ("bev", "poses", "agent_mask"):
         if key not in sample:
             raise ValueError(f"sample needs {key!r} (bev [A, T, C, H, W], poses [A, T, 6], agent_mask [A])")
+    if getattr(model.config, "use_link_geometry", False) and sample.get("rsu_position") is None:
+        raise ValueError(
+            "this connector draws the link: the sample needs 'rsu_position' (the RSU's world [3])"
+        )
     encoding = encode_examples(
         tokenizer, [instruction], num_injected_tokens=model.config.num_injected_tokens, system=system_prompt
     )
@@ -69,6 +73,11 @@ def _query_item(
         "bev": torch.as_tensor(sample["bev"]),
         "poses": torch.as_tensor(sample["poses"]),
         "agent_mask": torch.as_tensor(sample["agent_mask"]),
+        **(
+            {}
+            if sample.get("rsu_position") is None
+            else {"rsu_position": torch.as_tensor(sample["rsu_position"])}
+        ),
     }
 
 
@@ -86,8 +95,9 @@ def predict(
 
     Args:
         model: a `BevInjectedModel` (e.g. from `load_connector_model`).
-        sample: a dict with `bev [A, T, C, H, W]`, `poses [A, T, 6]`, `agent_mask [A]` and, optionally,
-            `instruction`, `task`, `sample_id` (what `load_sample` returns).
+        sample: a dict with `bev [A, T, C, H, W]`, `poses [A, T, 6]`, `agent_mask [A]`, `rsu_position [3]` (for a
+            connector with `use_link_geometry`) and, optionally, `instruction`, `task`, `sample_id` (what
+            `load_sample` returns).
         instruction: the question; defaults to `sample["instruction"]`.
         tokenizer: the backbone's tokenizer; defaults to `model.tokenizer`.
         task: the task used to parse the answer; defaults to `sample["task"]`. Give it when you ask a free-form
@@ -139,9 +149,10 @@ def load_sample(
 
     Returns:
         The sample's columns (`sample_id`, `episode_id`, `frame_index`, `task`, `weather`, `instruction`, `answer`,
-        `label`, `split`) plus `bev [A, T, C, H, W]`, `poses [A, T, 6]`, `agent_mask [A]` tensors.
+        `label`, `split`) plus `bev [A, T, C, H, W]`, `poses [A, T, 6]`, `agent_mask [A]`, `rsu_position [3]`
+        tensors.
     """
-    from ..data.dataset import check_cache_matches, load_samples, open_feature_cache
+    from ..data.dataset import check_cache_matches, load_rsu_positions, load_samples, open_feature_cache
     from ..encoder.window import gather_window
 
     row = None
@@ -177,6 +188,7 @@ def load_sample(
         "bev": torch.from_numpy(window.bev),
         "poses": torch.from_numpy(window.poses),
         "agent_mask": agent_mask,
+        "rsu_position": torch.from_numpy(load_rsu_positions(dataset_dir)[int(row["episode_id"])]),
     }
 
 

@@ -26,6 +26,8 @@ import torch
 from torch import nn
 from tqdm.auto import tqdm
 
+from ..data.collator import stack_rsu_positions
+
 IGNORE_INDEX = -100  # label the loss (and the scoring) skips
 
 
@@ -77,7 +79,7 @@ def build_batch(
 
     Returns `input_ids`, `attention_mask` `[B, S]`, `instruction_input_ids`, `instruction_attention_mask`
     `[B, L_i]` (right-padded, as the collator does), `bev [B, A, T, C, H, W]`, `poses [B, A, T, 6]`,
-    `agent_mask [B, A]`.
+    `agent_mask [B, A]` and, when the items carry it, `rsu_position [B, 3]`.
     """
     if len(items) != len(continuations):
         raise ValueError(f"build_batch: {len(items)} items but {len(continuations)} continuations")
@@ -91,6 +93,7 @@ def build_batch(
         "bev": torch.stack([torch.as_tensor(item["bev"]).float() for item in items]),
         "poses": torch.stack([torch.as_tensor(item["poses"]).float() for item in items]),
         "agent_mask": torch.stack([torch.as_tensor(item["agent_mask"]).bool() for item in items]),
+        **stack_rsu_positions(items),
     }
     return {key: value.to(device) for key, value in batch.items()}
 

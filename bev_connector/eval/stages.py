@@ -228,17 +228,29 @@ def run_sequence_heads(
 ) -> dict[str, Any]:
     """Train one `kind` head per task on the ego's windows (train split), early-stopped on validation, and
     predict the test split. Returns `{"records": [...], "training": {task: summary}}` (JSON-ready)."""
-    from ..data.dataset import load_samples, open_feature_cache
+    from ..data.dataset import (
+        connector_fields_from_cache,
+        load_rsu_positions,
+        load_samples,
+        open_feature_cache,
+    )
     from .ego_inputs import ego_windows
 
     cache = open_feature_cache(dataset_dir, cache_name)
-    # the heads see the same window as the connectors
+    # the heads see the same window, and the same link geometry, as the connectors
     num_frames = int(recipe_value(preset, "num_frames"))
     window = str(recipe_value(preset, "temporal_window"))
+    link = {}
+    if recipe_value(preset, "use_link_geometry"):
+        link = {
+            "rsu_positions": load_rsu_positions(dataset_dir),
+            "bev_range_m": connector_fields_from_cache(cache)["bev_range_m"],
+        }
     splits = {
-        split: ego_windows(cache, load_samples(dataset_dir, split), num_frames, window) for split in SPLITS
+        split: ego_windows(cache, load_samples(dataset_dir, split), num_frames, window, **link)
+        for split in SPLITS
     }
-    channels = int(cache.feature_shape[0])
+    channels = int(splits["train"].bev.shape[2])
     head_fields = dict(preset.head)
     records: list[EvalRecord] = []
     training: dict[str, Any] = {}

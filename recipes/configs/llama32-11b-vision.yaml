@@ -19,6 +19,7 @@ test_split: test
 
 # connector: the package defaults (Q-Former 256 wide, 2 layers, 16 queries, 4x4 ego tokens, 3 frames);
 # BEV channels / grid / range / modality come from the feature cache.
+use_link_geometry: true   # the ego -> RSU segment drawn on the ego grid (the RSU knows where it stands)
 
 # training
 output_dir: runs/llama32-11b-vision

@@ -16,6 +16,7 @@ max_eval_samples: 192
 system_prompt: "You predict the RSU-to-vehicle radio link from bird's-eye-view features."
 
 # connector (BEV channels / grid / range / modality come from the feature cache)
+use_link_geometry: true   # the ego -> RSU segment drawn on the ego grid (the RSU knows where it stands)
 num_frames: 3
 num_query_tokens: 8
 ego_token_grid: 2

@@ -12,6 +12,7 @@ train_split: train
 eval_split: validation
 
 # connector (BEV channels / grid / range / modality come from the feature cache)
+use_link_geometry: true   # the ego -> RSU segment drawn on the ego grid (the RSU knows where it stands)
 num_frames: 2
 temporal_num_heads: 1
 aggregator_channels: 8
