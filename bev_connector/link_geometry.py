@@ -34,7 +34,7 @@ def rsu_in_agent_frame(poses: torch.Tensor, rsu_position: torch.Tensor) -> torch
     return geometry.transform_points(T_agent_world, rsu_position.float()[:, None, :])[:, 0]
 
 
-def link_maps(poses: torch.Tensor, rsu_position: torch.Tensor, size: int, bev_range_m: float) -> torch.Tensor:
+def link_maps(rsu_xy: torch.Tensor, size: int, bev_range_m: float) -> torch.Tensor:
     """Rasterise the agent -> RSU segment on each agent's BEV grid.
 
     Channel 0 is `exp(-d^2 / (2 res^2))` with `d` the distance of a cell centre to the segment from the agent's
@@ -43,18 +43,16 @@ def link_maps(poses: torch.Tensor, rsu_position: torch.Tensor, size: int, bev_ra
     inside it.
 
     Args:
-        poses: `[N, 6]` world poses of the agents whose grids are drawn on.
-        rsu_position: `[N, 3]` world position of the RSU antenna.
+        rsu_xy: `[N, 2]` the RSU in each agent's frame (`rsu_in_agent_frame(...)[:, :2]`), metres.
         size: cells per side of the grid (`H = W`).
         bev_range_m: half-width of the grid in metres.
 
     Returns:
         `[N, 2, size, size]` float32, row 0 the far front and column 0 the far left (`bev_connector.geometry`).
     """
-    rsu_xy = rsu_in_agent_frame(poses, rsu_position)[:, :2]  # [N, 2]
     centers = geometry.cell_centers(size, bev_range_m, device=rsu_xy.device)  # [H, W, 2]
     res = geometry.bev_resolution(size, bev_range_m)
-    end = rsu_xy[:, None, None, :]  # [N, 1, 1, 2]
+    end = rsu_xy.float()[:, None, None, :]  # [N, 1, 1, 2]
     length_sq = (end * end).sum(-1).clamp_min(1e-6)
     along = ((centers[None] * end).sum(-1) / length_sq).clamp(0.0, 1.0)  # [N, H, W]
     to_segment = centers[None] - along[..., None] * end
@@ -64,35 +62,22 @@ def link_maps(poses: torch.Tensor, rsu_position: torch.Tensor, size: int, bev_ra
     return torch.stack([segment, blob], dim=1)
 
 
-def link_sample_points(poses: torch.Tensor, rsu_position: torch.Tensor, num_points: int) -> torch.Tensor:
-    """`num_points` points evenly spaced on the agent -> RSU segment, in the agent's frame.
-
-    Args:
-        poses: `[N, 6]` world poses of the agents.
-        rsu_position: `[N, 3]` world position of the RSU antenna.
-        num_points: points per segment, at fractions `(k + 0.5) / num_points` of its length.
-
-    Returns:
-        `[N, num_points, 2]` `(x, y)` metres.
-    """
-    rsu_xy = rsu_in_agent_frame(poses, rsu_position)[:, :2]
-    fractions = (torch.arange(num_points, device=rsu_xy.device, dtype=torch.float32) + 0.5) / num_points
-    return fractions[None, :, None] * rsu_xy[:, None, :]
-
-
 def sample_along_link(
-    bev: torch.Tensor, poses: torch.Tensor, rsu_position: torch.Tensor, num_points: int, bev_range_m: float
+    bev: torch.Tensor, rsu_xy: torch.Tensor, num_points: int, bev_range_m: float
 ) -> torch.Tensor:
     """Bilinear samples of a BEV map at `num_points` points of the agent -> RSU segment (zero outside the grid).
 
     Args:
         bev: `[N, C, H, W]` maps in the agents' frames.
-        poses, rsu_position: `[N, 6]`, `[N, 3]` as in `link_maps`.
+        rsu_xy: `[N, 2]` the RSU in each agent's frame, metres.
+        num_points: points per segment, at fractions `(k + 0.5) / num_points` of its length.
+        bev_range_m: half-width of the grid in metres.
 
     Returns:
         `[N, num_points, C]`, from the agent outwards.
     """
-    points = link_sample_points(poses, rsu_position, num_points)  # [N, K, 2]
+    fractions = (torch.arange(num_points, device=rsu_xy.device, dtype=torch.float32) + 0.5) / num_points
+    points = fractions[None, :, None] * rsu_xy.float()[:, None, :]  # [N, K, 2]
     r = float(bev_range_m)
     # grid_sample's (x, y) are (column, row) in [-1, 1] (align_corners=False): column = -y / r, row = -x / r
     grid = torch.stack([-points[..., 1] / r, -points[..., 0] / r], dim=-1)[:, None]  # [N, 1, K, 2]

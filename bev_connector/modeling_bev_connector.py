@@ -357,14 +357,10 @@ class LinkToken(nn.Module):
         )
         self.norm = nn.LayerNorm(config.qformer_hidden_size)
 
-    def forward(
-        self, aggregated: torch.Tensor, ego_pose: torch.Tensor, rsu_position: torch.Tensor
-    ) -> torch.Tensor:
-        """`B_agg [B, C_agg, H, W]`, ego pose `[B, 6]`, RSU `[B, 3]` -> `[B, 1, D_q]`."""
-        samples = sample_along_link(aggregated, ego_pose, rsu_position, LINK_POINTS, self.bev_range_m)
-        length = (
-            rsu_in_agent_frame(ego_pose, rsu_position)[:, :2].norm(dim=-1, keepdim=True) / self.bev_range_m
-        )
+    def forward(self, aggregated: torch.Tensor, rsu_xy: torch.Tensor) -> torch.Tensor:
+        """`B_agg [B, C_agg, H, W]` and the RSU in the ego frame `[B, 2]` -> `[B, 1, D_q]`."""
+        samples = sample_along_link(aggregated, rsu_xy, LINK_POINTS, self.bev_range_m)
+        length = rsu_xy.norm(dim=-1, keepdim=True) / self.bev_range_m
         features = torch.cat([samples.flatten(1), length.to(samples.dtype)], dim=1)
         return self.norm(self.projection(features))[:, None]
 
@@ -605,7 +601,7 @@ class BevInjectionConnector(BevInjectionConnectorPreTrainedModel):
         fused: torch.Tensor,
         poses_now: torch.Tensor,
         agent_mask: torch.Tensor,
-        rsu_position: torch.Tensor | None = None,
+        rsu_xy: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Warp helpers into the ego frame and fuse all agents (and the link's geometry) with the ConvFuser.
 
@@ -613,14 +609,14 @@ class BevInjectionConnector(BevInjectionConnectorPreTrainedModel):
             fused: `[B, A_used, C, H, W]` temporally fused maps (agent 0 the ego).
             poses_now: `[B, A_used, 6]` float32 world poses at the current time.
             agent_mask: `[B, A_used]` bool.
-            rsu_position: `[B, 3]` world position of the RSU antenna (with `use_link_geometry`).
+            rsu_xy: `[B, 2]` the RSU in the ego frame at the current time (with `use_link_geometry`).
 
         Returns:
             `B_agg [B, aggregator_channels, H, W]` in the ego frame.
         """
         ego = fused[:, 0]
         if self.config.use_link_geometry:
-            link = link_maps(poses_now[:, 0], rsu_position, self.config.bev_height, self.config.bev_range_m)
+            link = link_maps(rsu_xy, self.config.bev_height, self.config.bev_range_m)
             ego = torch.cat([ego, link.to(ego.dtype)], dim=1)
         if not self.config.use_helpers:
             return self.aggregator(ego)
@@ -691,7 +687,11 @@ class BevInjectionConnector(BevInjectionConnectorPreTrainedModel):
 
         b, a = frames.shape[:2]
         fused = self._fuse_time(frames.flatten(0, 1), poses.flatten(0, 1)).view(b, a, *frames.shape[3:])
-        aggregated = self._aggregate(fused, poses[:, :, current], present, rsu_position)
+        # the RSU seen from the ego's current (measured) pose: what the link channels and token are drawn from
+        rsu_xy = (
+            rsu_in_agent_frame(poses[:, 0, current], rsu_position)[:, :2] if cfg.use_link_geometry else None
+        )
+        aggregated = self._aggregate(fused, poses[:, :, current], present, rsu_xy)
 
         if self.qformer is not None:
             bev_tokens = self.qformer(aggregated, instruction_embeds, instruction_mask)
@@ -703,7 +703,7 @@ class BevInjectionConnector(BevInjectionConnectorPreTrainedModel):
 
         tokens = [ego_tokens, bev_tokens]
         if self.link_token is not None:
-            tokens.append(self.link_token(aggregated, poses[:, 0, current], rsu_position))
+            tokens.append(self.link_token(aggregated, rsu_xy))
         inputs_embeds = self.projection(torch.cat(tokens, dim=1))
         num_ego, num_bev = ego_tokens.shape[1], bev_tokens.shape[1]
         attention_mask = torch.ones(inputs_embeds.shape[:2], dtype=torch.long, device=inputs_embeds.device)

@@ -10,7 +10,7 @@ import torch
 
 from bev_connector.encoder.window import FramesMeta
 from bev_connector.eval.ego_inputs import ego_windows
-from bev_connector.link_geometry import link_maps
+from bev_connector.link_geometry import link_maps, rsu_in_agent_frame
 
 
 def _cache(num_episodes: int = 2, num_frames: int = 5, num_agents: int = 3):
@@ -74,7 +74,7 @@ def test_the_link_is_drawn_on_every_frame_from_that_frames_pose():
     assert torch.equal(inputs[:, :, :2], ego_windows(cache, _samples(), num_frames=3).inputs())
     # sample 0: episode 0, frames 1, 2, 3; each frame's link comes from the ego's pose at that frame
     poses = torch.tensor([[2.0 * f, 0, 0, 0, 0, 0.1 * f] for f in (1, 2, 3)])
-    expected = link_maps(poses, torch.from_numpy(rsu[0]).expand(3, 3), 4, 8.0)
+    expected = link_maps(rsu_in_agent_frame(poses, torch.from_numpy(rsu[0]).expand(3, 3))[:, :2], 4, 8.0)
     torch.testing.assert_close(inputs[0, :, 2:].float(), expected, atol=1e-3, rtol=0)
     assert not torch.equal(inputs[0, 0, 2:], inputs[0, 2, 2:])
     with pytest.raises(ValueError, match="bev_range_m"):

@@ -23,7 +23,7 @@ def test_the_rsu_is_expressed_in_the_agents_frame():
 
 def test_the_segment_runs_from_the_agent_to_the_rsu_and_the_blob_sits_on_the_rsu():
     pose = torch.zeros(1, 6)
-    maps = link_maps(pose, torch.tensor([[20.0, 0.0, 4.0]]), SIZE, RANGE)[0]
+    maps = link_maps(rsu_in_agent_frame(pose, torch.tensor([[20.0, 0.0, 4.0]]))[:, :2], SIZE, RANGE)[0]
     assert maps.shape == (2, SIZE, SIZE) and maps.min() >= 0 and maps.max() <= 1
     segment, blob = maps
     # cell centres: x = 64 - (row + 0.5) * 2, y = 64 - (col + 0.5) * 2; column 31 is y = +1 m
@@ -39,10 +39,10 @@ def test_the_segment_runs_from_the_agent_to_the_rsu_and_the_blob_sits_on_the_rsu
 def test_turning_the_agent_turns_the_drawn_link():
     rsu = torch.tensor([[20.0, 0.0, 4.0]])
     facing_north = torch.tensor([[0.0, 0.0, 0.0, 0.0, 0.0, math.pi / 2]])
-    segment = link_maps(facing_north, rsu, SIZE, RANGE)[0, 0]
+    segment = link_maps(rsu_in_agent_frame(facing_north, rsu)[:, :2], SIZE, RANGE)[0, 0]
     # the RSU, 20 m east, is on the agent's right (y < 0): the row of x = +1 m (row 31), right half
     assert segment[31, 40] > 0.8 and segment[31, 23] < 1e-6
-    expected = link_maps(torch.zeros(1, 6), torch.tensor([[0.0, -20.0, 4.0]]), SIZE, RANGE)[0, 0]
+    expected = link_maps(torch.tensor([[0.0, -20.0]]), SIZE, RANGE)[0, 0]
     torch.testing.assert_close(segment, expected, atol=1e-5, rtol=0)
 
 
@@ -101,14 +101,12 @@ def test_sampling_along_the_link_reads_the_cells_the_segment_crosses():
     bev = torch.zeros(1, 1, size, size)
     # mark the cell at x = +7 m, y = -3 m (row = (16 - 7) / 2 - 0.5 = 4, col = (16 + 3) / 2 - 0.5 = 9)
     bev[0, 0, 4, 9] = 1.0
-    rsu_on_it = torch.tensor([[14.0, -6.0, 4.0]])  # the segment passes the cell's centre at its midpoint
-    samples = sample_along_link(bev, torch.zeros(1, 6), rsu_on_it, 16, rng)[0, :, 0]
+    rsu_on_it = torch.tensor([[14.0, -6.0]])  # the segment passes the cell's centre at its midpoint
+    samples = sample_along_link(bev, rsu_on_it, 16, rng)[0, :, 0]
     assert (
         samples.shape == (16,) and samples.max() > 0.5 and samples[:4].max() == 0 and samples[-3:].max() == 0
     )
-    away = sample_along_link(bev, torch.zeros(1, 6), torch.tensor([[-14.0, 6.0, 4.0]]), 16, rng)
+    away = sample_along_link(bev, torch.tensor([[-14.0, 6.0]]), 16, rng)
     assert away.abs().max() == 0
-    off_grid = sample_along_link(bev + 1.0, torch.zeros(1, 6), torch.tensor([[60.0, 0.0, 4.0]]), 16, rng)[
-        0, :, 0
-    ]
+    off_grid = sample_along_link(bev + 1.0, torch.tensor([[60.0, 0.0]]), 16, rng)[0, :, 0]
     assert off_grid[0] == 1.0 and off_grid[-1] == 0.0  # zero beyond the grid's edge

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from ..encoder.window import FramesMeta, gather_windows
-from ..link_geometry import link_maps
+from ..link_geometry import link_maps, rsu_in_agent_frame
 
 
 @dataclass
@@ -118,7 +118,8 @@ def ego_windows(
         f, t, _, h, _ = bev.shape
         poses = torch.from_numpy(np.ascontiguousarray(window.poses[:, 0])).reshape(f * t, 6)
         rsu = torch.from_numpy(np.stack([rsu_positions[e] for e, _ in distinct]))  # [F, 3]
-        link = link_maps(poses, rsu.repeat_interleave(t, dim=0), h, bev_range_m).view(f, t, -1, h, h)
+        rsu_xy = rsu_in_agent_frame(poses, rsu.repeat_interleave(t, dim=0))[:, :2]
+        link = link_maps(rsu_xy, h, bev_range_m).view(f, t, -1, h, h)
         bev = torch.cat([bev, link.to(bev.dtype)], dim=2)
     frame_of_sample = torch.as_tensor([position[(int(e), int(f))] for e, f in keys], dtype=torch.long)
     return EgoWindows(bev=bev, frame_of_sample=frame_of_sample, samples=columns)
