@@ -7,6 +7,7 @@ import json
 import math
 import os
 import shutil
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -118,11 +119,19 @@ def test_resume_from_a_checkpoint_reproduces_the_uninterrupted_run(trained, smok
         assert continued[step] == pytest.approx(reference[step], rel=1e-5, abs=1e-6), step
 
 
+def _free_port() -> int:
+    """A port nobody listens on: the launcher's default (29500) collides with any other run on the machine."""
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
 def test_two_cpu_processes(smoke, tmp_path):
     out = tmp_path / "ddp"
     command = [
         sys.executable, "-m", "accelerate.commands.launch", "--config_file",
-        str(ROOT / "recipes" / "accelerate" / "cpu_ddp.yaml"), str(ROOT / "recipes" / "train.py"),
+        str(ROOT / "recipes" / "accelerate" / "cpu_ddp.yaml"), "--main_process_port", str(_free_port()),
+        str(ROOT / "recipes" / "train.py"),
         "--config", TINY, "--dataset_dir", str(smoke), "--cache_name", CACHE_NAME, "--eval_split", "train",
         "--output_dir", str(out), "--max_steps", "3",
     ]  # fmt: skip
