@@ -148,7 +148,7 @@ ConnectorArguments = _connector_arguments_class()
 
 @dataclass
 class ConnectorTrainingArguments(TrainingArguments):
-    """`transformers.TrainingArguments` plus the connector recipe's loss option."""
+    """`transformers.TrainingArguments` plus the connector recipe's loss and stage-1 options."""
 
     verdict_loss_weight: float = field(
         default=1.0,
@@ -156,6 +156,17 @@ class ConnectorTrainingArguments(TrainingArguments):
             "help": "Weight of each answer's first token (the Yes/No verdict) against 1 for every other answer "
             "token; 1 is the plain language-model loss. The evaluation loss stays unweighted."
         },
+    )
+    alignment_steps: int = field(
+        default=0,
+        metadata={
+            "help": "Stage 1 (bev_connector.alignment): steps of training the connector with a linear label "
+            "probe on its tokens, without running the LLM, before the language-model loss; 0 skips it. "
+            "Skipped when resuming from a checkpoint (the checkpoint already holds the aligned connector)."
+        },
+    )
+    alignment_learning_rate: float = field(
+        default=1e-3, metadata={"help": "Constant AdamW learning rate of stage 1 (alignment_steps)."}
     )
 
 

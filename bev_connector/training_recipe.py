@@ -1,7 +1,8 @@
 """The connector-training recipe behind `recipes/train.py`, callable from Python as `run_training(...)`.
 
 Steps: load the frozen backbone by name, attach a new connector sized for the feature cache (or load a trained
-one), build the train / evaluation datasets, train the connector with `ConnectorTrainer` (evaluating on the
+one), build the train / evaluation datasets, optionally align the connector to the labels without the LLM
+(`alignment_steps`, `bev_connector.alignment`), train it with `ConnectorTrainer` (evaluating on the
 validation split during training, keeping the best checkpoint), evaluate at the end (validation, and test when
 asked), save the connector and write its model card; optionally push it to the Hub.
 """
@@ -20,6 +21,7 @@ from typing import Any
 from transformers import TrainingArguments, set_seed
 from transformers.trainer_utils import get_last_checkpoint
 
+from .alignment import AlignmentResult, align_connector
 from .backbone_loading import load_backbone
 from .data.collator import BevDataCollator
 from .data.dataset import TASKS, BevInstructionDataset, connector_fields_from_cache, open_feature_cache
@@ -42,6 +44,7 @@ class TrainingResult:
         best_checkpoint: the checkpoint kept by best-model selection, if any.
         log_history: the Trainer's log (losses, evaluations) step by step.
         model: the trained `BevInjectedModel` (the best connector when `load_best_model_at_end`).
+        alignment: stage 1's result when `alignment_steps` ran, else None.
     """
 
     output_dir: str
@@ -51,6 +54,7 @@ class TrainingResult:
     best_checkpoint: str | None = None
     log_history: list[dict[str, Any]] = field(default_factory=list)
     model: Any = field(default=None, repr=False)
+    alignment: AlignmentResult | None = None
 
 
 def build_model(
@@ -142,9 +146,17 @@ def _dataset_name(dataset_dir: str) -> str:
         return f"bev-connector simulated V2I dataset ({Path(dataset_dir).name})"
 
 
-def _training_summary(training_args: TrainingArguments, datasets: dict[str, Any], steps: int) -> str:
+def _training_summary(
+    training_args: TrainingArguments, datasets: dict[str, Any], steps: int, alignment: AlignmentResult | None
+) -> str:
+    stage_one = (
+        ""
+        if alignment is None
+        else f"First {alignment.steps} steps of label-probe alignment without the LLM (learning rate "
+        f"{training_args.alignment_learning_rate:g}), then the language-model loss. "
+    )
     return (
-        f"Only the connector was trained; the backbone stayed frozen in eval mode. Optimizer "
+        f"Only the connector was trained; the backbone stayed frozen in eval mode. {stage_one}Optimizer "
         f"{training_args.optim}, learning rate {training_args.learning_rate:g}, weight decay "
         f"{training_args.weight_decay:g}, {training_args.lr_scheduler_type} schedule with warm-up "
         f"{training_args.warmup_steps:g}, batch {training_args.per_device_train_batch_size} per device x "
@@ -184,16 +196,30 @@ def run_training(
         config.system_prompt = data_args.system_prompt
     datasets = build_datasets(data_args, tokenizer, config, cache, training_args.seed)
     candidates = datasets["train"].class_first_tokens()
+    collator = BevDataCollator(pad_token_id=int(tokenizer.pad_token_id), keep_metadata=True)
+    resume = _resume_checkpoint(training_args)
+    alignment = None
+    alignment_steps = int(getattr(training_args, "alignment_steps", 0))
+    if alignment_steps < 0:
+        raise ValueError(f"alignment_steps must be >= 0, got {alignment_steps}")
+    if alignment_steps and resume is None:
+        # Every process aligns with the same seed and data order; DDP then starts from rank 0's weights.
+        alignment = align_connector(
+            model, datasets["train"], collator, steps=alignment_steps, tasks=TASKS,
+            learning_rate=training_args.alignment_learning_rate, weight_decay=training_args.weight_decay,
+            batch_size=training_args.per_device_train_batch_size, seed=training_args.seed,
+            eval_dataset=datasets["eval"],
+        )  # fmt: skip
     trainer = ConnectorTrainer(
         model=model,
         args=training_args,
         train_dataset=datasets["train"],
         eval_dataset=datasets["eval"],
-        data_collator=BevDataCollator(pad_token_id=int(tokenizer.pad_token_id), keep_metadata=True),
+        data_collator=collator,
         compute_metrics=build_compute_metrics(TASKS) if bool((candidates >= 0).any()) else None,
         candidate_token_ids=candidates,
     )
-    train_output = trainer.train(resume_from_checkpoint=_resume_checkpoint(training_args))
+    train_output = trainer.train(resume_from_checkpoint=resume)
     trainer.save_model()  # the best connector (load_best_model_at_end) into output_dir
 
     metrics = {"validation" if data_args.eval_split == "validation" else data_args.eval_split: _split_metrics(
@@ -212,6 +238,7 @@ def run_training(
         best_checkpoint=trainer.state.best_model_checkpoint,
         log_history=list(trainer.state.log_history),
         model=model,
+        alignment=alignment,
     )
     if trainer.is_world_process_zero():
         out = Path(training_args.output_dir)
@@ -222,6 +249,7 @@ def run_training(
                     "train": result.train_metrics,
                     "best_checkpoint": result.best_checkpoint,
                     "num_trainable_parameters": num_trainable,
+                    "alignment": None if alignment is None else alignment.summary(),
                 },
                 indent=2,
             )  # fmt: skip
@@ -234,7 +262,7 @@ def run_training(
             dataset_name=_dataset_name(data_args.dataset_dir),
             tasks=data_args.tasks or TASKS,
             num_parameters=num_trainable,
-            training_summary=_training_summary(training_args, datasets, trainer.state.global_step),
+            training_summary=_training_summary(training_args, datasets, trainer.state.global_step, alignment),
             train_command=command or "python recipes/train.py --config <config.yaml>",
         )
         if push_to_hub:

@@ -1,0 +1,187 @@
+"""Stage 1 of connector training: teach the connector the labels before the LLM reads its tokens.
+
+With the language-model loss alone, a connector on a frozen LLM gets its training signal from one verdict token
+per answer. On the CPU budget (a few hundred steps) the verdicts then stay at each task's prior. The same
+connector does learn the labels in a few hundred steps when a linear probe on its tokens gives it a direct
+objective. That run costs about a quarter of an LM step per batch, because the LLM is not run. So training can
+come in two stages, as in BLIP-2, whose Q-Former learns its representation before it is joined to the LLM:
+
+1. `align_connector`: the connector and a `LabelProbe` (a LayerNorm without weights over `[mean F'_ego;
+   mean F_bev; F_link]` and one logit per task) are trained with binary cross-entropy on each sample's label. The
+   LLM only embeds the instruction for the Q-Former. The probe is dropped afterwards, so checkpoints hold the
+   connector only.
+2. The usual LM-loss training (`ConnectorTrainer`), starting from the aligned connector.
+
+The labels are the training split's own labels, the same ones the answers carry, so nothing beyond the LM
+recipe's supervision is used.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from torch import nn
+from torch.utils.data import DataLoader, Dataset
+from tqdm.auto import tqdm
+
+from .modeling_bev_connector import BevConnectorOutput
+
+# The collated fields the connector reads (the LLM's prompt ids are passed only for the instruction layout).
+_CONNECTOR_INPUTS = ("bev", "poses", "agent_mask", "instruction_input_ids", "instruction_attention_mask",
+                     "rsu_position")  # fmt: skip
+
+
+class LabelProbe(nn.Module):
+    """One logit per task from a connector's injected tokens: `[B, N_inj, D] -> [B]` at each sample's task.
+
+    The input is `[mean F'_ego; mean F_bev; F_link]` (`F_link` only with `use_link_geometry`), normalised without
+    learned weights. The connector's tokens are scaled to the LLM's small embedding norm, and this keeps the
+    probe's step size independent of that scale.
+    """
+
+    def __init__(self, llm_hidden_size: int, num_parts: int, num_tasks: int) -> None:
+        super().__init__()
+        width = llm_hidden_size * num_parts
+        self.norm = nn.LayerNorm(width, elementwise_affine=False)
+        self.classifier = nn.Linear(width, num_tasks)
+
+    def forward(self, output: BevConnectorOutput, task_index: torch.Tensor) -> torch.Tensor:
+        parts = [output.ego_tokens.mean(1), output.bev_tokens.mean(1)]
+        if output.link_tokens is not None:
+            parts.append(output.link_tokens[:, 0])
+        logits = self.classifier(self.norm(torch.cat(parts, dim=-1).float()))  # [B, num_tasks]
+        return logits.gather(1, task_index.view(-1, 1).to(logits.device)).squeeze(1)
+
+
+@dataclass
+class AlignmentResult:
+    """What `align_connector` did.
+
+    Attributes:
+        steps: optimizer steps taken.
+        seconds: wall time.
+        loss_history: `(step, mean training loss over the steps since the previous entry)`.
+        validation_accuracy: the probe's accuracy per task name on the evaluation dataset (empty without one).
+    """
+
+    steps: int
+    seconds: float
+    loss_history: list[tuple[int, float]] = field(default_factory=list)
+    validation_accuracy: dict[str, float] = field(default_factory=dict)
+
+    def summary(self) -> dict[str, Any]:
+        """A JSON-ready summary (final training loss, validation accuracy per task, time)."""
+        return {
+            "steps": self.steps,
+            "seconds": round(self.seconds, 1),
+            "final_train_loss": self.loss_history[-1][1] if self.loss_history else None,
+            "validation_probe_accuracy": self.validation_accuracy,
+        }
+
+
+def _probe_logits(model: nn.Module, probe: LabelProbe, batch: dict[str, Any]) -> torch.Tensor:
+    inputs = {key: batch[key] for key in _CONNECTOR_INPUTS if batch.get(key) is not None}
+    _, output = model.build_inputs(
+        input_ids=batch["input_ids"], attention_mask=batch["attention_mask"], **inputs
+    )
+    return probe(output, batch["task_index"])
+
+
+def _probe_accuracy(
+    model: nn.Module,
+    probe: LabelProbe,
+    dataset: Dataset,
+    collator: Any,
+    batch_size: int,
+    tasks: Sequence[str],
+) -> dict[str, float]:
+    correct = torch.zeros(len(tasks))
+    total = torch.zeros(len(tasks))
+    with torch.no_grad():
+        for batch in DataLoader(dataset, batch_size=batch_size, collate_fn=collator):
+            predicted = (_probe_logits(model, probe, batch) > 0).long().cpu()
+            task_index = batch["task_index"].cpu()
+            hits = (predicted == batch["class_label"].cpu()).float()
+            correct.index_add_(0, task_index, hits)
+            total.index_add_(0, task_index, torch.ones_like(hits))
+    return {task: round(float(correct[i] / total[i]), 4) for i, task in enumerate(tasks) if total[i] > 0}
+
+
+def align_connector(
+    model: nn.Module,
+    train_dataset: Dataset,
+    collator: Any,
+    *,
+    steps: int,
+    tasks: Sequence[str],
+    learning_rate: float = 1e-3,
+    weight_decay: float = 0.05,
+    batch_size: int = 8,
+    seed: int = 0,
+    eval_dataset: Dataset | None = None,
+    log_every: int = 50,
+) -> AlignmentResult:
+    """Train `model.connector` with a `LabelProbe` for `steps` AdamW steps (constant rate); the LLM is not run.
+
+    Args:
+        model: a `BevInjectedModel`; only its connector's trainable parameters change.
+        train_dataset: items with the connector inputs, `task_index` and `class_label` (a `BevInstructionDataset`).
+        collator: a `BevDataCollator` with `keep_metadata=True`.
+        steps: optimizer steps (> 0); the data is cycled in seeded shuffled order.
+        tasks: the task names, indexed by `task_index`.
+        learning_rate, weight_decay, batch_size, seed: AdamW and data-order settings.
+        eval_dataset: where to report the probe's accuracy at the end, if given.
+        log_every: steps per entry of `loss_history`.
+    """
+    if steps <= 0:
+        raise ValueError(f"alignment steps must be > 0, got {steps}")
+    if len(train_dataset) == 0:
+        raise ValueError("alignment needs a non-empty training dataset")
+    connector = model.connector
+    config = connector.config
+    torch.manual_seed(seed)
+    probe = LabelProbe(config.llm_hidden_size, 3 if config.use_link_geometry else 2, len(tasks))
+    probe.to(connector.device)
+    parameters = [p for p in connector.parameters() if p.requires_grad] + list(probe.parameters())
+    optimizer = torch.optim.AdamW(parameters, lr=learning_rate, weight_decay=weight_decay)
+    loader = DataLoader(train_dataset, batch_size=batch_size, shuffle=True, collate_fn=collator,
+                        generator=torch.Generator().manual_seed(seed), drop_last=len(train_dataset) > batch_size)  # fmt: skip
+    was_training = connector.training
+    connector.train()
+    result = AlignmentResult(steps=0, seconds=0.0)
+    start = time.perf_counter()
+    running, count = 0.0, 0
+    progress = tqdm(total=steps, desc="align connector (no LLM)")
+    while result.steps < steps:
+        for batch in loader:
+            logits = _probe_logits(model, probe, batch)
+            loss = nn.functional.binary_cross_entropy_with_logits(
+                logits, batch["class_label"].to(logits).float()
+            )
+            if not torch.isfinite(loss):
+                raise ValueError(f"connector alignment diverged at step {result.steps}: loss={loss.item()}")
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            result.steps += 1
+            running, count = running + loss.item(), count + 1
+            progress.update(1)
+            if result.steps % log_every == 0 or result.steps == steps:
+                result.loss_history.append((result.steps, round(running / count, 4)))
+                progress.set_postfix(loss=f"{running / count:.3f}")
+                running, count = 0.0, 0
+            if result.steps >= steps:
+                break
+    progress.close()
+    connector.eval()
+    if eval_dataset is not None and len(eval_dataset) > 0:
+        result.validation_accuracy = _probe_accuracy(
+            model, probe, eval_dataset, collator, 2 * batch_size, tasks
+        )
+    connector.train(was_training)
+    result.seconds = time.perf_counter() - start
+    return result

@@ -1,0 +1,107 @@
+"""Stage-1 alignment (`bev_connector.alignment`) on a real smoke dataset with a tiny backbone: the connector and
+a label probe fit the training labels without the LLM, only the connector changes, and the recipe runs it
+before the LM loss, records it and skips it on resume."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+import torch
+from huggingface_hub import ModelCard
+from safetensors.torch import load_file
+from smoke_dataset import CACHE_NAME, smoke_dataset
+from torch.utils.data import Dataset
+
+from bev_connector.alignment import align_connector
+from bev_connector.data.collator import BevDataCollator
+from bev_connector.data.dataset import TASKS, open_feature_cache
+from bev_connector.recipe_args import parse_recipe_args
+from bev_connector.training_recipe import build_datasets, build_model, run_training
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = str(ROOT / "recipes" / "configs" / "tiny.yaml")
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    return smoke_dataset(str(tmp_path_factory.getbasetemp()))
+
+
+def _args(smoke: Path, output_dir: Path, *flags: str):
+    argv = ["--config", TINY, "--dataset_dir", str(smoke), "--cache_name", CACHE_NAME, "--eval_split", "train",
+            "--output_dir", str(output_dir), *flags]  # fmt: skip
+    return parse_recipe_args(argv)
+
+
+class _Relabelled(Dataset):
+    """The dataset's items with labels alternating along the item order, so each task has both classes (the
+    smoke episode alone has one class per task)."""
+
+    def __init__(self, base: Dataset) -> None:
+        self.base = base
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+    def __getitem__(self, index: int) -> dict:
+        return {**self.base[index], "class_label": (index // len(TASKS)) % 2}
+
+
+def test_alignment_fits_the_training_labels_and_moves_only_the_connector(smoke, tmp_path):
+    model_args, data_args, connector_args, training_args = _args(smoke, tmp_path)
+    cache = open_feature_cache(data_args.dataset_dir, data_args.cache_name)
+    torch.manual_seed(0)
+    model, tokenizer = build_model(model_args, connector_args.overrides(), cache)
+    datasets = build_datasets(data_args, tokenizer, model.connector.config, cache, seed=0)
+    collator = BevDataCollator(pad_token_id=int(tokenizer.pad_token_id), keep_metadata=True)
+    backbone_before = {k: v.clone() for k, v in model.backbone.state_dict().items()}
+    connector_before = {k: v.clone() for k, v in model.connector.state_dict().items()}
+    train = _Relabelled(datasets["train"])
+    tasks_and_labels = {
+        (item["task_index"], item["class_label"]) for item in (train[i] for i in range(len(train)))
+    }
+    assert len(tasks_and_labels) == 2 * len(TASKS)  # both classes of every task
+    result = align_connector(
+        model, train, collator, steps=150, tasks=TASKS, batch_size=8, seed=0, eval_dataset=train, log_every=50
+    )
+    assert result.steps == 150 and [step for step, _ in result.loss_history] == [50, 100, 150]
+    assert result.loss_history[-1][1] < 0.1 < 0.5 < result.loss_history[0][1]  # measured: 0.70 -> 0.02
+    assert all(result.validation_accuracy[task] == 1.0 for task in TASKS)  # half of each task is each class
+    for name, value in model.backbone.state_dict().items():
+        assert torch.equal(value, backbone_before[name]), name
+    assert any(not torch.equal(v, connector_before[k]) for k, v in model.connector.state_dict().items())
+    assert not any("probe" in name for name in model.state_dict())  # the probe is not kept
+
+
+def test_the_recipe_aligns_first_records_it_and_skips_it_on_resume(smoke, tmp_path):
+    out = tmp_path / "aligned"
+    result = run_training(*_args(smoke, out, "--alignment_steps", "4", "--max_steps", "3"))
+    assert result.alignment is not None and result.alignment.steps == 4
+    summary = json.loads((out / "all_results.json").read_text())["alignment"]
+    assert summary["steps"] == 4 and set(summary["validation_probe_accuracy"]) <= set(TASKS)
+    assert "First 4 steps of label-probe alignment without the LLM" in ModelCard.load(out / "README.md").text
+    assert set(load_file(out / "model.safetensors")) == set(result.model.connector.state_dict())
+
+    resumed_dir = tmp_path / "resumed"
+    resumed_dir.mkdir()
+    shutil.copytree(out / "checkpoint-3", resumed_dir / "checkpoint-3")
+    resumed = run_training(
+        *_args(
+            smoke,
+            resumed_dir,
+            "--alignment_steps",
+            "4",
+            "--max_steps",
+            "3",
+            "--resume_from_checkpoint",
+            "last",
+        )
+    )
+    assert resumed.alignment is None  # the checkpoint already holds the aligned connector
+    assert json.loads((resumed_dir / "all_results.json").read_text())["alignment"] is None
+
+    with pytest.raises(ValueError, match="alignment_steps must be >= 0, got -1"):
+        run_training(*_args(smoke, tmp_path / "bad", "--alignment_steps", "-1"))
