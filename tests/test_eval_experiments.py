@@ -121,3 +121,28 @@ def test_ask_answers_one_test_sample_like_the_evaluation(experiment, capsys):
     assert json.loads(capsys.readouterr().out)["backbone_dtype"] == "bfloat16"
     with pytest.raises(ValueError, match="sample_id"):
         main([*argv[:5], "--sample-id", "999/0/los/0"])
+
+
+def test_training_fields_from_the_command_line_reach_every_run(tmp_path):
+    import argparse
+
+    from bev_connector.eval.cli import configure, preset_from_args
+    from bev_connector.eval.experiments import ExperimentRunner
+
+    parser = argparse.ArgumentParser()
+    configure(parser)
+    args = parser.parse_args(["--preset", "smoke", "--out", "x", "--training", "alignment_steps=3",
+                              "--training", "learning_rate=2e-3"])  # fmt: skip
+    preset = preset_from_args(args)
+    assert preset.training["alignment_steps"] == 3  # YAML keeps "2e-3" a string; the recipe's flag type reads it
+    assert preset.training["max_steps"] == get_preset("smoke").training["max_steps"]
+    runner = ExperimentRunner(preset, tmp_path / "x")
+    for run in plan_runs(preset):
+        argv = runner.recipe_argv(run, "camera+lidar")
+        training_args = parse_recipe_args(argv)[3]
+        assert (training_args.alignment_steps, training_args.learning_rate) == (3, 2e-3), run.name
+    for bad, message in (("alignment_step=3", "unknown field.*did you mean 'alignment_steps'"),
+                         ("output_dir=y", "the experiment runner sets output_dir itself"),
+                         ("alignment_steps", "expects FIELD=VALUE")):  # fmt: skip
+        with pytest.raises(ValueError, match=message):
+            preset_from_args(parser.parse_args(["--out", "x", "--training", bad]))

@@ -5,6 +5,9 @@ from __future__ import annotations
 import argparse
 import shlex
 import sys
+from typing import Any
+
+import yaml
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -31,15 +34,45 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="comma-separated subset of systems to run (e.g. bev_injection,ego_llm_img_lidar,gru); a later run "
         "without it resumes and adds the rest",
     )
+    parser.add_argument(
+        "--training",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="a recipes/train.py field for every connector run, on top of the preset's (repeatable; the value "
+        "is read as YAML), e.g. --training alignment_steps=400; use a new --out, since a rerun into a "
+        "folder keeps the connectors it holds",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars or stage messages")
 
 
-def run(args: argparse.Namespace) -> int:
+# Recipe fields the runner sets itself for each run.
+RUNNER_OWNED_FIELDS = ("config", "output_dir", "dataset_dir", "cache_name", "backbone", "seed", "test_split")
+
+
+def training_overrides(items: list[str]) -> dict[str, Any]:
+    """`["alignment_steps=400", ...]` -> `{"alignment_steps": 400}`; unknown or runner-owned fields are errors."""
+    from ..recipe_args import check_known_fields
+
+    overrides: dict[str, Any] = {}
+    for item in items:
+        field, separator, value = item.partition("=")
+        field = field.strip()
+        if not separator or not field:
+            raise ValueError(f"--training expects FIELD=VALUE (e.g. alignment_steps=400), got {item!r}")
+        if field in RUNNER_OWNED_FIELDS:
+            raise ValueError(f"--training {field}: the experiment runner sets {field} itself")
+        overrides[field] = yaml.safe_load(value)
+    check_known_fields(overrides, "--training")
+    return overrides
+
+
+def preset_from_args(args: argparse.Namespace) -> Any:
+    """The preset named by `--preset`, with the command line's changes."""
     from .experiment_plan import get_preset
-    from .experiments import run_experiments, summary_line
 
     preset = get_preset(args.preset)
-    changes = {}
+    changes: dict[str, Any] = {}
     if args.backbone is not None:
         changes["backbone"] = args.backbone
     if args.fig3_mode is not None:
@@ -48,8 +81,15 @@ def run(args: argparse.Namespace) -> int:
         changes["seed"] = args.seed
     if args.helper_counts is not None:
         changes["helper_counts"] = tuple(int(k) for k in args.helper_counts.split(","))
-    if changes:
-        preset = preset.replace(**changes)
+    if args.training:
+        changes["training"] = {**preset.training, **training_overrides(args.training)}
+    return preset.replace(**changes) if changes else preset
+
+
+def run(args: argparse.Namespace) -> int:
+    from .experiments import run_experiments, summary_line
+
+    preset = preset_from_args(args)
     command = "bev-connector " + " ".join(map(shlex.quote, sys.argv[1:])) if sys.argv[1:] else None
     systems = [name.strip() for name in args.systems.split(",") if name.strip()] if args.systems else None
     results = run_experiments(
