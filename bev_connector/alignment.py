@@ -28,11 +28,9 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset
 from tqdm.auto import tqdm
 
+from .configuration_bev_connector import BevConnectorConfig
+from .data.collator import METADATA_KEYS
 from .modeling_bev_connector import BevConnectorOutput
-
-# The collated fields the connector reads (the LLM's prompt ids are passed only for the instruction layout).
-_CONNECTOR_INPUTS = ("bev", "poses", "agent_mask", "instruction_input_ids", "instruction_attention_mask",
-                     "rsu_position")  # fmt: skip
 
 
 class LabelProbe(nn.Module):
@@ -43,9 +41,9 @@ class LabelProbe(nn.Module):
     probe's step size independent of that scale.
     """
 
-    def __init__(self, llm_hidden_size: int, num_parts: int, num_tasks: int) -> None:
+    def __init__(self, config: BevConnectorConfig, num_tasks: int) -> None:
         super().__init__()
-        width = llm_hidden_size * num_parts
+        width = config.llm_hidden_size * (3 if config.use_link_geometry else 2)
         self.norm = nn.LayerNorm(width, elementwise_affine=False)
         self.classifier = nn.Linear(width, num_tasks)
 
@@ -84,10 +82,7 @@ class AlignmentResult:
 
 
 def _probe_logits(model: nn.Module, probe: LabelProbe, batch: dict[str, Any]) -> torch.Tensor:
-    inputs = {key: batch[key] for key in _CONNECTOR_INPUTS if batch.get(key) is not None}
-    _, output = model.build_inputs(
-        input_ids=batch["input_ids"], attention_mask=batch["attention_mask"], **inputs
-    )
+    _, output = model.build_inputs(**{key: value for key, value in batch.items() if key not in METADATA_KEYS})
     return probe(output, batch["task_index"])
 
 
@@ -144,7 +139,7 @@ def align_connector(
     connector = model.connector
     config = connector.config
     torch.manual_seed(seed)
-    probe = LabelProbe(config.llm_hidden_size, 3 if config.use_link_geometry else 2, len(tasks))
+    probe = LabelProbe(config, len(tasks))
     probe.to(connector.device)
     parameters = [p for p in connector.parameters() if p.requires_grad] + list(probe.parameters())
     optimizer = torch.optim.AdamW(parameters, lr=learning_rate, weight_decay=weight_decay)

@@ -169,6 +169,11 @@ class ConnectorTrainingArguments(TrainingArguments):
         default=1e-3, metadata={"help": "Constant AdamW learning rate of stage 1 (alignment_steps)."}
     )
 
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.alignment_steps < 0:
+            raise ValueError(f"alignment_steps must be >= 0, got {self.alignment_steps}")
+
 
 ARGUMENT_CLASSES = (ModelArguments, DataArguments, ConnectorArguments, ConnectorTrainingArguments)
 

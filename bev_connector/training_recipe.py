@@ -199,9 +199,7 @@ def run_training(
     collator = BevDataCollator(pad_token_id=int(tokenizer.pad_token_id), keep_metadata=True)
     resume = _resume_checkpoint(training_args)
     alignment = None
-    alignment_steps = int(getattr(training_args, "alignment_steps", 0))
-    if alignment_steps < 0:
-        raise ValueError(f"alignment_steps must be >= 0, got {alignment_steps}")
+    alignment_steps = int(getattr(training_args, "alignment_steps", 0))  # ConnectorTrainingArguments checks it
     if alignment_steps and resume is None:
         # Every process aligns with the same seed and data order; DDP then starts from rank 0's weights.
         alignment = align_connector(
