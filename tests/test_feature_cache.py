@@ -91,7 +91,13 @@ def test_interrupted_run_is_never_complete_and_resumes(dataset, encoder_dir, cac
     encode_agent_frames(agent_frames, encoder, out, batch_size=4, flush_every=1, progress=False)
     assert encoded == [4, 4, 4]  # resumed at row 12 of 24
     resumed = BevFeatureCache(out)
-    np.testing.assert_array_equal(resumed.features, cache.features)
+    # Bit-exact against an uninterrupted run in the same batches: CPU kernels may round differently for another
+    # batch size (the fixture's batches of 5 match to float16 rounding only on some CPUs).
+    encoder.forward = forward
+    uninterrupted = cache_dir(dataset, "uninterrupted")
+    encode_agent_frames(agent_frames, encoder, uninterrupted, batch_size=4, flush_every=1, progress=False)
+    np.testing.assert_array_equal(resumed.features, BevFeatureCache(uninterrupted).features)
+    np.testing.assert_allclose(resumed.features, cache.features, rtol=1e-2, atol=1e-3)
     with pytest.raises(FileExistsError):
         encode_agent_frames(agent_frames, encoder, out, progress=False)
 

@@ -36,6 +36,9 @@ def trained_model(family: str):
 @pytest.mark.parametrize("family", ["llama", "mllama", "gpt2", "qwen2"])
 def test_round_trip_reproduces_the_logits_and_writes_no_backbone_weight(family, tmp_path):
     model, tokenizer, batch = trained_model(family)
+    # Frozen like the restored model: on some CPUs (seen on an AVX2 AMD EPYC) the connector's logits differ in the
+    # last float32 bit between trainable and frozen parameters, even under no_grad.
+    model.requires_grad_(False)
     with torch.no_grad():
         expected = model(**batch).logits
     model.save_pretrained(tmp_path)
@@ -108,6 +111,7 @@ def test_the_hub_upload_folder_is_the_saved_folder_plus_a_model_card(tmp_path):
 def test_a_hub_id_resolves_through_the_hub_cache_to_the_same_loading_code(tmp_path):
     """A Hub id goes through huggingface_hub's snapshot resolution (here from a pre-filled cache, offline)."""
     model, _, batch = trained_model("gpt2")
+    model.requires_grad_(False)  # as the restored model (see the round-trip test)
     commit = "0123456789abcdef0123456789abcdef01234567"
     repo = tmp_path / "cache" / "models--user--bev-connector"
     model.save_pretrained(repo / "snapshots" / commit)

@@ -57,6 +57,7 @@ def test_lora_and_connector_train_save_side_by_side_and_reload(how, tmp_path):
     assert checksum(model.connector) != connector_before
 
     model.eval()
+    model.requires_grad_(False)  # as the restored model: trainable parameters can change the last bit on some CPUs
     with torch.no_grad():
         expected = model(**batch).logits
     model.save_pretrained(tmp_path)
