@@ -119,6 +119,7 @@ def align_connector(
     seed: int = 0,
     eval_dataset: Dataset | None = None,
     log_every: int = 50,
+    probe: LabelProbe | None = None,
 ) -> AlignmentResult:
     """Train `model.connector` with a `LabelProbe` for `steps` AdamW steps (constant rate); the LLM is not run.
 
@@ -131,6 +132,8 @@ def align_connector(
         learning_rate, weight_decay, batch_size, seed: AdamW and data-order settings.
         eval_dataset: where to report the probe's accuracy at the end, if given.
         log_every: steps per entry of `loss_history`.
+        probe: the `LabelProbe` to train; a new one (seeded) when None. Pass one to keep it afterwards, e.g. for
+            joint training (`ConnectorTrainer(label_probe=...)`).
     """
     if steps <= 0:
         raise ValueError(f"alignment steps must be > 0, got {steps}")
@@ -139,7 +142,8 @@ def align_connector(
     connector = model.connector
     config = connector.config
     torch.manual_seed(seed)
-    probe = LabelProbe(config, len(tasks))
+    if probe is None:
+        probe = LabelProbe(config, len(tasks))
     probe.to(connector.device)
     parameters = [p for p in connector.parameters() if p.requires_grad] + list(probe.parameters())
     optimizer = torch.optim.AdamW(parameters, lr=learning_rate, weight_decay=weight_decay)

@@ -168,11 +168,22 @@ class ConnectorTrainingArguments(TrainingArguments):
     alignment_learning_rate: float = field(
         default=1e-3, metadata={"help": "Constant AdamW learning rate of stage 1 (alignment_steps)."}
     )
+    probe_loss_weight: float = field(
+        default=0.0,
+        metadata={
+            "help": "Joint training: weight of a linear label probe's binary cross-entropy on the connector's "
+            "tokens, added to the language-model loss (the probe of stage 1 carries on when alignment_steps > "
+            "0); 0 trains on the LM loss alone. Evaluation then also reports the probe's accuracy per task. "
+            "The probe is never saved with the connector."
+        },
+    )
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.alignment_steps < 0:
             raise ValueError(f"alignment_steps must be >= 0, got {self.alignment_steps}")
+        if self.probe_loss_weight < 0:
+            raise ValueError(f"probe_loss_weight must be >= 0, got {self.probe_loss_weight}")
 
 
 ARGUMENT_CLASSES = (ModelArguments, DataArguments, ConnectorArguments, ConnectorTrainingArguments)

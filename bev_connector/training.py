@@ -12,6 +12,11 @@ During evaluation it also scores the first answer token of each sample between t
 (e.g. "Yes" against "No"): that is the log-likelihood decision between the two answers at the token where they
 differ, cheap enough to run at every evaluation. It reports accuracy per task and the majority-class rate of the
 evaluated labels as the reference a model must beat.
+
+With a `LabelProbe` (`label_probe=`, weight `probe_loss_weight > 0`), training is joint: the probe's binary
+cross-entropy on the connector's tokens is added to the language-model loss, so the tokens keep carrying the labels
+while the LM loss teaches the LLM to read them. Evaluation then also reports the probe's own accuracy per task,
+which tells a connector whose tokens hold the label apart from an LLM that reads it.
 """
 
 from __future__ import annotations
@@ -29,8 +34,11 @@ from torch.distributed.checkpoint.state_dict import StateDictOptions, set_model_
 from transformers import EvalPrediction, Trainer
 from transformers.trainer import SCHEDULER_NAME
 
+from .alignment import LabelProbe
 from .data.collator import IGNORE_INDEX, METADATA_KEYS
 from .modeling_bev_connector import BevInjectionConnector
+
+PROBE_STATE_FILE = "label_probe.pt"  # the joint probe's weights, in training checkpoints only
 
 
 def find_connector(model: nn.Module) -> tuple[BevInjectionConnector, str]:
@@ -127,24 +135,27 @@ def build_compute_metrics(task_names: Sequence[str]) -> Callable[[EvalPrediction
     """`compute_metrics` for `ConnectorTrainer`: accuracy per task from the first-token scores.
 
     Reports `accuracy_<task>`, `majority_<task>` (share of the most frequent class among that task's evaluated
-    labels), `n_<task>`, and `macro_accuracy` (mean over the tasks that were scored).
+    labels), `n_<task>`, and `macro_accuracy` (mean over the tasks that were scored). When the predictions carry a
+    third column (a joint `LabelProbe`'s logit), also `probe_accuracy_<task>`.
     """
 
     def compute_metrics(prediction: EvalPrediction) -> dict[str, float]:
-        scores = np.asarray(prediction.predictions, dtype=np.float64)  # [N, 2]
+        scores = np.asarray(prediction.predictions, dtype=np.float64)  # [N, 2] or [N, 3] with a probe logit
         meta = np.asarray(prediction.label_ids)  # [N, 2]: task index, class label
         metrics: dict[str, float] = {}
         accuracies = []
         for index, task in enumerate(task_names):
-            rows = (meta[:, 0] == index) & ~np.isnan(scores).any(axis=1)
+            rows = (meta[:, 0] == index) & ~np.isnan(scores[:, :2]).any(axis=1)
             if not rows.any():
                 continue
             truth = meta[rows, 1]
-            predicted = scores[rows].argmax(axis=1)
+            predicted = scores[rows, :2].argmax(axis=1)
             accuracy = float((predicted == truth).mean())
             metrics[f"accuracy_{task}"] = accuracy
             metrics[f"majority_{task}"] = float(max(truth.mean(), 1.0 - truth.mean()))
             metrics[f"n_{task}"] = float(rows.sum())
+            if scores.shape[1] > 2:
+                metrics[f"probe_accuracy_{task}"] = float(((scores[rows, 2] > 0) == truth).mean())
             accuracies.append(accuracy)
         if accuracies:
             metrics["macro_accuracy"] = float(np.mean(accuracies))
@@ -176,22 +187,45 @@ class ConnectorTrainer(Trainer):
     Args:
         candidate_token_ids: `[num_tasks, 2]` first answer token of class 0 / class 1 per task (`-1` where unknown),
             from `BevInstructionDataset.class_first_tokens()`; enables the per-task accuracy at evaluation.
+        label_probe: a `LabelProbe` for joint training (`args.probe_loss_weight > 0` requires one). It is trained
+            with the connector, saved in training checkpoints (`label_probe.pt`) and never in the connector
+            folder.
         *args, **kwargs: as for `transformers.Trainer`. Pass `processing_class=None` (the default here) so that no
             tokenizer is copied into every connector checkpoint.
     """
 
-    def __init__(self, *args: Any, candidate_token_ids: torch.Tensor | None = None, **kwargs: Any) -> None:
+    def __init__(
+        self,
+        *args: Any,
+        candidate_token_ids: torch.Tensor | None = None,
+        label_probe: LabelProbe | None = None,
+        **kwargs: Any,
+    ) -> None:
+        training_args = kwargs.get("args", args[1] if len(args) > 1 else None)
+        self.probe_loss_weight = float(getattr(training_args, "probe_loss_weight", 0.0))
+        if self.probe_loss_weight < 0:
+            raise ValueError(f"probe_loss_weight must be >= 0, got {self.probe_loss_weight}")
+        if self.probe_loss_weight > 0 and label_probe is None:
+            raise ValueError("probe_loss_weight > 0 needs a label_probe (bev_connector.alignment.LabelProbe)")
+        model = kwargs.get("model", args[0] if args else None)
+        if self.probe_loss_weight > 0 and model is not None:
+            # A submodule of the model, so the Trainer's optimizer, device placement and DDP cover it.
+            model.label_probe = label_probe
         super().__init__(*args, **kwargs)
         self.candidate_token_ids = candidate_token_ids
         self.verdict_loss_weight = float(getattr(self.args, "verdict_loss_weight", 1.0))
         if self.verdict_loss_weight <= 0:
             raise ValueError(f"verdict_loss_weight must be > 0, got {self.verdict_loss_weight}")
-        if self.verdict_loss_weight != 1.0:
+        if self.verdict_loss_weight != 1.0 or self.probe_loss_weight > 0:
             # the weighted loss is a per-batch mean, so the Trainer must divide it by the accumulation steps
             self.loss_is_scaled_for_ga = False
         _refuse_silent_fsdp_fallback(self.accelerator.distributed_type, bool(self.args.fsdp))
         _, prefix = find_connector(self.model)  # fail early on a model that is not BEV-injected
-        others = [n for n, p in self.model.named_parameters() if p.requires_grad and not n.startswith(prefix)]
+        others = [
+            n
+            for n, p in self.model.named_parameters()
+            if p.requires_grad and not n.startswith((prefix, "label_probe."))
+        ]
         if others:
             # Checkpoints and resuming cover the connector; a trainable backbone part would be lost on resume.
             raise ValueError(
@@ -207,14 +241,29 @@ class ConnectorTrainer(Trainer):
         num_items_in_batch: torch.Tensor | int | None = None,
     ) -> Any:
         # BevInjectedModel.train() keeps the frozen backbone in eval mode whenever the Trainer calls it.
+        meta = {k: v for k, v in inputs.items() if k in METADATA_KEYS}
         inputs = {k: v for k, v in inputs.items() if k not in METADATA_KEYS}
+        if self.verdict_loss_weight == 1.0 and self.probe_loss_weight == 0:
+            return super().compute_loss(
+                model, inputs, return_outputs=return_outputs, num_items_in_batch=num_items_in_batch
+            )
+        outputs = model(**inputs)
         if self.verdict_loss_weight != 1.0:
-            outputs = model(**inputs)
             loss = verdict_weighted_loss(outputs.logits, outputs.labels, self.verdict_loss_weight)
-            return (loss, outputs) if return_outputs else loss
-        return super().compute_loss(
-            model, inputs, return_outputs=return_outputs, num_items_in_batch=num_items_in_batch
-        )
+        else:
+            loss = outputs.loss
+        if self.probe_loss_weight > 0:
+            logits = self._probe(model)(outputs.connector_output, meta["task_index"])
+            probe_loss = nn.functional.binary_cross_entropy_with_logits(
+                logits, meta["class_label"].to(logits).float()
+            )
+            loss = loss + self.probe_loss_weight * probe_loss
+        return (loss, outputs) if return_outputs else loss
+
+    def _probe(self, model: nn.Module | None = None) -> LabelProbe:
+        """The joint probe, reached through the (possibly DDP-wrapped) model so its gradients are reduced."""
+        wrapped = model if model is not None else self.model
+        return getattr(wrapped, "module", wrapped).label_probe
 
     def floating_point_ops(self, inputs: dict[str, Any]) -> int:
         """Rough training FLOPs of a batch, `6 * tokens * parameters` (the Trainer's estimate, all parameters)."""
@@ -237,6 +286,10 @@ class ConnectorTrainer(Trainer):
             return loss, None, None
         candidates = self.candidate_token_ids.to(meta["task_index"].device)[meta["task_index"]]
         scores = first_token_class_scores(outputs.logits, inputs["labels"], candidates)
+        if self.probe_loss_weight > 0:
+            with torch.no_grad():
+                probe_logit = self._probe(model)(outputs.connector_output, meta["task_index"])
+            scores = torch.cat([scores, probe_logit.to(scores).unsqueeze(1)], dim=1)  # [B, 3]
         return loss, scores, torch.stack([meta["task_index"], meta["class_label"]], dim=-1)
 
     # ---- connector-only checkpoints ---------------------------------------------------------------------
@@ -274,11 +327,24 @@ class ConnectorTrainer(Trainer):
                     torch.save(self.lr_scheduler.state_dict(), os.path.join(output_dir, SCHEDULER_NAME))
                 return
         super()._save_optimizer_and_scheduler(output_dir)
+        if self.probe_loss_weight > 0 and self.args.should_save:
+            # called for training checkpoints only: the connector folder itself never holds the probe
+            unwrapped = self.accelerator.unwrap_model(self.model)
+            torch.save(unwrapped.label_probe.state_dict(), os.path.join(output_dir, PROBE_STATE_FILE))
 
     def _load_from_checkpoint(self, resume_from_checkpoint: str, model: nn.Module | None = None) -> None:
-        load_connector_weights(
-            self.accelerator.unwrap_model(model if model is not None else self.model), resume_from_checkpoint
-        )
+        unwrapped = self.accelerator.unwrap_model(model if model is not None else self.model)
+        load_connector_weights(unwrapped, resume_from_checkpoint)
+        self._load_probe(unwrapped, resume_from_checkpoint)
 
     def _load_best_model(self) -> None:
-        load_connector_weights(self.accelerator.unwrap_model(self.model), self.state.best_model_checkpoint)
+        unwrapped = self.accelerator.unwrap_model(self.model)
+        load_connector_weights(unwrapped, self.state.best_model_checkpoint)
+        self._load_probe(unwrapped, self.state.best_model_checkpoint)
+
+    def _load_probe(self, unwrapped: nn.Module, folder: str) -> None:
+        """Restore the joint probe of a checkpoint, so it matches the connector loaded with it."""
+        probe_file = os.path.join(folder, PROBE_STATE_FILE)
+        if self.probe_loss_weight > 0 and os.path.isfile(probe_file):
+            state = torch.load(probe_file, map_location="cpu", weights_only=True)
+            unwrapped.label_probe.load_state_dict(state)

@@ -2,7 +2,8 @@
 
 Steps: load the frozen backbone by name, attach a new connector sized for the feature cache (or load a trained
 one), build the train / evaluation datasets, optionally align the connector to the labels without the LLM
-(`alignment_steps`, `bev_connector.alignment`), train it with `ConnectorTrainer` (evaluating on the
+(`alignment_steps`, `bev_connector.alignment`), train it with `ConnectorTrainer` (with the probe's loss kept
+beside the LM loss when `probe_loss_weight > 0`; evaluating on the
 validation split during training, keeping the best checkpoint), evaluate at the end (validation, and test when
 asked), save the connector and write its model card; optionally push it to the Hub.
 """
@@ -18,10 +19,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import torch
 from transformers import TrainingArguments, set_seed
 from transformers.trainer_utils import get_last_checkpoint
 
-from .alignment import AlignmentResult, align_connector
+from .alignment import AlignmentResult, LabelProbe, align_connector
 from .backbone_loading import load_backbone
 from .data.collator import BevDataCollator
 from .data.dataset import TASKS, BevInstructionDataset, connector_fields_from_cache, open_feature_cache
@@ -155,6 +157,9 @@ def _training_summary(
         else f"First {alignment.steps} steps of label-probe alignment without the LLM (learning rate "
         f"{training_args.alignment_learning_rate:g}), then the language-model loss. "
     )
+    probe_weight = float(getattr(training_args, "probe_loss_weight", 0.0))
+    if probe_weight > 0:
+        stage_one += f"The label probe's loss (weight {probe_weight:g}) was added to the LM loss. "
     return (
         f"Only the connector was trained; the backbone stayed frozen in eval mode. {stage_one}Optimizer "
         f"{training_args.optim}, learning rate {training_args.learning_rate:g}, weight decay "
@@ -198,6 +203,10 @@ def run_training(
     candidates = datasets["train"].class_first_tokens()
     collator = BevDataCollator(pad_token_id=int(tokenizer.pad_token_id), keep_metadata=True)
     resume = _resume_checkpoint(training_args)
+    probe = None
+    if float(getattr(training_args, "probe_loss_weight", 0.0)) > 0:
+        torch.manual_seed(training_args.seed)
+        probe = LabelProbe(config, len(TASKS))  # trained by stage 1 (if any), then jointly with the LM loss
     alignment = None
     alignment_steps = int(getattr(training_args, "alignment_steps", 0))  # ConnectorTrainingArguments checks it
     if alignment_steps and resume is None:
@@ -206,7 +215,7 @@ def run_training(
             model, datasets["train"], collator, steps=alignment_steps, tasks=TASKS,
             learning_rate=training_args.alignment_learning_rate, weight_decay=training_args.weight_decay,
             batch_size=training_args.per_device_train_batch_size, seed=training_args.seed,
-            eval_dataset=datasets["eval"],
+            eval_dataset=datasets["eval"], probe=probe,
         )  # fmt: skip
     trainer = ConnectorTrainer(
         model=model,
@@ -216,6 +225,7 @@ def run_training(
         data_collator=collator,
         compute_metrics=build_compute_metrics(TASKS) if bool((candidates >= 0).any()) else None,
         candidate_token_ids=candidates,
+        label_probe=probe,
     )
     train_output = trainer.train(resume_from_checkpoint=resume)
     trainer.save_model()  # the best connector (load_best_model_at_end) into output_dir
@@ -227,6 +237,8 @@ def run_training(
         metrics[data_args.test_split] = _split_metrics(
             trainer.evaluate(datasets["test"], metric_key_prefix="test"), "test"
         )
+    if probe is not None:
+        del model.label_probe  # the returned model is the backbone + connector, as without joint training
     num_trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
     result = TrainingResult(
         output_dir=str(training_args.output_dir),

@@ -1,6 +1,7 @@
 """Stage-1 alignment (`bev_connector.alignment`) on a real smoke dataset with a tiny backbone: the connector and
 a label probe fit the training labels without the LLM, only the connector changes, and the recipe runs it
-before the LM loss, records it and skips it on resume."""
+before the LM loss, records it and skips it on resume. Joint training keeps the probe's loss beside the LM loss,
+reports the probe's accuracy, checkpoints the probe and never saves it with the connector."""
 
 from __future__ import annotations
 
@@ -15,10 +16,11 @@ from safetensors.torch import load_file
 from smoke_dataset import CACHE_NAME, smoke_dataset
 from torch.utils.data import Dataset
 
-from bev_connector.alignment import align_connector
-from bev_connector.data.collator import BevDataCollator
+from bev_connector.alignment import LabelProbe, align_connector
+from bev_connector.data.collator import METADATA_KEYS, BevDataCollator
 from bev_connector.data.dataset import TASKS, open_feature_cache
 from bev_connector.recipe_args import parse_recipe_args
+from bev_connector.training import PROBE_STATE_FILE, ConnectorTrainer
 from bev_connector.training_recipe import build_datasets, build_model, run_training
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -105,3 +107,67 @@ def test_the_recipe_aligns_first_records_it_and_skips_it_on_resume(smoke, tmp_pa
 
     with pytest.raises(ValueError, match="alignment_steps must be >= 0, got -1"):
         run_training(*_args(smoke, tmp_path / "bad", "--alignment_steps", "-1"))
+
+
+def test_joint_loss_is_the_lm_loss_plus_the_weighted_probe_loss(smoke, tmp_path):
+    model_args, data_args, connector_args, training_args = _args(smoke, tmp_path, "--probe_loss_weight", "0.5")
+    cache = open_feature_cache(data_args.dataset_dir, data_args.cache_name)
+    torch.manual_seed(0)
+    model, tokenizer = build_model(model_args, connector_args.overrides(), cache)
+    datasets = build_datasets(data_args, tokenizer, model.connector.config, cache, seed=0)
+    collator = BevDataCollator(pad_token_id=int(tokenizer.pad_token_id), keep_metadata=True)
+    probe = LabelProbe(model.connector.config, len(TASKS))
+    with pytest.raises(ValueError, match="probe_loss_weight > 0 needs a label_probe"):
+        ConnectorTrainer(model=model, args=training_args, train_dataset=datasets["train"], eval_dataset=datasets["eval"],
+                         data_collator=collator)  # fmt: skip
+    trainer = ConnectorTrainer(
+        model=model, args=training_args, train_dataset=datasets["train"], eval_dataset=datasets["eval"],
+        data_collator=collator, label_probe=probe,
+    )
+    assert any(p is probe.classifier.weight for group in trainer.create_optimizer().param_groups
+               for p in group["params"])  # fmt: skip
+    batch = collator([datasets["train"][i] for i in range(4)])
+    torch.manual_seed(1)
+    joint = trainer.compute_loss(model, batch)
+    outputs = model(**{k: v for k, v in batch.items() if k not in METADATA_KEYS})
+    logits = probe(outputs.connector_output, batch["task_index"])
+    expected = outputs.loss + 0.5 * torch.nn.functional.binary_cross_entropy_with_logits(
+        logits, batch["class_label"].float()
+    )
+    torch.testing.assert_close(joint, expected)
+    assert joint > outputs.loss  # the probe's BCE is positive
+
+
+def test_the_recipe_trains_jointly_checkpoints_the_probe_and_saves_the_connector_only(smoke, tmp_path):
+    out = tmp_path / "joint"
+    flags = ("--probe_loss_weight", "1.0", "--alignment_steps", "2", "--max_steps", "3")
+    result = run_training(*_args(smoke, out, *flags))
+    validation = result.metrics["train"]  # the smoke recipe evaluates on the training split
+    assert {f"probe_accuracy_{task}" for task in TASKS} & set(validation)
+    for task in TASKS:
+        if f"probe_accuracy_{task}" in validation:
+            assert 0.0 <= validation[f"probe_accuracy_{task}"] <= 1.0
+    assert not hasattr(result.model, "label_probe")
+    assert set(load_file(out / "model.safetensors")) == set(result.model.connector.state_dict())
+    assert not (out / PROBE_STATE_FILE).exists()
+    saved_probe = torch.load(out / "checkpoint-3" / PROBE_STATE_FILE, weights_only=True)
+    assert set(saved_probe) == {"classifier.weight", "classifier.bias"}
+    assert "The label probe's loss (weight 1) was added" in ModelCard.load(out / "README.md").text
+
+    # Resuming restores the probe with the connector: training one more step starts from the saved probe.
+    resumed_dir = tmp_path / "resumed"
+    resumed_dir.mkdir()
+    shutil.copytree(out / "checkpoint-3", resumed_dir / "checkpoint-3")
+    model_args, data_args, connector_args, training_args = _args(smoke, resumed_dir, *flags)
+    cache = open_feature_cache(data_args.dataset_dir, data_args.cache_name)
+    model, tokenizer = build_model(model_args, connector_args.overrides(), cache)
+    datasets = build_datasets(data_args, tokenizer, model.connector.config, cache, seed=0)
+    collator = BevDataCollator(pad_token_id=int(tokenizer.pad_token_id), keep_metadata=True)
+    trainer = ConnectorTrainer(model=model, args=training_args, train_dataset=datasets["train"], eval_dataset=datasets["eval"],
+                               data_collator=collator, label_probe=LabelProbe(model.connector.config, len(TASKS)))  # fmt: skip
+    trainer._load_from_checkpoint(str(resumed_dir / "checkpoint-3"))
+    for name, value in saved_probe.items():
+        assert torch.equal(model.label_probe.state_dict()[name], value), name
+
+    with pytest.raises(ValueError, match="probe_loss_weight must be >= 0, got -1"):
+        run_training(*_args(smoke, tmp_path / "bad", "--probe_loss_weight", "-1"))
