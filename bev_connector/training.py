@@ -202,9 +202,7 @@ class ConnectorTrainer(Trainer):
         **kwargs: Any,
     ) -> None:
         training_args = kwargs.get("args", args[1] if len(args) > 1 else None)
-        self.probe_loss_weight = float(getattr(training_args, "probe_loss_weight", 0.0))
-        if self.probe_loss_weight < 0:
-            raise ValueError(f"probe_loss_weight must be >= 0, got {self.probe_loss_weight}")
+        self.probe_loss_weight = float(getattr(training_args, "probe_loss_weight", 0.0))  # >= 0: checked there
         if self.probe_loss_weight > 0 and label_probe is None:
             raise ValueError("probe_loss_weight > 0 needs a label_probe (bev_connector.alignment.LabelProbe)")
         model = kwargs.get("model", args[0] if args else None)
@@ -260,10 +258,10 @@ class ConnectorTrainer(Trainer):
             loss = loss + self.probe_loss_weight * probe_loss
         return (loss, outputs) if return_outputs else loss
 
-    def _probe(self, model: nn.Module | None = None) -> LabelProbe:
-        """The joint probe, reached through the (possibly DDP-wrapped) model so its gradients are reduced."""
-        wrapped = model if model is not None else self.model
-        return getattr(wrapped, "module", wrapped).label_probe
+    @staticmethod
+    def _probe(model: nn.Module) -> LabelProbe:
+        """The joint probe of a (possibly DDP-wrapped) model, a submodule so that DDP reduces its gradients."""
+        return getattr(model, "module", model).label_probe
 
     def floating_point_ops(self, inputs: dict[str, Any]) -> int:
         """Rough training FLOPs of a batch, `6 * tokens * parameters` (the Trainer's estimate, all parameters)."""
@@ -315,8 +313,12 @@ class ConnectorTrainer(Trainer):
     def _save_optimizer_and_scheduler(self, output_dir: str) -> None:
         """As the Trainer's, except that DeepSpeed's checkpoint leaves the frozen backbone's weights out.
 
-        (Without this, `deepspeed.save_checkpoint` writes the whole frozen LLM into every checkpoint.)
+        (Without this, `deepspeed.save_checkpoint` writes the whole frozen LLM into every checkpoint.) With joint
+        training it also writes the probe: this runs for training checkpoints only, never for the connector folder.
         """
+        if self.probe_loss_weight > 0 and self.args.should_save:
+            probe = self._probe(self.accelerator.unwrap_model(self.model))
+            torch.save(probe.state_dict(), os.path.join(output_dir, PROBE_STATE_FILE))
         save_checkpoint = getattr(self.model_wrapped, "save_checkpoint", None)
         if self.is_deepspeed_enabled and save_checkpoint is not None:
             if "exclude_frozen_parameters" in inspect.signature(save_checkpoint).parameters:
@@ -327,10 +329,6 @@ class ConnectorTrainer(Trainer):
                     torch.save(self.lr_scheduler.state_dict(), os.path.join(output_dir, SCHEDULER_NAME))
                 return
         super()._save_optimizer_and_scheduler(output_dir)
-        if self.probe_loss_weight > 0 and self.args.should_save:
-            # called for training checkpoints only: the connector folder itself never holds the probe
-            unwrapped = self.accelerator.unwrap_model(self.model)
-            torch.save(unwrapped.label_probe.state_dict(), os.path.join(output_dir, PROBE_STATE_FILE))
 
     def _load_from_checkpoint(self, resume_from_checkpoint: str, model: nn.Module | None = None) -> None:
         unwrapped = self.accelerator.unwrap_model(model if model is not None else self.model)
@@ -347,4 +345,4 @@ class ConnectorTrainer(Trainer):
         probe_file = os.path.join(folder, PROBE_STATE_FILE)
         if self.probe_loss_weight > 0 and os.path.isfile(probe_file):
             state = torch.load(probe_file, map_location="cpu", weights_only=True)
-            unwrapped.label_probe.load_state_dict(state)
+            self._probe(unwrapped).load_state_dict(state)
