@@ -17,7 +17,7 @@ TINY_SENSORS = {
 
 
 def smoke_test_config() -> SimulationConfig:
-    """The smoke preset (one 20-frame episode whose LoS is lost to a vehicle after 0.6 s) with tiny sensors."""
+    """The smoke preset (one 20-frame episode whose LoS is lost to a truck after 0.2 s) with tiny sensors."""
     return preset_config("smoke", **TINY_SENSORS)
 
 

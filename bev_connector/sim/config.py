@@ -150,12 +150,15 @@ def _small_sensors() -> dict[str, Any]:
 
 
 PRESETS: dict[str, dict[str, Any]] = {
-    # seed 47: the smoke episode's line of sight is lost to a crossing bus for 0.2 s after 1.4 s (a blockage event)
+    # seed 7, 2.4 s of warm-up: the smoke episode's line of sight is lost to a near-lane truck after 0.2 s (a
+    # blockage event within the tests' 8 frames); over 20 frames it clears for 0.2 s at 1.6 s, and a far-lane
+    # truck cuts it again at 1.8 s
     "smoke": {
-        "seed": 47,
+        "seed": 7,
         "num_episodes": 1,
         "num_frames": 20,
         "weather_counts": {"noon": 1},
+        "traffic": TrafficConfig(warmup_frames=24),
         **_small_sensors(),
     },
     "small": {"num_episodes": 8, "num_frames": 60, "weather_counts": {"noon": 4, "night": 2, "rain": 2}},

@@ -11,9 +11,12 @@ approach the RSU was placed for (`Town.rsu_approach`), so the RSU stands on the 
 its arm to the ego's right, and the link crosses both lanes of that arm just outside the intersection, low enough
 for a truck or bus to cut it. Two timed trains cross there: trucks and buses from the ego's left, driving straight
 on, that leave the intersection in the arm's near lane, and trucks from the right in its far lane, each timed to
-reach the link just after a near-lane one has cleared it. From the ego, a far-lane truck is hidden behind the
-near-lane vehicle it passes at the moment it cuts the link; the helpers that follow the far-lane trucks see it.
-One tall vehicle follows the ego and others drive anywhere. docs/simulator.md gives the measured shares.
+reach the link two frames after a near-lane one has cleared it. The timing is measured, not assumed: the
+episode is driven, the frame at which each near-lane crosser clears the link is read off, the far-lane truck (with
+the helper next to it) is moved along its lane to meet it, and the episode is driven again (`RETIMING_PASSES`).
+While the near-lane vehicle is still beside the link it hides the far-lane truck from the ego over the blockage
+horizon; the helper next to the truck sees it. One tall vehicle follows the ego and others drive anywhere.
+docs/simulator.md gives the measured shares.
 """
 
 from __future__ import annotations
@@ -36,6 +39,10 @@ VEHICLE_SIZES = {
 VEHICLE_SPEEDS = {"car": (6.0, 12.0), "van": (5.0, 10.0), "truck": (4.0, 8.0), "bus": (4.0, 8.0)}
 TALL_CLASSES = ("van", "truck", "bus")
 DT_S = 0.1
+RETIMING_PASSES = 4  # drives of an episode at most: the first, then one per re-timing of the far-lane trucks
+# a waiting vehicle stops this far before the intersection: a 12 m bus turning out of it swings its front over
+# the first 1-2 m of the next approach
+STOP_LINE_SETBACK_M = 2.0
 _DIRECTIONS = np.array([[1, 0], [0, 1], [-1, 0], [0, -1]])  # E, N, W, S
 
 
@@ -53,11 +60,17 @@ class TrafficConfig:
             fit on that arm).
         crosser_interval_s: time between the timed crossers' arrivals at that intersection.
         num_far_lane_crossers: trucks coming from the ego's right in the far lane of the RSU's arm, the k-th
-            timed to reach the link `far_lane_delay_s` after the k-th near-lane crosser entered the intersection.
-        far_lane_delay_s: that delay: about the time a near-lane crosser takes to cross the intersection and
-            clear the link.
-        helpers_near_blockers: how many helpers are spawned right behind a far-lane truck (they see it), the
-            first to arrive first, or behind the last placed tall vehicles when there are fewer far-lane trucks.
+            re-timed to reach the link `far_lane_gap_frames` frames after the k-th near-lane crosser has
+            cleared it.
+        far_lane_gap_frames: frames the link stays clear between the two blockages. The near-lane vehicle hides
+            the far-lane truck from the ego only while it is right beside the link: with 2 (the default) the
+            first clear frame has the truck two steps from the link and hidden, the second one step away and in
+            view (measured in docs/simulator.md).
+        helpers_near_blockers: how many helpers are spawned right behind a far-lane truck (or ahead of it where
+            there is no room behind; they see it), the first to arrive first, or behind the last placed tall
+            vehicles when there are fewer far-lane trucks.
+        warmup_frames: frames driven before the episode's first frame and not recorded (the first crossers are
+            then about to reach the link, so short episodes hold their blockages).
         min_gap_m: bumper-to-bumper gap kept to the vehicle ahead.
         antenna_height_above_roof_m: the ego's antenna sits this much above its roof centre.
     """
@@ -68,8 +81,9 @@ class TrafficConfig:
     num_timed_crossers: int = 6
     crosser_interval_s: float = 1.8
     num_far_lane_crossers: int = 4
-    far_lane_delay_s: float = 2.4
+    far_lane_gap_frames: int = 2
     helpers_near_blockers: int = 3
+    warmup_frames: int = 15
     min_gap_m: float = 3.0
     antenna_height_above_roof_m: float = 0.1
 
@@ -81,14 +95,16 @@ class TrafficConfig:
             "num_timed_crossers",
             "num_far_lane_crossers",
             "helpers_near_blockers",
+            "far_lane_gap_frames",
+            "warmup_frames",
         ):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 0:
                 raise ValueError(f"traffic.{name} must be an int >= 0, got {value!r}")
         if self.crosser_interval_s <= 0:
             raise ValueError(f"traffic.crosser_interval_s must be > 0, got {self.crosser_interval_s}")
-        if self.far_lane_delay_s < 0:
-            raise ValueError(f"traffic.far_lane_delay_s must be >= 0, got {self.far_lane_delay_s}")
+        if self.far_lane_gap_frames < 1:
+            raise ValueError(f"traffic.far_lane_gap_frames must be >= 1, got {self.far_lane_gap_frames}")
         if self.min_gap_m <= 0:
             raise ValueError(f"traffic.min_gap_m must be > 0, got {self.min_gap_m}")
 
@@ -206,6 +222,8 @@ class Vehicle:
     s: float
     speed: float
     role: str  # ego, helper, background
+    anchor: int | None = None  # index of the vehicle it was placed behind or ahead of (same route and turns)
+    meets: int | None = None  # far-lane truck: index of the near-lane crosser whose clearing it follows
 
 
 @dataclass
@@ -260,7 +278,9 @@ def _link_crossings(cfg: TownConfig) -> tuple[float, float]:
     """Where the link crosses the RSU's arm for the ego waiting at the stop line: `(near_clear_r, far_reach_r)`,
     distances down the arm from the intersection's centre at which a near-lane vehicle's rear has left the link
     (the lane's far edge) and a far-lane vehicle's front first touches it (the lane's near edge)."""
-    ego_back = cfg.road_width_m / 2 + VEHICLE_SIZES["car"][0] / 2 + 0.5  # ego centre behind the centre line
+    ego_back = (
+        cfg.road_width_m / 2 + VEHICLE_SIZES["car"][0] / 2 + STOP_LINE_SETBACK_M
+    )  # ego centre behind the centre line
 
     def crossing(f: float) -> float:  # f: offset of a line parallel to the arm, towards the RSU's side
         u = (f + ego_back) / (cfg.rsu_corner_offset_m + ego_back)
@@ -291,7 +311,7 @@ def _add_crosser(
     s_abs = max(0.0, entry_s - half - 0.85 * desired * max(1.0, arrival_s))
     for _ in range(4):
         route = Route(town, start, heading, int(rng.integers(2**31)), back_m=back_m, straight_turns=1)
-        v = add(cls, "background", route, s_abs, desired)
+        v = add(cls, "background", route, s_abs, desired, inside_ok=True)
         if v is not None or s_abs <= 0:
             return v
         s_abs = max(0.0, s_abs - 8.0)
@@ -308,7 +328,14 @@ def spawn_vehicles(town: Town, config: TrafficConfig, rng: np.random.Generator) 
     back_m = 15.0  # every route starts 15 m before its first node's exit, so followers fit behind
     vehicles: list[Vehicle] = []
 
-    def add(cls: str, role: str, route: Route, s_abs: float, desired: float | None = None) -> Vehicle | None:
+    def add(
+        cls: str,
+        role: str,
+        route: Route,
+        s_abs: float,
+        desired: float | None = None,
+        inside_ok: bool = False,
+    ) -> Vehicle | None:
         low, high = VEHICLE_SPEEDS[cls]
         desired = float(rng.uniform(low, high)) if desired is None else desired
         v = Vehicle(
@@ -316,27 +343,42 @@ def spawn_vehicles(town: Town, config: TrafficConfig, rng: np.random.Generator) 
         )
         if s_abs < 0 or _overlaps(v, vehicles):
             return None
+        # Only the timed trucks may start inside an intersection: they take it first (tall, low ids), whereas
+        # any other vehicle there could meet one that holds it.
+        half = v.size[0] / 2
+        if not inside_ok and any(
+            s_in < s_abs + half and s_abs - half < s_out for _, s_in, s_out, _, _ in route.visits
+        ):
+            return None
         vehicles.append(v)
         return v
 
     def new_route(node: tuple[int, int], heading: int) -> Route:
         return Route(town, node, heading, int(rng.integers(2**31)), back_m=back_m)
 
+    reserved: set[tuple[tuple[int, int], int]] = set()  # edges kept free of random traffic
+
     def add_random(cls: str, role: str, tries: int = 30) -> Vehicle | None:
         for _ in range(tries):
             node, heading = _random_edge(rng, town)
-            # not right at the intersection's entry: a vehicle there could meet one spawned inside it
-            v = add(cls, role, new_route(node, heading), back_m + float(rng.uniform(0, edge_len - 6.0)))
+            if (node, heading) in reserved:
+                continue
+            # at least 12 m before the next intersection's entry: a vehicle closer could not stop at full
+            # braking for one spawned inside it (a timed truck)
+            v = add(cls, role, new_route(node, heading), back_m + float(rng.uniform(0, edge_len - 12.0)))
             if v is not None:
                 return v
         return None
 
-    def add_behind(leader: Vehicle, cls: str, role: str) -> Vehicle | None:
-        # Same route seed as the leader: the follower makes the same turns and stays behind it.
-        r = leader.route
-        gap = (leader.size[0] + VEHICLE_SIZES[cls][0]) / 2 + float(rng.uniform(4.0, 10.0))
+    def add_beside(anchor: Vehicle, cls: str, role: str, ahead: bool = False) -> Vehicle | None:
+        # Same route seed as the anchor: the new vehicle makes the same turns, behind it (or ahead of it).
+        r = anchor.route
+        gap = (anchor.size[0] + VEHICLE_SIZES[cls][0]) / 2 + float(rng.uniform(4.0, 10.0))
         route = Route(town, r.start_node, r.start_heading, r.seed, r.back_m, r.straight_turns_at_start)
-        return add(cls, role, route, leader.s - gap)
+        v = add(cls, role, route, anchor.s + gap if ahead else anchor.s - gap)
+        if v is not None:
+            v.anchor = anchor.vehicle_id
+        return v
 
     # Ego: on the approach the RSU was placed for (the RSU on the far side of the cross street, to its right).
     ci, cj = town.rsu_intersection
@@ -349,7 +391,7 @@ def spawn_vehicles(town: Town, config: TrafficConfig, rng: np.random.Generator) 
     blockers: list[Vehicle] = []
     # 1) a tall vehicle following the ego in its lane ("behind")
     if config.num_tall > 0:
-        v = add_behind(ego, str(rng.choice(TALL_CLASSES)), "background")
+        v = add_beside(ego, str(rng.choice(TALL_CLASSES)), "background")
         if v is not None:
             blockers.append(v)
     # 2) tall vehicles on the cross street of the ego's next intersection, driving into it from the ego's left
@@ -368,7 +410,8 @@ def spawn_vehicles(town: Town, config: TrafficConfig, rng: np.random.Generator) 
             near_crossers.append(v)
     blockers += near_crossers
     # 3) trucks from the ego's right in the far lane of the RSU's arm, each mirroring a near-lane crosser (same
-    #    speeds, start distance chosen) so that its front reaches the link just after that crosser's rear has
+    #    speeds, start distance estimated here for the ego at its stop line, then re-timed on the driven
+    #    episode by `simulate_traffic`) so that its front reaches the link just after that crosser's rear has
     #    cleared it: at that moment the near-lane vehicle still hides it from the ego.
     far_blockers: list[Vehicle] = []
     if near_crossers and _arm_exists(town, nxt, (heading + 1) % 4):
@@ -378,14 +421,17 @@ def spawn_vehicles(town: Town, config: TrafficConfig, rng: np.random.Generator) 
         for near in near_crossers[: config.num_far_lane_crossers]:
             # distance the near-lane crosser drives until its rear has cleared the link
             to_clear = entry_s + half_road + near_clear_r + near.size[0] / 2 - near.s
-            lag = near.desired_speed * float(rng.uniform(0.3, 0.7))
+            lag = near.desired_speed * config.far_lane_gap_frames * DT_S
             s_abs = entry_s - (far_reach_r - half_road) - far_half - to_clear - lag
             start = nxt[0] - _DIRECTIONS[(heading + 1) % 4][0], nxt[1] - _DIRECTIONS[(heading + 1) % 4][1]
+            # no random vehicle queues in this lane: one waiting at the intersection would sit on the link
+            reserved.add((start, (heading + 1) % 4))
             route = Route(
                 town, start, (heading + 1) % 4, int(rng.integers(2**31)), back_m=back_m, straight_turns=1
             )
-            v = add("truck", "background", route, s_abs, near.desired_speed)
+            v = add("truck", "background", route, s_abs, near.desired_speed, inside_ok=True)
             if v is not None:
+                v.meets = near.vehicle_id
                 far_blockers.append(v)
     blockers += far_blockers
     # 4) the rest anywhere
@@ -396,12 +442,15 @@ def spawn_vehicles(town: Town, config: TrafficConfig, rng: np.random.Generator) 
             break
         blockers.append(v)
 
-    # Helpers: some right behind a far-lane truck (the ego cannot see it when it blocks), the rest anywhere.
+    # Helpers: some right behind (or, where there is no room, ahead of) a far-lane truck: the ego cannot see
+    # it when it blocks, they do. The rest anywhere.
     followed = far_blockers + [b for b in blockers[::-1] if b not in far_blockers]
     for k in range(config.num_helpers):
         v = None
         if k < min(config.helpers_near_blockers, len(followed)):
-            v = add_behind(followed[k], "car", "helper")
+            v = add_beside(followed[k], "car", "helper")
+            if v is None and followed[k] in far_blockers:
+                v = add_beside(followed[k], "car", "helper", ahead=True)
         if v is None:
             v = add_random("car", "helper")
         if v is None:
@@ -493,27 +542,57 @@ def _intersection_limits(
                 if k in held or free:
                     held[k] = movement
                 else:
-                    limits[k] = distance - 0.5
+                    limits[k] = distance - STOP_LINE_SETBACK_M
             break  # only the next intersection matters
     return limits
 
 
-def simulate_traffic(
-    town: Town, config: TrafficConfig, num_frames: int, rng: np.random.Generator
-) -> TrafficFrames:
-    """Spawn the vehicles and drive them for `num_frames` frames at 10 Hz.
+def _link_hits(rsu: np.ndarray, antenna: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """Whether the RSU -> ego-antenna segment crosses each box (3-D slab test).
+
+    Args:
+        rsu: `[3]` RSU antenna position.
+        antenna: `[N, 3]` ego antenna positions.
+        boxes: `[N, 7]` one box per segment.
 
     Returns:
-        `TrafficFrames` with `[T, M, 7]` boxes; agent 0 is the ego, agents 1.. the helpers.
+        `[N]` bool.
     """
-    if not isinstance(num_frames, int) or num_frames < 1:
-        raise ValueError(f"num_frames must be an int >= 1, got {num_frames!r}")
-    vehicles = spawn_vehicles(town, config, rng)
+    cos_yaw, sin_yaw = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
+
+    def local(points: np.ndarray) -> np.ndarray:
+        d = points - boxes[:, :3]
+        return np.stack(
+            [d[:, 0] * cos_yaw + d[:, 1] * sin_yaw, -d[:, 0] * sin_yaw + d[:, 1] * cos_yaw, d[:, 2]], -1
+        )
+
+    start = local(np.broadcast_to(rsu, antenna.shape))
+    direction = local(antenna) - start
+    half = boxes[:, 3:6] / 2
+    flat = np.abs(direction) < 1e-12
+    safe = np.where(flat, 1.0, direction)
+    u0, u1 = (-half - start) / safe, (half - start) / safe
+    inside = np.abs(start) <= half
+    low = np.where(flat, np.where(inside, -np.inf, np.inf), np.minimum(u0, u1))
+    high = np.where(flat, np.where(inside, np.inf, -np.inf), np.maximum(u0, u1))
+    return np.maximum(low.max(axis=1), 0.0) <= np.minimum(high.min(axis=1), 1.0)
+
+
+def _drive(
+    vehicles: list[Vehicle], config: TrafficConfig, num_frames: int, start: list[tuple[float, float]]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Drive every vehicle from its start `(s, speed)` for `num_frames` frames.
+
+    Returns:
+        `boxes [T, M, 7]`, `speeds [T, M]` and arc lengths `s [T, M]`.
+    """
     count = len(vehicles)
     boxes = np.zeros((num_frames, count, 7), dtype=np.float32)
     speeds = np.zeros((num_frames, count), dtype=np.float32)
+    arc = np.zeros((num_frames, count))
     holders: dict[tuple[int, int], dict[int, tuple[int, int]]] = {}
-    for v in vehicles:
+    for v, (s, speed) in zip(vehicles, start, strict=True):
+        v.s, v.speed = s, speed
         v.route.ensure_length(v.s + 12.0 * DT_S * num_frames + 60.0)
     for t in range(num_frames):
         poses = [v.route.pose_at(v.s) for v in vehicles]
@@ -521,6 +600,7 @@ def simulate_traffic(
         for k, v in enumerate(vehicles):
             boxes[t, k] = [xy[k, 0], xy[k, 1], v.size[2] / 2, *v.size, float(poses[k][1])]
             speeds[t, k] = v.speed
+            arc[t, k] = v.s
         # Update speeds (simple gap keeping with bounded acceleration), then advance.
         limits = _intersection_limits(vehicles, holders)
         for k, v in enumerate(vehicles):
@@ -533,15 +613,115 @@ def simulate_traffic(
             v.speed = float(max(0.0, v.speed + accel * DT_S))
         for v in vehicles:
             v.s += v.speed * DT_S
-    agents = [0] + [k for k, v in enumerate(vehicles) if v.role == "helper"]
-    ego_antenna = np.stack(
+    return boxes, speeds, arc
+
+
+def _ego_antenna(boxes: np.ndarray, config: TrafficConfig) -> np.ndarray:
+    """`[T, 3]` the ego's antenna above its roof centre."""
+    return np.stack(
         [boxes[:, 0, 0], boxes[:, 0, 1], boxes[:, 0, 5] + config.antenna_height_above_roof_m], axis=-1
     ).astype(np.float64)
+
+
+def _retime_far_lane(
+    vehicles: list[Vehicle],
+    start: list[tuple[float, float]],
+    boxes: np.ndarray,
+    arc: np.ndarray,
+    rsu: np.ndarray,
+    config: TrafficConfig,
+) -> bool:
+    """Move each far-lane truck along its lane so that its front reaches the link `gap_frames` frames after its
+    near-lane crosser, as driven, has cleared it; the vehicles placed next to it in its lane move with it. `start` is updated
+    in place.
+
+    Returns:
+        Whether any start moved.
+    """
+    antenna = _ego_antenna(boxes, config)
+    num_frames = len(boxes)
+    moved = False
+    for far in vehicles:
+        if far.meets is None:
+            continue
+        on_link = _link_hits(rsu, antenna, boxes[:, far.meets].astype(np.float64))
+        first = np.flatnonzero(on_link)
+        if not len(first):
+            continue
+        after = np.flatnonzero(~on_link[first[0] :])
+        if not len(after):
+            continue  # the crosser is still on the link at the episode's end
+        # the truck stays just short of the link at `target` and is on it from the next frame
+        target = first[0] + int(after[0]) + config.far_lane_gap_frames - 1
+        if target >= num_frames:
+            continue
+        # arc length at which the truck's front would first touch the link as it stands at `target`
+        k = far.vehicle_id
+        probe = arc[target, k] + np.arange(-40.0, 40.0, 0.05)
+        probe = probe[probe >= 0]
+        xy, yaw = far.route.pose_at(probe)
+        candidate = np.zeros((len(probe), 7))
+        candidate[:, :2], candidate[:, 2], candidate[:, 3:6], candidate[:, 6] = (
+            xy,
+            far.size[2] / 2,
+            far.size,
+            yaw,
+        )
+        touching = np.flatnonzero(_link_hits(rsu, np.repeat(antenna[target][None], len(probe), 0), candidate))
+        if not len(touching):
+            continue
+        # half a frame's travel short of it: robust to the next drive's small differences
+        step = far.desired_speed * DT_S
+        shift = float(probe[touching[0]] - 0.5 * step - arc[target, k])
+        if abs(shift) < 0.25 * step:
+            continue
+        group = [k] + [v.vehicle_id for v in vehicles if v.anchor == k]
+        new_s = {j: start[j][0] + shift for j in group}
+        if min(new_s.values()) < 0:
+            continue
+        others = [v for v in vehicles if v.vehicle_id not in group]
+        saved = [(v.s, v.speed) for v in vehicles]
+        for v, (s, speed) in zip(vehicles, start, strict=True):
+            v.s, v.speed = s, speed
+        for j in group:
+            vehicles[j].s = new_s[j]
+        fits = not any(_overlaps(vehicles[j], others + [vehicles[i] for i in group if i != j]) for j in group)
+        for v, (s, speed) in zip(vehicles, saved, strict=True):
+            v.s, v.speed = s, speed
+        if fits:
+            for j in group:
+                start[j] = (new_s[j], start[j][1])
+            moved = True
+    return moved
+
+
+def simulate_traffic(
+    town: Town, config: TrafficConfig, num_frames: int, rng: np.random.Generator
+) -> TrafficFrames:
+    """Spawn the vehicles, drive them for `warmup_frames + num_frames` frames at 10 Hz, re-time the far-lane
+    trucks on the driven episode and drive it again (at most `RETIMING_PASSES` drives); the warm-up frames are
+    dropped.
+
+    Returns:
+        `TrafficFrames` with `[T, M, 7]` boxes; agent 0 is the ego, agents 1.. the helpers.
+    """
+    if not isinstance(num_frames, int) or num_frames < 1:
+        raise ValueError(f"num_frames must be an int >= 1, got {num_frames!r}")
+    vehicles = spawn_vehicles(town, config, rng)
+    start = [(v.s, v.speed) for v in vehicles]
+    driven = num_frames + config.warmup_frames
+    boxes, speeds, arc = _drive(vehicles, config, driven, start)
+    for _ in range(RETIMING_PASSES - 1):
+        if not _retime_far_lane(vehicles, start, boxes, arc, town.rsu_position, config):
+            break
+        boxes, speeds, arc = _drive(vehicles, config, driven, start)
+    boxes, speeds = boxes[config.warmup_frames :], speeds[config.warmup_frames :]
+    agents = [0] + [k for k, v in enumerate(vehicles) if v.role == "helper"]
     return TrafficFrames(
         boxes=boxes,
         speeds=speeds,
         vehicle_ids=np.array([v.vehicle_id for v in vehicles], dtype=np.int32),
         vehicle_classes=[v.vehicle_class for v in vehicles],
         agent_vehicle_index=np.array(agents, dtype=np.int32),
-        ego_antenna=ego_antenna,
+        ego_antenna=_ego_antenna(boxes, config),
     )
