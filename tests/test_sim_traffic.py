@@ -1,5 +1,6 @@
-"""Traffic scenarios of the `small` preset: no vehicles drive through each other, and the timed tall crossers
-cut the RSU-ego segment in almost every episode (checked on the geometry alone, without the ray tracer)."""
+"""Traffic scenarios of the `small` preset: no vehicles drive through each other, the timed tall crossers cut the
+RSU-ego segment in almost every episode, and the re-timed far-lane trucks cut it two frames after their near-lane
+crosser has cleared it (checked on the geometry alone, without the ray tracer)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ from sim_test_configs import segment_hits_box
 
 from bev_connector.sim.config import preset_config
 from bev_connector.sim.town import build_town
-from bev_connector.sim.traffic import TALL_CLASSES, simulate_traffic
+from bev_connector.sim.traffic import TALL_CLASSES, simulate_traffic, spawn_vehicles
 
 
 def _corners(box: np.ndarray) -> np.ndarray:
@@ -29,9 +30,17 @@ def _footprints_overlap(a: np.ndarray, b: np.ndarray) -> bool:
     return True
 
 
+def _on_link(town, traffic, boxes: np.ndarray, k: int) -> np.ndarray:
+    return np.array(
+        [segment_hits_box(town.rsu_position, traffic.ego_antenna[t], boxes[t, k]) for t in range(len(boxes))]
+    )
+
+
 def test_small_preset_traffic_has_no_overlaps_and_tall_vehicles_cut_the_link():
     config = preset_config("small")
+    gap = config.traffic.far_lane_gap_frames
     episodes_with_onsets = 0
+    pairs = met = 0
     for episode in range(8):
         town = build_town(config.town, config.rng(episode, "town"))
         traffic = simulate_traffic(town, config.traffic, 60, config.rng(episode, "traffic"))
@@ -47,6 +56,24 @@ def test_small_preset_traffic_has_no_overlaps_and_tall_vehicles_cut_the_link():
         ]
         # the link is cut at some frames and clear at others: blockage onsets
         episodes_with_onsets += any(cut) and not all(cut)
-    # measured over 40 episodes of 60 frames: 39 have onsets; the other starts with a far-lane truck already
-    # waiting at the intersection on the link
+        # the same seed spawns the same vehicles: which ones are far-lane trucks, and whose clearing they follow
+        for far in spawn_vehicles(town, config.traffic, config.rng(episode, "traffic")):
+            if far.meets is None:
+                continue
+            near_on = _on_link(town, traffic, boxes, far.meets)
+            first = np.flatnonzero(near_on)
+            cleared = np.flatnonzero(~near_on[first[0] :]) if len(first) else []
+            if not len(cleared) or first[0] + cleared[0] + gap >= len(boxes):
+                continue  # its crosser does not clear the link in time for it to follow within the episode
+            clear = first[0] + cleared[0]
+            pairs += 1
+            far_on = _on_link(town, traffic, boxes, far.vehicle_id)
+            met += (
+                not far_on[clear : clear + gap].any()
+                and far_on[clear + gap]
+                and not near_on[clear : clear + gap].any()
+            )
+    # measured over 40 episodes of 60 frames: 39 have onsets, and 22 of the 29 far-lane trucks whose crosser
+    # clears the link in time meet it exactly (the others could not be moved far enough); 4 of 4 in these 8
     assert episodes_with_onsets >= 7
+    assert pairs >= 3 and met >= pairs - 1
