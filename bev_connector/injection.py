@@ -55,12 +55,15 @@ class BevInjectedOutput(CausalLMOutputWithPast):
         labels (`[B, L_out]`): labels of the assembled sequence (`-100` on injected, instruction, prompt tokens).
         injected_mask (`[B, L_out]` bool): where the connector's tokens sit.
         connector_output (`BevConnectorOutput`): the connector's tokens before injection.
+        probe_logits (`[B]`): the label probe's logits on those tokens; only during joint training, where
+            `ConnectorTrainer` attaches a probe that runs inside the forward.
     """
 
     attention_mask: torch.LongTensor | None = None
     labels: torch.LongTensor | None = None
     injected_mask: torch.BoolTensor | None = None
     connector_output: BevConnectorOutput | None = None
+    probe_logits: torch.FloatTensor | None = None
 
 
 _CAUSAL_LM_FIELDS = {f.name for f in dataclasses.fields(CausalLMOutputWithPast)}

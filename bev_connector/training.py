@@ -39,6 +39,36 @@ from .data.collator import IGNORE_INDEX, METADATA_KEYS
 from .modeling_bev_connector import BevInjectionConnector
 
 PROBE_STATE_FILE = "label_probe.pt"  # the joint probe's weights, in training checkpoints only
+PROBE_TASK_KWARG = "probe_task_index"  # forward argument that makes an attached probe run (joint training)
+
+
+def _attach_label_probe(model: nn.Module, probe: LabelProbe) -> list[Any]:
+    """Make `probe` a submodule of `model` that runs inside `model.forward`.
+
+    Called with `probe_task_index=[B]`, the model's output gains `probe_logits [B]` =
+    `probe(outputs.connector_output, probe_task_index)`. Inside the forward, DDP sees the probe's parameters used;
+    called after it, their gradients would reach parameters DDP had already marked unused ("marked ready twice").
+
+    Returns:
+        The hook handles (`detach_label_probe` removes them).
+    """
+    model.label_probe = probe
+    pending: list[torch.Tensor | None] = [None]
+
+    def take_task_index(module: nn.Module, args: tuple, kwargs: dict) -> tuple[tuple, dict]:
+        pending[0] = kwargs.pop(PROBE_TASK_KWARG, None)
+        return args, kwargs
+
+    def add_probe_logits(module: nn.Module, args: tuple, kwargs: dict, output: Any) -> Any:
+        task_index, pending[0] = pending[0], None
+        if task_index is not None:
+            output["probe_logits"] = module.label_probe(output.connector_output, task_index)
+        return output
+
+    return [
+        model.register_forward_pre_hook(take_task_index, with_kwargs=True),
+        model.register_forward_hook(add_probe_logits, with_kwargs=True),
+    ]
 
 
 def find_connector(model: nn.Module) -> tuple[BevInjectionConnector, str]:
@@ -202,13 +232,16 @@ class ConnectorTrainer(Trainer):
         **kwargs: Any,
     ) -> None:
         training_args = kwargs.get("args", args[1] if len(args) > 1 else None)
-        self.probe_loss_weight = float(getattr(training_args, "probe_loss_weight", 0.0))  # >= 0: checked there
+        self.probe_loss_weight = float(
+            getattr(training_args, "probe_loss_weight", 0.0)
+        )  # >= 0: checked there
         if self.probe_loss_weight > 0 and label_probe is None:
             raise ValueError("probe_loss_weight > 0 needs a label_probe (bev_connector.alignment.LabelProbe)")
         model = kwargs.get("model", args[0] if args else None)
+        self._probe_hooks: list[Any] = []
         if self.probe_loss_weight > 0 and model is not None:
             # A submodule of the model, so the Trainer's optimizer, device placement and DDP cover it.
-            model.label_probe = label_probe
+            self._probe_hooks = _attach_label_probe(model, label_probe)
         super().__init__(*args, **kwargs)
         self.candidate_token_ids = candidate_token_ids
         self.verdict_loss_weight = float(getattr(self.args, "verdict_loss_weight", 1.0))
@@ -245,23 +278,28 @@ class ConnectorTrainer(Trainer):
             return super().compute_loss(
                 model, inputs, return_outputs=return_outputs, num_items_in_batch=num_items_in_batch
             )
+        if self.probe_loss_weight > 0:
+            inputs[PROBE_TASK_KWARG] = meta["task_index"]
         outputs = model(**inputs)
         if self.verdict_loss_weight != 1.0:
             loss = verdict_weighted_loss(outputs.logits, outputs.labels, self.verdict_loss_weight)
         else:
             loss = outputs.loss
         if self.probe_loss_weight > 0:
-            logits = self._probe(model)(outputs.connector_output, meta["task_index"])
+            logits = outputs["probe_logits"]
             probe_loss = nn.functional.binary_cross_entropy_with_logits(
                 logits, meta["class_label"].to(logits).float()
             )
             loss = loss + self.probe_loss_weight * probe_loss
         return (loss, outputs) if return_outputs else loss
 
-    @staticmethod
-    def _probe(model: nn.Module) -> LabelProbe:
-        """The joint probe of a (possibly DDP-wrapped) model, a submodule so that DDP reduces its gradients."""
-        return getattr(model, "module", model).label_probe
+    def detach_label_probe(self) -> None:
+        """Remove the joint probe from the model (the model is then the backbone + connector again)."""
+        for handle in self._probe_hooks:
+            handle.remove()
+        self._probe_hooks = []
+        if hasattr(self.model, "label_probe"):
+            del self.model.label_probe
 
     def floating_point_ops(self, inputs: dict[str, Any]) -> int:
         """Rough training FLOPs of a batch, `6 * tokens * parameters` (the Trainer's estimate, all parameters)."""
@@ -277,6 +315,8 @@ class ConnectorTrainer(Trainer):
     ) -> tuple[torch.Tensor | None, torch.Tensor | None, torch.Tensor | None]:
         inputs = self._prepare_inputs(inputs)
         meta = {k: inputs.pop(k) for k in METADATA_KEYS if k in inputs}
+        if self.probe_loss_weight > 0 and "task_index" in meta:
+            inputs[PROBE_TASK_KWARG] = meta["task_index"]
         with torch.no_grad(), self.compute_loss_context_manager():
             outputs = model(**inputs)
         loss = outputs.loss.detach().mean()
@@ -285,8 +325,7 @@ class ConnectorTrainer(Trainer):
         candidates = self.candidate_token_ids.to(meta["task_index"].device)[meta["task_index"]]
         scores = first_token_class_scores(outputs.logits, inputs["labels"], candidates)
         if self.probe_loss_weight > 0:
-            with torch.no_grad():
-                probe_logit = self._probe(model)(outputs.connector_output, meta["task_index"])
+            probe_logit = outputs["probe_logits"]
             scores = torch.cat([scores, probe_logit.to(scores).unsqueeze(1)], dim=1)  # [B, 3]
         return loss, scores, torch.stack([meta["task_index"], meta["class_label"]], dim=-1)
 
@@ -317,7 +356,7 @@ class ConnectorTrainer(Trainer):
         training it also writes the probe: this runs for training checkpoints only, never for the connector folder.
         """
         if self.probe_loss_weight > 0 and self.args.should_save:
-            probe = self._probe(self.accelerator.unwrap_model(self.model))
+            probe = self.accelerator.unwrap_model(self.model).label_probe
             torch.save(probe.state_dict(), os.path.join(output_dir, PROBE_STATE_FILE))
         save_checkpoint = getattr(self.model_wrapped, "save_checkpoint", None)
         if self.is_deepspeed_enabled and save_checkpoint is not None:
@@ -345,4 +384,4 @@ class ConnectorTrainer(Trainer):
         probe_file = os.path.join(folder, PROBE_STATE_FILE)
         if self.probe_loss_weight > 0 and os.path.isfile(probe_file):
             state = torch.load(probe_file, map_location="cpu", weights_only=True)
-            self._probe(unwrapped).load_state_dict(state)
+            unwrapped.label_probe.load_state_dict(state)

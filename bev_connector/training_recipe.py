@@ -208,7 +208,9 @@ def run_training(
         torch.manual_seed(training_args.seed)
         probe = LabelProbe(config, len(TASKS))  # trained by stage 1 (if any), then jointly with the LM loss
     alignment = None
-    alignment_steps = int(getattr(training_args, "alignment_steps", 0))  # ConnectorTrainingArguments checks it
+    alignment_steps = int(
+        getattr(training_args, "alignment_steps", 0)
+    )  # ConnectorTrainingArguments checks it
     if alignment_steps and resume is None:
         # Every process aligns with the same seed and data order; DDP then starts from rank 0's weights.
         alignment = align_connector(
@@ -237,8 +239,7 @@ def run_training(
         metrics[data_args.test_split] = _split_metrics(
             trainer.evaluate(datasets["test"], metric_key_prefix="test"), "test"
         )
-    if probe is not None:
-        del model.label_probe  # the returned model is the backbone + connector, as without joint training
+    trainer.detach_label_probe()  # the returned model is the backbone + connector, as without joint training
     num_trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
     result = TrainingResult(
         output_dir=str(training_args.output_dir),

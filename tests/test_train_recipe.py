@@ -22,7 +22,7 @@ from bev_connector import attach
 from bev_connector.backbone_loading import load_backbone
 from bev_connector.data.dataset import load_samples
 from bev_connector.recipe_args import parse_recipe_args
-from bev_connector.training import load_connector_weights
+from bev_connector.training import PROBE_STATE_FILE, load_connector_weights
 from bev_connector.training_recipe import run_training
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -146,6 +146,28 @@ def test_two_cpu_processes(smoke, tmp_path):
     assert first["epoch"] == pytest.approx(1 / math.ceil(num_samples / 8))
     assert math.ceil(num_samples / 8) != math.ceil(num_samples / 4)
     assert set(load_file(out / "model.safetensors")) and (out / "README.md").is_file()
+
+
+def test_joint_training_in_two_cpu_processes(smoke, tmp_path):
+    """The joint probe is a submodule of the DDP-wrapped model: it trains, is checkpointed once and is evaluated."""
+    out = tmp_path / "ddp_joint"
+    command = [
+        sys.executable, "-m", "accelerate.commands.launch", "--config_file",
+        str(ROOT / "recipes" / "accelerate" / "cpu_ddp.yaml"), "--main_process_port", str(_free_port()),
+        str(ROOT / "recipes" / "train.py"),
+        "--config", TINY, "--dataset_dir", str(smoke), "--cache_name", CACHE_NAME, "--eval_split", "train",
+        "--output_dir", str(out), "--max_steps", "3", "--probe_loss_weight", "1",
+    ]  # fmt: skip
+    done = subprocess.run(command, env={**os.environ, "OMP_NUM_THREADS": "1"}, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-4000:]
+    probe = torch.load(out / "checkpoint-3" / PROBE_STATE_FILE)
+    assert probe and all(torch.isfinite(value).all() for value in probe.values())
+    state = json.loads((out / "checkpoint-3" / "trainer_state.json").read_text())
+    evaluation = next(e for e in state["log_history"] if "eval_loss" in e)
+    assert any(key.startswith("eval_probe_accuracy_") for key in evaluation)
+    assert PROBE_STATE_FILE not in {
+        p.name for p in out.iterdir()
+    }  # the connector folder holds the connector only
 
 
 def test_bad_inputs_get_clear_errors(trained, smoke, tmp_path):
