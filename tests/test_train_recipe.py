@@ -126,17 +126,23 @@ def _free_port() -> int:
         return probe.getsockname()[1]
 
 
-def test_two_cpu_processes(smoke, tmp_path):
-    out = tmp_path / "ddp"
+def _train_in_two_processes(smoke: Path, out: Path, *flags: str) -> subprocess.CompletedProcess:
+    """The tiny recipe, 3 steps, under `accelerate launch` with the 2-process CPU DDP config."""
     command = [
         sys.executable, "-m", "accelerate.commands.launch", "--config_file",
         str(ROOT / "recipes" / "accelerate" / "cpu_ddp.yaml"), "--main_process_port", str(_free_port()),
         str(ROOT / "recipes" / "train.py"),
         "--config", TINY, "--dataset_dir", str(smoke), "--cache_name", CACHE_NAME, "--eval_split", "train",
-        "--output_dir", str(out), "--max_steps", "3",
+        "--output_dir", str(out), "--max_steps", "3", *flags,
     ]  # fmt: skip
     done = subprocess.run(command, env={**os.environ, "OMP_NUM_THREADS": "1"}, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr[-4000:]
+    return done
+
+
+def test_two_cpu_processes(smoke, tmp_path):
+    out = tmp_path / "ddp"
+    done = _train_in_two_processes(smoke, out)
     assert done.stdout.count('"output_dir"') == 1  # one summary, from the main process
     state = json.loads((out / "checkpoint-3" / "trainer_state.json").read_text())
     first = next(e for e in state["log_history"] if e.get("step") == 1)
@@ -151,15 +157,7 @@ def test_two_cpu_processes(smoke, tmp_path):
 def test_joint_training_in_two_cpu_processes(smoke, tmp_path):
     """The joint probe is a submodule of the DDP-wrapped model: it trains, is checkpointed once and is evaluated."""
     out = tmp_path / "ddp_joint"
-    command = [
-        sys.executable, "-m", "accelerate.commands.launch", "--config_file",
-        str(ROOT / "recipes" / "accelerate" / "cpu_ddp.yaml"), "--main_process_port", str(_free_port()),
-        str(ROOT / "recipes" / "train.py"),
-        "--config", TINY, "--dataset_dir", str(smoke), "--cache_name", CACHE_NAME, "--eval_split", "train",
-        "--output_dir", str(out), "--max_steps", "3", "--probe_loss_weight", "1",
-    ]  # fmt: skip
-    done = subprocess.run(command, env={**os.environ, "OMP_NUM_THREADS": "1"}, capture_output=True, text=True)
-    assert done.returncode == 0, done.stderr[-4000:]
+    _train_in_two_processes(smoke, out, "--probe_loss_weight", "1")
     probe = torch.load(out / "checkpoint-3" / PROBE_STATE_FILE)
     assert probe and all(torch.isfinite(value).all() for value in probe.values())
     state = json.loads((out / "checkpoint-3" / "trainer_state.json").read_text())

@@ -631,9 +631,9 @@ def _retime_far_lane(
     rsu: np.ndarray,
     config: TrafficConfig,
 ) -> bool:
-    """Move each far-lane truck along its lane so that its front reaches the link `gap_frames` frames after its
-    near-lane crosser, as driven, has cleared it; the vehicles placed next to it in its lane move with it. `start` is updated
-    in place.
+    """Move each far-lane truck along its lane so that its front reaches the link `far_lane_gap_frames` frames
+    after its near-lane crosser, as driven, has cleared it; the vehicles placed next to it in its lane move with
+    it. `start` is updated in place; the vehicles' own states are left at `start` (`_drive` resets them anyway).
 
     Returns:
         Whether any start moved.
@@ -660,12 +660,8 @@ def _retime_far_lane(
         probe = arc[target, k] + np.arange(-40.0, 40.0, 0.05)
         probe = probe[probe >= 0]
         xy, yaw = far.route.pose_at(probe)
-        candidate = np.zeros((len(probe), 7))
-        candidate[:, :2], candidate[:, 2], candidate[:, 3:6], candidate[:, 6] = (
-            xy,
-            far.size[2] / 2,
-            far.size,
-            yaw,
+        candidate = np.column_stack(
+            [xy, np.full(len(probe), far.size[2] / 2), np.tile(far.size, (len(probe), 1)), yaw]
         )
         touching = np.flatnonzero(_link_hits(rsu, np.repeat(antenna[target][None], len(probe), 0), candidate))
         if not len(touching):
@@ -679,16 +675,10 @@ def _retime_far_lane(
         new_s = {j: start[j][0] + shift for j in group}
         if min(new_s.values()) < 0:
             continue
-        others = [v for v in vehicles if v.vehicle_id not in group]
-        saved = [(v.s, v.speed) for v in vehicles]
+        # the overlap test reads positions from the vehicles: put everyone at its start, the group at its new one
         for v, (s, speed) in zip(vehicles, start, strict=True):
-            v.s, v.speed = s, speed
-        for j in group:
-            vehicles[j].s = new_s[j]
-        fits = not any(_overlaps(vehicles[j], others + [vehicles[i] for i in group if i != j]) for j in group)
-        for v, (s, speed) in zip(vehicles, saved, strict=True):
-            v.s, v.speed = s, speed
-        if fits:
+            v.s, v.speed = new_s.get(v.vehicle_id, s), speed
+        if not any(_overlaps(vehicles[j], [v for v in vehicles if v.vehicle_id != j]) for j in group):
             for j in group:
                 start[j] = (new_s[j], start[j][1])
             moved = True
