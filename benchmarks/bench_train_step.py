@@ -11,7 +11,10 @@ One step is cut where the connector hands its tokens to the LLM:
   3. LLM backward: `loss.backward()` down to that leaf (no parameter gradients: the backbone is frozen),
   4. connector backward: the leaf's gradient pushed through the connector,
   5. optimizer: AdamW step over the connector's parameters.
-It also times the fused step (`model(**batch).loss.backward()` + step, what the Trainer runs) to check the sum.
+The LLM's vocabulary projection runs on the answer span only (`logits_to_keep`, as `BevInjectedModel.forward`
+does with labels). It also times the fused step (`model(**batch).loss.backward()` + step, what the Trainer runs)
+to check the sum, and the same step with the projection on every position (`logits_to_keep=0`, the backbone's
+default) as the baseline of that cut.
 Timings are medians over `--steps` after `--warmup` steps. Prints a JSON summary.
 """
 
@@ -32,6 +35,7 @@ from bev_connector import attach  # noqa: E402
 from bev_connector.backbone_loading import load_backbone  # noqa: E402
 from bev_connector.data.collator import METADATA_KEYS, BevDataCollator  # noqa: E402
 from bev_connector.data.templates import answer_for, instruction_for  # noqa: E402
+from bev_connector.injection import logits_span  # noqa: E402
 from bev_connector.prompting import IGNORE_INDEX, encode_examples  # noqa: E402
 
 CONNECTOR = dict(num_frames=3, num_query_tokens=8, ego_token_grid=2, qformer_hidden_size=128,
@@ -136,6 +140,7 @@ def main() -> None:
     split: dict[str, list[float]] = {k: [] for k in ("connector_forward", "llm_forward", "llm_backward",
                                                      "connector_backward", "optimizer_step", "split_total")}  # fmt: skip
     fused: list[float] = []
+    fused_full: list[float] = []
     clock = time.perf_counter
     for step in range(args.warmup + args.steps):
         optimizer.zero_grad(set_to_none=True)
@@ -146,9 +151,10 @@ def main() -> None:
         )  # fmt: skip
         t1 = clock()
         leaf = assembled.inputs_embeds.detach().requires_grad_(True)
+        keep = logits_span(assembled.labels)  # the LM head on the answer span, as the wrapper's forward does
         out = model.backbone(
             inputs_embeds=leaf, attention_mask=assembled.attention_mask, position_ids=assembled.position_ids,
-            labels=assembled.labels,
+            labels=assembled.labels[:, -keep:], logits_to_keep=keep,
         )  # fmt: skip
         t2 = clock()
         out.loss.backward()
@@ -161,10 +167,15 @@ def main() -> None:
         model(**batch).loss.backward()
         optimizer.step()
         t6 = clock()
+        optimizer.zero_grad(set_to_none=True)
+        model(**batch, logits_to_keep=0).loss.backward()  # the LM head on every position
+        optimizer.step()
+        t7 = clock()
         if step >= args.warmup:
             for key, value in zip(split, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t5 - t0), strict=True):
                 split[key].append(value)
             fused.append(t6 - t5)
+            fused_full.append(t7 - t6)
     frozen = [p for p in model.backbone.parameters()]
     summary = {
         "backbone": args.backbone,
@@ -183,6 +194,9 @@ def main() -> None:
         "median_seconds": {k: round(statistics.median(v), 4) for k, v in split.items()},
         "median_fused_step_seconds": round(statistics.median(fused), 4),
         "samples_per_second_fused": round(len(items) / statistics.median(fused), 2),
+        "logits_positions": keep,
+        "median_fused_full_logits_step_seconds": round(statistics.median(fused_full), 4),
+        "full_logits_over_answer_span_time": round(statistics.median(fused_full) / statistics.median(fused), 3),
         "steps_timed": args.steps,
     }
     print(json.dumps(summary, indent=2))

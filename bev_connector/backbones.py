@@ -14,6 +14,7 @@ attribute paths:
 
 from __future__ import annotations
 
+import inspect
 from typing import Any
 
 import torch
@@ -51,6 +52,11 @@ def check_backbone(model: Any) -> PreTrainedModel:
     if base.get_input_embeddings() is None:
         raise ValueError(f"attach(model=...): {type(base).__name__} exposes no input embedding table")
     return base
+
+
+def takes_logits_to_keep(model: nn.Module) -> bool:
+    """Whether the backbone's forward accepts `logits_to_keep` (the LM head on the last positions only)."""
+    return "logits_to_keep" in inspect.signature(base_model_of(model).forward).parameters
 
 
 def text_config_of(model: nn.Module) -> Any:

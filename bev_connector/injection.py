@@ -33,7 +33,7 @@ from . import backbones
 from .configuration_bev_connector import BevConnectorConfig
 from .modeling_bev_connector import BevConnectorOutput, BevInjectionConnector
 from .prompting import PLACEHOLDER_TOKEN, add_placeholder_token
-from .sequence_assembly import AssembledInputs, assemble_inputs, select_instruction
+from .sequence_assembly import IGNORE_INDEX, AssembledInputs, assemble_inputs, select_instruction
 
 ADAPTER_SUBFOLDER = "adapter"  # where a LoRA adapter of the backbone is saved, beside the connector
 # What a saved connector folder holds (the files fetched for a Hub id): never a backbone weight.
@@ -50,9 +50,14 @@ CONNECTOR_FILES = (
 class BevInjectedOutput(CausalLMOutputWithPast):
     """`CausalLMOutputWithPast` of the backbone over the assembled sequence (`L_out` positions), plus:
 
+    When labels are given, `logits` cover only the last `K` positions of the assembled sequence (`[B, K, V]`):
+    from the one before the first labelled token to the end (see `BevInjectedModel.forward`); `labels` is cut to
+    the same `K`, so `logits[:, i]` predicts `labels[:, i + 1]` either way.
+
     Args:
         attention_mask (`[B, L_out]`): attention mask of the assembled sequence.
-        labels (`[B, L_out]`): labels of the assembled sequence (`-100` on injected, instruction, prompt tokens).
+        labels (`[B, L_out]`, or `[B, K]` aligned with `logits`): labels of the assembled sequence (`-100` on
+            injected, instruction, prompt tokens).
         injected_mask (`[B, L_out]` bool): where the connector's tokens sit.
         connector_output (`BevConnectorOutput`): the connector's tokens before injection.
         probe_logits (`[B]`): the label probe's logits on those tokens; only during joint training, where
@@ -67,6 +72,15 @@ class BevInjectedOutput(CausalLMOutputWithPast):
 
 
 _CAUSAL_LM_FIELDS = {f.name for f in dataclasses.fields(CausalLMOutputWithPast)}
+
+
+def logits_span(labels: torch.Tensor) -> int:
+    """How many trailing positions of `labels` `[B, L]` the logits must cover for the loss: from the position
+    before the earliest labelled token of any row to the end (`L` when nothing is labelled)."""
+    labelled = (labels != IGNORE_INDEX).any(dim=0).nonzero()
+    if labelled.numel() == 0:
+        return labels.shape[1]
+    return labels.shape[1] - max(int(labelled[0, 0]) - 1, 0)
 
 
 class BevInjectedModel(nn.Module):
@@ -100,6 +114,7 @@ class BevInjectedModel(nn.Module):
         self.backbone = backbone
         self.connector = connector
         self._activation_checkpointing = False
+        self._takes_logits_to_keep = backbones.takes_logits_to_keep(backbone)
         if not backbones.is_peft_model(backbone):
             backbones.freeze(backbone)
         backbone.eval()
@@ -390,11 +405,18 @@ class BevInjectedModel(nn.Module):
             token_aligned,
             rsu_position=rsu_position,
         )
+        labels = assembled.labels
+        if labels is not None and "logits_to_keep" not in backbone_kwargs and self._takes_logits_to_keep:
+            # Answers sit at the end of every row, so the vocabulary projection (a fifth of SmolLM2's FLOPs)
+            # and its backward run on the answer span only; the loss is unchanged.
+            keep = logits_span(labels)
+            backbone_kwargs["logits_to_keep"] = keep
+            labels = labels[:, -keep:]
         outputs = self.backbone(
             inputs_embeds=assembled.inputs_embeds,
             attention_mask=assembled.attention_mask,
             position_ids=assembled.position_ids,
-            labels=assembled.labels,
+            labels=labels,
             **assembled.token_aligned,
             **backbone_kwargs,
         )
@@ -403,7 +425,7 @@ class BevInjectedModel(nn.Module):
         return BevInjectedOutput(
             **shared,
             attention_mask=assembled.attention_mask,
-            labels=assembled.labels,
+            labels=labels,
             injected_mask=assembled.injected_mask,
             connector_output=connector_output,
         )

@@ -323,7 +323,7 @@ class ConnectorTrainer(Trainer):
         if prediction_loss_only or self.candidate_token_ids is None or "task_index" not in meta:
             return loss, None, None
         candidates = self.candidate_token_ids.to(meta["task_index"].device)[meta["task_index"]]
-        scores = first_token_class_scores(outputs.logits, inputs["labels"], candidates)
+        scores = first_token_class_scores(outputs.logits, outputs.labels, candidates)
         if self.probe_loss_weight > 0:
             probe_logit = outputs["probe_logits"]
             scores = torch.cat([scores, probe_logit.to(scores).unsqueeze(1)], dim=1)  # [B, 3]

@@ -113,15 +113,39 @@ def test_padding_leaves_every_rows_logits_unchanged(family_model, layout):
             ids["input_ids"],
             ids["attention_mask"],
         )
-    with torch.no_grad():
-        together = model(**batch, **bev)
+    with torch.no_grad():  # logits_to_keep=0: logits over the whole sequence, not only the answer span
+        together = model(**batch, **bev, logits_to_keep=0)
         for row in range(2):
             alone_batch = encode(model, tokenizer, layout, [ANSWERS[row]], [INSTRUCTIONS[row]])
-            alone = model(**alone_batch, **{k: v[row : row + 1] for k, v in bev.items()})
+            alone = model(**alone_batch, **{k: v[row : row + 1] for k, v in bev.items()}, logits_to_keep=0)
             kept = together.attention_mask[row].bool()
             assert kept.sum() == alone.logits.shape[1]
             torch.testing.assert_close(together.logits[row, kept], alone.logits[0], rtol=1e-4, atol=1e-5)
         assert torch.isfinite(together.loss)
+
+
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_logits_on_the_answer_span_give_the_full_sequences_loss(family_model, layout):
+    """With labels, the LM head runs on the answer span only: same loss, same logits there, same gradients."""
+    _, model, tokenizer = family_model
+    bev = bev_batch(model.config)
+    batch = encode(model, tokenizer, layout)
+    cut = model(**batch, **bev)
+    full = model(**batch, **bev, logits_to_keep=0)
+    keep = cut.logits.shape[1]
+    first_target = int((full.labels != -100).any(dim=0).nonzero()[0, 0])
+    assert keep == full.logits.shape[1] - first_target + 1 < full.logits.shape[1]
+    assert torch.equal(cut.labels, full.labels[:, -keep:])
+    torch.testing.assert_close(cut.logits, full.logits[:, -keep:], rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(cut.loss, full.loss, rtol=1e-5, atol=1e-6)
+    grads = []
+    for out in (cut, full):
+        model.zero_grad()
+        out.loss.backward()
+        grads.append([p.grad.clone() for p in model.connector.parameters() if p.grad is not None])
+    assert len(grads[0]) == len(grads[1]) > 0
+    for a, b in zip(*grads, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
 
 
 @pytest.mark.parametrize("layout", LAYOUTS)
