@@ -152,6 +152,10 @@ PRESETS: dict[str, ExperimentPreset] = {
             "load_best_model_at_end": False,
             "logging_steps": 1,
             "learning_rate": 1e-3,
+            # the `small` preset's training path: alignment, joint probe loss, weighted verdict
+            "alignment_steps": 2,
+            "probe_loss_weight": 1.0,
+            "verdict_loss_weight": 10.0,
         },
         connector={
             "num_query_tokens": 4,
@@ -193,7 +197,12 @@ PRESETS: dict[str, ExperimentPreset] = {
         recipe_config="recipes/configs/smollm2.yaml",
         # a CPU budget: 160 optimizer steps of batch 8 per connector (about one epoch; the recipe's SmolLM2 config
         # takes 300), so the learning rate is 1e-3 instead of 1e-4 (40 steps at 5e-4 left every answer "Yes" on
-        # the validation split); checkpoint chosen on the validation loss
+        # the validation split); checkpoint chosen on the validation loss. With the LM loss alone those steps
+        # went to the reasons' wording and the verdicts stayed near the prior (LoS 0.40 on validation), so the
+        # connector is first aligned to the labels without the LLM (200 steps at about 1 s), the label probe's
+        # loss stays on, and the verdict token weighs 10 answer tokens: on the whole validation split LoS 0.88
+        # (majority 0.51) and availability 0.81 (0.66), blockage still 0.26 (0.79)
+        # (results/small/recipe_check/README.md)
         training={
             "max_steps": 160,
             "learning_rate": 1e-3,
@@ -202,6 +211,9 @@ PRESETS: dict[str, ExperimentPreset] = {
             "save_steps": 40,
             "max_eval_samples": 96,
             "logging_steps": 10,
+            "alignment_steps": 200,
+            "probe_loss_weight": 1.0,
+            "verdict_loss_weight": 10.0,
         },
         encoder_config="recipes/configs/encoder_small.yaml",
         encoder={"num_train_epochs": 1, "frame_stride": 3},
