@@ -18,6 +18,7 @@ recipe's supervision is used.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -27,10 +28,13 @@ import torch
 from torch import nn
 from torch.utils.data import DataLoader, Dataset
 from tqdm.auto import tqdm
+from transformers import get_constant_schedule, get_cosine_schedule_with_warmup
 
 from .configuration_bev_connector import BevConnectorConfig
 from .data.collator import METADATA_KEYS
 from .modeling_bev_connector import BevConnectorOutput
+
+ALIGNMENT_SCHEDULES = ("cosine", "constant")
 
 
 class LabelProbe(nn.Module):
@@ -120,8 +124,9 @@ def align_connector(
     eval_dataset: Dataset | None = None,
     log_every: int = 50,
     probe: LabelProbe | None = None,
+    schedule: str = "cosine",
 ) -> AlignmentResult:
-    """Train `model.connector` with a `LabelProbe` for `steps` AdamW steps (constant rate); the LLM is not run.
+    """Train `model.connector` with a `LabelProbe` for `steps` AdamW steps; the LLM is not run.
 
     Args:
         model: a `BevInjectedModel`; only its connector's trainable parameters change.
@@ -134,7 +139,11 @@ def align_connector(
         log_every: steps per entry of `loss_history`.
         probe: the `LabelProbe` to train; a new one (seeded) when None. Pass one to keep it afterwards, e.g. for
             joint training (`ConnectorTrainer(label_probe=...)`).
+        schedule: `"cosine"` (linear warm-up over 5 % of the steps, then cosine decay to 0, so the connector
+            ends at rest rather than at one noisy step of a constant rate) or `"constant"`.
     """
+    if schedule not in ALIGNMENT_SCHEDULES:
+        raise ValueError(f"alignment schedule must be one of {ALIGNMENT_SCHEDULES}, got {schedule!r}")
     if steps <= 0:
         raise ValueError(f"alignment steps must be > 0, got {steps}")
     if len(train_dataset) == 0:
@@ -147,6 +156,10 @@ def align_connector(
     probe.to(connector.device)
     parameters = [p for p in connector.parameters() if p.requires_grad] + list(probe.parameters())
     optimizer = torch.optim.AdamW(parameters, lr=learning_rate, weight_decay=weight_decay)
+    if schedule == "cosine":
+        scheduler = get_cosine_schedule_with_warmup(optimizer, math.ceil(0.05 * steps), steps)
+    else:
+        scheduler = get_constant_schedule(optimizer)
     loader = DataLoader(train_dataset, batch_size=batch_size, shuffle=True, collate_fn=collator,
                         generator=torch.Generator().manual_seed(seed), drop_last=len(train_dataset) > batch_size)  # fmt: skip
     was_training = connector.training
@@ -166,6 +179,7 @@ def align_connector(
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
+            scheduler.step()
             result.steps += 1
             running, count = running + loss.item(), count + 1
             progress.update(1)

@@ -7,6 +7,7 @@ from typing import Any
 from transformers import PretrainedConfig
 
 TEMPORAL_WINDOWS = ("causal", "symmetric")
+HELPER_FUSIONS = ("concat", "max")
 MODALITIES = ("camera+lidar", "camera", "lidar")
 
 
@@ -78,6 +79,12 @@ class BevConnectorConfig(PretrainedConfig):
             frames (the paper's "w/o multi-agent warp" ablation).
         use_helpers (`bool`, defaults to `True`):
             Use helper agents at all. Off: the ego-only baseline.
+        helper_fusion (`str`, defaults to `"concat"`):
+            How the warped helper maps enter the aggregator. `"concat"`: every helper slot brings its map and
+            valid mask as its own channels (the paper's concat + Conv3x3; the aggregator's weights differ per
+            slot). `"max"`: the element-wise maximum over the helpers that are present and cover the cell
+            (F-Cooper's maxout fusion) plus one channel counting them: the same weights serve any number and
+            order of helpers, and the aggregator has `C + 1` helper channels whatever `max_agents` is.
         use_qformer (`bool`, defaults to `True`):
             Instruction-aware Q-Former. Off: the aggregated map is pooled to `num_query_tokens` cells and
             projected (the paper's "w/o Q-Former" ablation); the instruction does not shape the BEV tokens.
@@ -127,6 +134,7 @@ class BevConnectorConfig(PretrainedConfig):
         use_temporal_fusion: bool = True,
         use_multi_agent_warp: bool = True,
         use_helpers: bool = True,
+        helper_fusion: str = "concat",
         use_qformer: bool = True,
         use_ego_cross_attention: bool = True,
         use_link_geometry: bool = False,
@@ -160,6 +168,7 @@ class BevConnectorConfig(PretrainedConfig):
         self.use_temporal_fusion = use_temporal_fusion
         self.use_multi_agent_warp = use_multi_agent_warp
         self.use_helpers = use_helpers
+        self.helper_fusion = helper_fusion
         self.use_qformer = use_qformer
         self.use_ego_cross_attention = use_ego_cross_attention
         self.use_link_geometry = use_link_geometry
@@ -219,6 +228,10 @@ class BevConnectorConfig(PretrainedConfig):
         if self.temporal_window == "symmetric" and self.num_frames % 2 == 0:
             raise ValueError(
                 f"BevConnectorConfig.num_frames must be odd (2Δ+1) for the symmetric window, got {self.num_frames}"
+            )
+        if self.helper_fusion not in HELPER_FUSIONS:
+            raise ValueError(
+                f"BevConnectorConfig.helper_fusion must be one of {HELPER_FUSIONS}, got {self.helper_fusion!r}"
             )
         if self.modality not in MODALITIES:
             raise ValueError(

@@ -185,6 +185,32 @@ class TemporalSelfAttention(nn.Module):
         return normed.transpose(1, 2).reshape(n, c, h, w)
 
 
+def max_fuse(
+    warped: torch.Tensor, valid: torch.Tensor, present: torch.Tensor, slots: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """F-Cooper's maxout fusion of the helpers' maps, over the helpers that are present and cover each cell.
+
+    Args:
+        warped: `[B, A-1, C, H, W]` helper maps in the ego frame (`A-1` may be 0).
+        valid: `[B, A-1, 1, H, W]` 1 where a helper's map covers the cell.
+        present: `[B, A-1]` bool, True where the helper's data is present.
+        slots: helper slots of the configuration (`max_agents - 1`), which scales the coverage.
+
+    Returns:
+        `pooled [B, C, H, W]` (0 where no helper covers the cell) and `coverage [B, 1, H, W]`, the number of
+        helpers covering each cell divided by `slots`.
+    """
+    b, _, c, h, w = warped.shape
+    covers = (valid > 0.5) & present[:, :, None, None, None]  # [B, A-1, 1, H, W]
+    if covers.shape[1] == 0:
+        return warped.new_zeros(b, c, h, w), warped.new_zeros(b, 1, h, w)
+    pooled = warped.masked_fill(~covers, float("-inf")).amax(dim=1)
+    # where no helper covers a cell, -inf would poison the convolution and its gradient: exact zeros instead
+    pooled = torch.where(covers.any(dim=1), pooled, torch.zeros((), dtype=warped.dtype, device=warped.device))
+    coverage = covers.sum(dim=1).to(warped.dtype) / slots
+    return pooled, coverage
+
+
 class ConvFuser(nn.Module):
     """Conv3x3 + GroupNorm + ReLU over the channel-concatenated agent maps (BEVFusion's ConvFuser shape).
 
@@ -450,8 +476,10 @@ class BevInjectionConnector(BevInjectionConnectorPreTrainedModel):
         self.temporal_fusion = TemporalSelfAttention(config) if config.use_temporal_fusion else None
         in_channels = config.bev_channels + (LINK_CHANNELS if config.use_link_geometry else 0)
         if config.use_helpers:
-            # Each helper slot brings its warped map and its valid-area mask.
-            in_channels += (config.max_agents - 1) * (config.bev_channels + 1)
+            # concat: each helper slot brings its warped map and its valid-area mask; max: one pooled map and
+            # the count of helpers covering each cell.
+            slots = config.max_agents - 1 if config.helper_fusion == "concat" else 1
+            in_channels += slots * (config.bev_channels + 1)
         self.aggregator = ConvFuser(in_channels, config.aggregator_channels)
         self.qformer = InstructionAwareQFormer(config) if config.use_qformer else None
         self.bev_pooling = None if config.use_qformer else PooledBevTokens(config)
@@ -632,6 +660,8 @@ class BevInjectionConnector(BevInjectionConnectorPreTrainedModel):
         else:
             # "w/o multi-agent warp": helper maps stay in their own frames.
             warped, valid = helpers, torch.ones_like(helpers[:, :, :1])
+        if self.config.helper_fusion == "max":
+            return self.aggregator(torch.cat([ego, *max_fuse(warped, valid, agent_mask[:, 1:], self.config.max_agents - 1)], dim=1))
         present = agent_mask[:, 1:, None, None, None].to(warped.dtype)
         slots = torch.cat([warped * present, valid * present], dim=2)  # absent helpers are exact zeros
         missing = self.config.max_agents - a

@@ -171,3 +171,13 @@ def test_the_recipe_trains_jointly_checkpoints_the_probe_and_saves_the_connector
 
     with pytest.raises(ValueError, match="probe_loss_weight must be >= 0, got -1"):
         run_training(*_args(smoke, tmp_path / "bad", "--probe_loss_weight", "-1"))
+
+
+def test_alignment_rejects_an_unknown_schedule(smoke, tmp_path):
+    model_args, data_args, connector_args, training_args = _args(smoke, tmp_path)
+    cache = open_feature_cache(data_args.dataset_dir, data_args.cache_name)
+    model, tokenizer = build_model(model_args, connector_args.overrides(), cache)
+    datasets = build_datasets(data_args, tokenizer, model.connector.config, cache, seed=0)
+    collator = BevDataCollator(pad_token_id=int(tokenizer.pad_token_id), keep_metadata=True)
+    with pytest.raises(ValueError, match="alignment schedule must be one of"):
+        align_connector(model, datasets["train"], collator, steps=2, tasks=TASKS, schedule="linear")

@@ -30,6 +30,7 @@ def test_defaults_are_valid_and_derived_values_follow_the_fields():
         ("bev_range_m", 0.0),
         ("temporal_window", "future"),
         ("modality", "radar"),
+        ("helper_fusion", "mean"),
         ("dropout", 1.0),
         ("target_embedding_std", -0.1),
         ("use_qformer", "yes"),

@@ -13,6 +13,7 @@ from bev_connector.modeling_bev_connector import (
     BevConnectorOutput,
     BevInjectionConnector,
     component_parameter_counts,
+    max_fuse,
 )
 
 B, A, T, C, HW, LLM = 2, 3, 3, 8, 16, 24
@@ -169,9 +170,12 @@ def test_parameter_counts_follow_the_switches():
         assert counts[name]["total"] < full["total"], name
     # The warp and the window choice are pure computation: they cost no parameters.
     assert counts["use_multi_agent_warp"] == full and counts["temporal_window"] == full
-    # Helpers cost exactly one (C + 1)-channel 3x3 slot each in the ConvFuser.
+    # Helpers cost exactly one (C + 1)-channel 3x3 slot each in the ConvFuser; max fusion one slot for all.
     per_slot = (C + 1) * 9 * tiny_config().aggregator_channels
     assert full["aggregator"] - counts["use_helpers"]["aggregator"] == (A - 1) * per_slot
+    for max_agents in (2, A, 6):
+        pooled = component_parameter_counts(tiny_config(helper_fusion="max", max_agents=max_agents))
+        assert pooled["aggregator"] - counts["use_helpers"]["aggregator"] == per_slot
 
 
 def test_parameter_counts_reject_other_objects():
@@ -180,8 +184,9 @@ def test_parameter_counts_reject_other_objects():
 
 
 # ------------------------------------------------------------------------------------------ masking
-def test_absent_agent_contributes_nothing():
-    model = build(tiny_config())
+@pytest.mark.parametrize("helper_fusion", ["concat", "max"])
+def test_absent_agent_contributes_nothing(helper_fusion):
+    model = build(tiny_config(helper_fusion=helper_fusion))
     inputs = make_inputs()
     inputs["agent_mask"][0, 1] = False
     inputs["agent_mask"][1, 2] = False
@@ -202,15 +207,44 @@ def test_absent_agent_contributes_nothing():
     assert relative_change(changed_present.aggregated_bev[0], reference.aggregated_bev[0]) > 0.05
 
 
+@pytest.mark.parametrize("helper_fusion", ["concat", "max"])
 @pytest.mark.parametrize("kept", [1, 2])
-def test_missing_agent_slots_equal_absent_agents(kept):
-    model = build(tiny_config())
+def test_missing_agent_slots_equal_absent_agents(kept, helper_fusion):
+    model = build(tiny_config(helper_fusion=helper_fusion))
     inputs = make_inputs()
     inputs["agent_mask"][:, kept:] = False
     fewer = {k: (v[:, :kept] if k in ("bev", "poses", "agent_mask") else v) for k, v in inputs.items()}
     torch.testing.assert_close(
         run(model, fewer).inputs_embeds, run(model, inputs).inputs_embeds, atol=0, rtol=0
     )
+
+
+def test_max_fusion_does_not_depend_on_the_helpers_order():
+    model = build(tiny_config(helper_fusion="max", max_agents=4))
+    inputs = make_inputs(num_agents=4)
+    inputs["agent_mask"][1, 2] = False
+    order = [0, 3, 1, 2]
+    swapped = {k: (v[:, order] if k in ("bev", "poses", "agent_mask") else v) for k, v in inputs.items()}
+    reference = run(model, inputs)
+    torch.testing.assert_close(run(model, swapped).inputs_embeds, reference.inputs_embeds)
+    # ... while the concatenating aggregator gives each slot its own weights.
+    concat = build(tiny_config(max_agents=4))
+    assert relative_change(run(concat, swapped).inputs_embeds, run(concat, inputs).inputs_embeds) > 1e-4
+
+
+def test_max_fuse_takes_the_largest_covering_present_helper():
+    # one sample, three helpers, one channel, a 1 x 4 grid
+    warped = torch.tensor([[[[[5.0, -1.0, 2.0, 7.0]]], [[[3.0, -4.0, 9.0, 8.0]]], [[[100.0] * 4]]]])
+    valid = torch.tensor([[[[[1.0, 1.0, 0.0, 0.0]]], [[[0.0, 1.0, 1.0, 0.0]]], [[[1.0] * 4]]]])
+    present = torch.tensor([[True, True, False]])  # the third helper is absent: its 100s never count
+    warped.requires_grad_(True)
+    pooled, coverage = max_fuse(warped, valid, present, slots=5)
+    # cell 0: only helper 0 covers it; cell 1: both (negative values stay); cell 2: helper 1; cell 3: nobody
+    assert pooled.flatten().tolist() == [5.0, -1.0, 9.0, 0.0]
+    assert coverage.flatten().tolist() == pytest.approx([0.2, 0.4, 0.2, 0.0])
+    pooled.sum().backward()
+    assert torch.isfinite(warped.grad).all()
+    assert warped.grad.flatten().tolist() == [1, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 0]
 
 
 def test_samples_of_a_batch_do_not_influence_each_other():
@@ -373,7 +407,9 @@ def test_integer_agent_mask_and_fewer_agents_are_accepted():
 
 
 # -------------------------------------------------------------------------------------- save / load
-@pytest.mark.parametrize("overrides", [{}, {"use_qformer": False, "use_temporal_fusion": False}])
+@pytest.mark.parametrize(
+    "overrides", [{}, {"use_qformer": False, "use_temporal_fusion": False}, {"helper_fusion": "max"}]
+)
 def test_save_and_reload_reproduces_the_outputs_exactly(tmp_path, overrides):
     model = build(tiny_config(**overrides))
     inputs = make_inputs()

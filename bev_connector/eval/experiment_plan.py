@@ -165,6 +165,7 @@ PRESETS: dict[str, ExperimentPreset] = {
             "qformer_num_attention_heads": 2,
             "qformer_intermediate_size": 64,
             "aggregator_channels": 16,
+            "helper_fusion": "max",  # as the small preset
         },
         encoder_config="recipes/configs/encoder_smoke.yaml",
         # a coarse 32 x 32 grid (4 m cells) keeps every connector forward cheap
@@ -202,7 +203,10 @@ PRESETS: dict[str, ExperimentPreset] = {
         # connector is first aligned to the labels without the LLM (200 steps at about 1 s), the label probe's
         # loss stays on, and the verdict token weighs 10 answer tokens: on the whole validation split LoS 0.88
         # (majority 0.51) and availability 0.81 (0.66), blockage still 0.26 (0.79)
-        # (results/small/recipe_check/README.md)
+        # (results/small/recipe_check/README.md). With the helpers concatenated slot by slot (199 ConvFuser input
+        # channels against 34 for the ego alone) the probe then fitted the training towns (LoS 0.95 against 0.63 on
+        # validation after 200 steps), so the helpers are max-pooled into one slot and aligned for 400 steps
+        # (validation probe 0.96 / 0.90 / 0.90 against majorities 0.51 / 0.66 / 0.79; docs/experiments.md)
         training={
             "max_steps": 160,
             "learning_rate": 1e-3,
@@ -211,10 +215,11 @@ PRESETS: dict[str, ExperimentPreset] = {
             "save_steps": 40,
             "max_eval_samples": 96,
             "logging_steps": 10,
-            "alignment_steps": 200,
+            "alignment_steps": 400,
             "probe_loss_weight": 1.0,
             "verdict_loss_weight": 10.0,
         },
+        connector={"helper_fusion": "max"},
         encoder_config="recipes/configs/encoder_small.yaml",
         encoder={"num_train_epochs": 1, "frame_stride": 3},
         head={},
