@@ -661,7 +661,8 @@ class BevInjectionConnector(BevInjectionConnectorPreTrainedModel):
             # "w/o multi-agent warp": helper maps stay in their own frames.
             warped, valid = helpers, torch.ones_like(helpers[:, :, :1])
         if self.config.helper_fusion == "max":
-            return self.aggregator(torch.cat([ego, *max_fuse(warped, valid, agent_mask[:, 1:], self.config.max_agents - 1)], dim=1))
+            pooled, coverage = max_fuse(warped, valid, agent_mask[:, 1:], self.config.max_agents - 1)
+            return self.aggregator(torch.cat([ego, pooled, coverage], dim=1))
         present = agent_mask[:, 1:, None, None, None].to(warped.dtype)
         slots = torch.cat([warped * present, valid * present], dim=2)  # absent helpers are exact zeros
         missing = self.config.max_agents - a
