@@ -90,7 +90,7 @@ def _probe_logits(model: nn.Module, probe: LabelProbe, batch: dict[str, Any]) ->
     return probe(output, batch["task_index"])
 
 
-def _probe_accuracy(
+def probe_accuracy(
     model: nn.Module,
     probe: LabelProbe,
     dataset: Dataset,
@@ -98,6 +98,7 @@ def _probe_accuracy(
     batch_size: int,
     tasks: Sequence[str],
 ) -> dict[str, float]:
+    """The probe's accuracy per task name on `dataset` (tasks without samples are left out)."""
     correct = torch.zeros(len(tasks))
     total = torch.zeros(len(tasks))
     with torch.no_grad():
@@ -192,7 +193,7 @@ def align_connector(
     progress.close()
     connector.eval()
     if eval_dataset is not None and len(eval_dataset) > 0:
-        result.validation_accuracy = _probe_accuracy(
+        result.validation_accuracy = probe_accuracy(
             model, probe, eval_dataset, collator, 2 * batch_size, tasks
         )
     connector.train(was_training)

@@ -5,6 +5,7 @@ reports the probe's accuracy, checkpoints the probe and never saves it with the 
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import shutil
 from pathlib import Path
@@ -181,3 +182,18 @@ def test_alignment_rejects_an_unknown_schedule(smoke, tmp_path):
     collator = BevDataCollator(pad_token_id=int(tokenizer.pad_token_id), keep_metadata=True)
     with pytest.raises(ValueError, match="alignment schedule must be one of"):
         align_connector(model, datasets["train"], collator, steps=2, tasks=TASKS, schedule="linear")
+
+
+def test_alignment_probe_example_reports_each_chunk(smoke, tmp_path, capsys):
+    spec = importlib.util.spec_from_file_location("alignment_probe", ROOT / "examples" / "alignment_probe.py")
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    example.main(["--steps", "2,3", "--schedule", "constant", "--", "--config", TINY, "--dataset_dir", str(smoke),
+                  "--cache_name", CACHE_NAME, "--eval_split", "train", "--output_dir", str(tmp_path / "unused"),
+                  "--helper_fusion", "max"])  # fmt: skip
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
+    assert [row["steps"] for row in rows] == [2, 5]
+    for row in rows:
+        assert set(row["validation"]) == set(row["train_subset"]) and set(row["validation"]) <= set(TASKS)
+        assert all(0.0 <= value <= 1.0 for value in (*row["validation"].values(), *row["train_subset"].values()))
+    assert not (tmp_path / "unused").exists()  # no checkpoint is written

@@ -204,9 +204,9 @@ PRESETS: dict[str, ExperimentPreset] = {
         # loss stays on, and the verdict token weighs 10 answer tokens: on the whole validation split LoS 0.88
         # (majority 0.51) and availability 0.81 (0.66), blockage still 0.26 (0.79)
         # (results/small/recipe_check/README.md). With the helpers concatenated slot by slot (199 ConvFuser input
-        # channels against 34 for the ego alone) the probe then fitted the training towns (LoS 0.95 against 0.63 on
+        # channels against 34 for the ego alone) the probe then fitted the training towns (LoS 0.95 against 0.65 on
         # validation after 200 steps), so the helpers are max-pooled into one slot and aligned for 400 steps
-        # (validation probe 0.96 / 0.90 / 0.90 against majorities 0.51 / 0.66 / 0.79; docs/experiments.md)
+        # (validation probe 0.96 / 0.89 / 0.90 against majorities 0.51 / 0.66 / 0.79; docs/experiments.md)
         training={
             "max_steps": 160,
             "learning_rate": 1e-3,
