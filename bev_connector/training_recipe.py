@@ -171,6 +171,26 @@ def _training_summary(
     )
 
 
+def prepare_run(
+    model_args: ModelArguments, data_args: DataArguments, connector_args: Any, seed: int
+) -> tuple[Any, Any, dict[str, Any]]:
+    """Seed, load the frozen backbone with its connector and build the run's datasets, as `run_training` does.
+
+    Returns:
+        `(model, tokenizer, datasets)` with `datasets` as `build_datasets` returns them.
+    """
+    set_seed(seed)
+    if data_args.dataset_dir is None:
+        raise ValueError("dataset_dir is required: a folder written by `bev-connector simulate` (+ `encode`)")
+    cache = open_feature_cache(data_args.dataset_dir, data_args.cache_name)
+    model, tokenizer = build_model(model_args, connector_args.overrides(), cache)
+    config = find_connector(model)[0].config
+    if data_args.system_prompt is not None:
+        # saved with the connector; without one, the datasets use the config's (a loaded connector's own)
+        config.system_prompt = data_args.system_prompt
+    return model, tokenizer, build_datasets(data_args, tokenizer, config, cache, seed)
+
+
 def run_training(
     model_args: ModelArguments,
     data_args: DataArguments,
@@ -190,16 +210,8 @@ def run_training(
         training_args.push_to_hub,
         False,
     )  # we push the connector ourselves
-    set_seed(training_args.seed)
-    if data_args.dataset_dir is None:
-        raise ValueError("dataset_dir is required: a folder written by `bev-connector simulate` (+ `encode`)")
-    cache = open_feature_cache(data_args.dataset_dir, data_args.cache_name)
-    model, tokenizer = build_model(model_args, connector_args.overrides(), cache)
+    model, tokenizer, datasets = prepare_run(model_args, data_args, connector_args, training_args.seed)
     config = find_connector(model)[0].config
-    if data_args.system_prompt is not None:
-        # saved with the connector; without one, the datasets use the config's (a loaded connector's own)
-        config.system_prompt = data_args.system_prompt
-    datasets = build_datasets(data_args, tokenizer, config, cache, training_args.seed)
     candidates = datasets["train"].class_first_tokens()
     collator = BevDataCollator(pad_token_id=int(tokenizer.pad_token_id), keep_metadata=True)
     resume = _resume_checkpoint(training_args)

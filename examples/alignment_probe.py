@@ -2,8 +2,8 @@
 
     python examples/alignment_probe.py --steps 100,100,200 [--schedule cosine] -- RECIPE FLAGS
 
-The recipe flags are those of `recipes/train.py` (`--config`, `--alignment_learning_rate`, `--dataset_dir`, `--cache_name`, any
-`BevConnectorConfig` field such as `--helper_fusion max` or `--use_helpers False`, `--max_eval_samples`, ...).
+The recipe flags are those of `recipes/train.py` (`--config`, `--alignment_learning_rate`, `--dataset_dir`,
+`--cache_name`, any `BevConnectorConfig` field such as `--helper_fusion max` or `--use_helpers False`, `--max_eval_samples`, ...).
 The connector and one `LabelProbe` are aligned without the LLM (`bev_connector.alignment.align_connector`) for
 each chunk of `--steps` in turn; after each chunk one JSON line gives the probe's accuracy per task on the
 validation split and on every fifth training sample. A gap between the two says the connector fits the training
@@ -17,15 +17,13 @@ import json
 import time
 
 import torch
-from transformers import set_seed
 
 from bev_connector.alignment import ALIGNMENT_SCHEDULES, LabelProbe, align_connector, probe_accuracy
 from bev_connector.data.collator import BevDataCollator
-from bev_connector.data.dataset import open_feature_cache
 from bev_connector.eval.metrics import TASKS
 from bev_connector.recipe_args import parse_recipe_args
 from bev_connector.training import find_connector
-from bev_connector.training_recipe import build_datasets, build_model
+from bev_connector.training_recipe import prepare_run
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -38,18 +36,17 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--schedule", default="cosine", choices=ALIGNMENT_SCHEDULES,
                         help="learning-rate schedule within each chunk (default: %(default)s)")  # fmt: skip
     args, recipe_argv = parser.parse_known_args(argv)
-    chunks = [int(s) for s in args.steps.split(",")]
+    try:
+        chunks = [int(s) for s in args.steps.split(",")]
+    except ValueError:
+        chunks = []
     if not chunks or min(chunks) <= 0:
         parser.error(f"--steps must be positive integers separated by commas, got {args.steps!r}")
     model_args, data_args, connector_args, training_args = parse_recipe_args(
         [a for a in recipe_argv if a != "--"]
     )
-    set_seed(training_args.seed)  # seeded as `recipes/train.py` seeds, so the connector starts the same
-    cache = open_feature_cache(data_args.dataset_dir, data_args.cache_name)
-    model, tokenizer = build_model(model_args, connector_args.overrides(), cache)
+    model, tokenizer, datasets = prepare_run(model_args, data_args, connector_args, training_args.seed)
     config = find_connector(model)[0].config
-    config.system_prompt = data_args.system_prompt
-    datasets = build_datasets(data_args, tokenizer, config, cache, training_args.seed)
     collator = BevDataCollator(pad_token_id=int(tokenizer.pad_token_id), keep_metadata=True)
     torch.manual_seed(training_args.seed)
     probe = LabelProbe(config, len(TASKS))
