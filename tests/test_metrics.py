@@ -16,6 +16,7 @@ from bev_connector.eval.metrics import (
     metrics_by_task,
     records_from_dicts,
     records_to_dicts,
+    roc_auc,
 )
 
 
@@ -73,6 +74,18 @@ def test_empty_input_is_nan_and_bad_input_is_refused():
 
 def _record(index: int, episode: int, task: str, label: int, prediction: int | None, weather: str = "noon"):
     return EvalRecord(f"{episode}/{index}/{task}/0", episode, task, weather, label, prediction)
+
+
+def test_roc_auc_hand_computed_with_ties():
+    # positives 0.9, 0.4; negatives 0.4, 0.1, 0.8: pairs (0.9 > all three) + (0.4 > 0.1, tie with 0.4) -> 4.5 / 6
+    assert roc_auc([1, 1, 0, 0, 0], [0.9, 0.4, 0.4, 0.1, 0.8]) == pytest.approx(4.5 / 6)
+    assert roc_auc([0, 1], [0.0, 1.0]) == 1.0 and roc_auc([0, 1], [1.0, 0.0]) == 0.0
+    assert roc_auc([1, 0, 1, 0], [3.0, 3.0, 3.0, 3.0]) == 0.5
+    assert math.isnan(roc_auc([1, 1], [0.2, 0.3]))
+    with pytest.raises(ValueError, match="one value per label"):
+        roc_auc([0, 1], [0.5])
+    with pytest.raises(ValueError, match="finite"):
+        roc_auc([0, 1], [0.5, float("nan")])
 
 
 def test_macro_accuracy_is_the_unweighted_mean_of_the_three_tasks():

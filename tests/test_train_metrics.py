@@ -42,6 +42,17 @@ def test_compute_metrics_per_task_accuracy_and_majority_rate():
     assert metrics["accuracy_blockage"] == 0.5 and metrics["n_blockage"] == 2
     assert "accuracy_availability" not in metrics  # its only row could not be scored
     assert metrics["macro_accuracy"] == 0.5
+    assert math.isnan(metrics["auc_los"]) and math.isnan(metrics["auc_blockage"])  # one class each
+
+
+def test_compute_metrics_auc_ranks_the_verdict_margin_and_the_probe_logit():
+    # LoS rows: margins log p(Yes) - log p(No) = -1, +2, +1, -2 for labels 0, 1, 0, 1; probe logits rank them right.
+    predictions = np.array([[0.0, -1.0, -3.0], [-2.0, 0.0, 2.0], [-1.0, 0.0, 0.5], [0.0, -2.0, 1.0]])
+    meta = np.array([[0, 0], [0, 1], [0, 0], [0, 1]])
+    metrics = build_compute_metrics(("los",))(EvalPrediction(predictions, meta))
+    # positives at margins 2 and -2, negatives at -1 and 1: 2 of the 4 pairs ordered right
+    assert metrics["auc_los"] == 0.5 and metrics["accuracy_los"] == 0.5
+    assert metrics["probe_auc_los"] == 1.0 and metrics["probe_accuracy_los"] == 0.75
 
 
 def test_verdict_weighted_loss_on_hand_built_logits():

@@ -113,6 +113,36 @@ def binary_metrics(labels: Sequence[int], predictions: Sequence[int | None]) -> 
     return _binary_metrics_arrays(truth, _as_predictions(predictions, truth.size))
 
 
+def roc_auc(labels: Sequence[int], scores: Sequence[float]) -> float:
+    """Area under the ROC curve of `scores` for the positive class (label 1): the probability that a random
+    positive scores above a random negative, ties counting one half (the Mann-Whitney U statistic).
+
+    It tells a model that ranks the samples right but sits on the wrong side of its threshold (high AUC, low
+    accuracy) from one that does not tell the classes apart at all (AUC near 0.5).
+
+    Args:
+        labels: `[N]` truths in {0, 1}.
+        scores: `[N]` finite scores, higher meaning "more likely 1" (e.g. `log p(Yes) - log p(No)`).
+
+    Returns:
+        The AUC in [0, 1]; NaN when either class is missing.
+    """
+    truth = _as_labels(labels, "labels")
+    values = np.asarray(scores, dtype=np.float64).reshape(-1)
+    if values.shape != truth.shape:
+        raise ValueError(f"scores must have one value per label ({truth.size}), got shape {values.shape}")
+    if not np.isfinite(values).all():
+        raise ValueError("scores must be finite")
+    positives = int(truth.sum())
+    negatives = truth.size - positives
+    if positives == 0 or negatives == 0:
+        return math.nan
+    _, inverse, counts = np.unique(values, return_inverse=True, return_counts=True)
+    mean_rank = np.cumsum(counts) - (counts - 1) / 2.0  # 1-based rank of each distinct value, ties averaged
+    rank_sum = float(mean_rank[inverse][truth == 1].sum())
+    return (rank_sum - positives * (positives + 1) / 2.0) / (positives * negatives)
+
+
 def _binary_metrics_arrays(truth: np.ndarray, predicted: np.ndarray) -> dict[str, float]:
     """`binary_metrics` on validated int64 arrays, -1 standing for `None`."""
     if truth.size == 0:
