@@ -35,6 +35,7 @@ from .data.collator import METADATA_KEYS
 from .modeling_bev_connector import BevConnectorOutput
 
 ALIGNMENT_SCHEDULES = ("cosine", "constant")
+PROBE_HEADS = ("per_task", "shared")
 
 
 class LabelProbe(nn.Module):
@@ -43,19 +44,33 @@ class LabelProbe(nn.Module):
     The input is `[mean F'_ego; mean F_bev; F_link]` (`F_link` only with `use_link_geometry`), normalised without
     learned weights. The connector's tokens are scaled to the LLM's small embedding norm, and this keeps the
     probe's step size independent of that scale.
+
+    Args:
+        config: the connector's config (its `llm_hidden_size` and `use_link_geometry` set the input width).
+        num_tasks: number of tasks (`task_index` runs over `0..num_tasks-1`).
+        head: `"per_task"`, one linear read-out per task, or `"shared"`, one read-out for every task. A per-task
+            probe lets each label sit along its own direction, so the frozen LLM must learn from the question
+            which direction to read. A shared probe can only succeed when the instruction-aware Q-Former puts the
+            asked task's answer along one common "yes" direction: the routing is then done by the connector,
+            and the LLM reads the same direction for every question.
     """
 
-    def __init__(self, config: BevConnectorConfig, num_tasks: int) -> None:
+    def __init__(self, config: BevConnectorConfig, num_tasks: int, head: str = "per_task") -> None:
         super().__init__()
+        if head not in PROBE_HEADS:
+            raise ValueError(f"probe head must be one of {PROBE_HEADS}, got {head!r}")
+        self.head = head
         width = config.llm_hidden_size * (3 if config.use_link_geometry else 2)
         self.norm = nn.LayerNorm(width, elementwise_affine=False)
-        self.classifier = nn.Linear(width, num_tasks)
+        self.classifier = nn.Linear(width, num_tasks if head == "per_task" else 1)
 
     def forward(self, output: BevConnectorOutput, task_index: torch.Tensor) -> torch.Tensor:
         parts = [output.ego_tokens.mean(1), output.bev_tokens.mean(1)]
         if output.link_tokens is not None:
             parts.append(output.link_tokens[:, 0])
-        logits = self.classifier(self.norm(torch.cat(parts, dim=-1).float()))  # [B, num_tasks]
+        logits = self.classifier(self.norm(torch.cat(parts, dim=-1).float()))  # [B, num_tasks] or [B, 1]
+        if self.head == "shared":
+            return logits[:, 0]
         return logits.gather(1, task_index.view(-1, 1).to(logits.device)).squeeze(1)
 
 
@@ -126,6 +141,7 @@ def align_connector(
     log_every: int = 50,
     probe: LabelProbe | None = None,
     schedule: str = "cosine",
+    probe_head: str = "per_task",
 ) -> AlignmentResult:
     """Train `model.connector` with a `LabelProbe` for `steps` AdamW steps; the LLM is not run.
 
@@ -140,6 +156,7 @@ def align_connector(
         log_every: steps per entry of `loss_history`.
         probe: the `LabelProbe` to train; a new one (seeded) when None. Pass one to keep it afterwards, e.g. for
             joint training (`ConnectorTrainer(label_probe=...)`).
+        probe_head: the new probe's `head` (`"per_task"` or `"shared"`, see `LabelProbe`); unused with `probe`.
         schedule: `"cosine"` (linear warm-up over 5 % of the steps, then cosine decay to 0, so the connector
             ends at rest rather than at one noisy step of a constant rate) or `"constant"`.
     """
@@ -153,7 +170,7 @@ def align_connector(
     config = connector.config
     torch.manual_seed(seed)
     if probe is None:
-        probe = LabelProbe(config, len(tasks))
+        probe = LabelProbe(config, len(tasks), head=probe_head)
     probe.to(connector.device)
     parameters = [p for p in connector.parameters() if p.requires_grad] + list(probe.parameters())
     optimizer = torch.optim.AdamW(parameters, lr=learning_rate, weight_decay=weight_decay)

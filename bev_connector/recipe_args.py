@@ -21,6 +21,7 @@ from typing import Any
 import yaml
 from transformers import HfArgumentParser, TrainingArguments
 
+from .alignment import PROBE_HEADS
 from .configuration_bev_connector import BevConnectorConfig
 
 # The paper's protocol (DESIGN.md §5): AdamW, weight decay 0.05, cosine from 1e-4 with 5 % linear warm-up,
@@ -109,6 +110,13 @@ class DataArguments:
     max_eval_samples: int | None = field(
         default=None, metadata={"help": "Keep at most this many evaluation samples."}
     )
+    balance_tasks: bool = field(
+        default=False,
+        metadata={
+            "help": "Repeat the training samples of the rarer tasks (blockage: asked on clear frames only) "
+            "until every task has as many as the most frequent one; the evaluation splits are left as they are."
+        },
+    )
     system_prompt: str | None = field(
         default=None, metadata={"help": "System message for chat templates (None: the template's default)."}
     )
@@ -146,6 +154,9 @@ def _connector_arguments_class() -> type:
 ConnectorArguments = _connector_arguments_class()
 
 
+LM_STAGE_TRAINABLE = ("connector", "projection")  # what the LM stage of the recipe trains
+
+
 @dataclass
 class ConnectorTrainingArguments(TrainingArguments):
     """`transformers.TrainingArguments` plus the connector recipe's loss and stage-1 options."""
@@ -168,6 +179,24 @@ class ConnectorTrainingArguments(TrainingArguments):
     alignment_learning_rate: float = field(
         default=1e-3, metadata={"help": "Constant AdamW learning rate of stage 1 (alignment_steps)."}
     )
+    probe_head: str = field(
+        default="per_task",
+        metadata={
+            "help": "Read-out of the label probe (stage 1 and joint training): 'per_task', one linear read-out "
+            "per task, or 'shared', one for every task, so the instruction-aware Q-Former must put the asked "
+            "task's answer along one direction (bev_connector.alignment.LabelProbe).",
+            "choices": list(PROBE_HEADS),
+        },
+    )
+    lm_stage_trainable: str = field(
+        default="connector",
+        metadata={
+            "help": "What the language-model stage trains: 'connector' (all of it) or 'projection' (only the "
+            "final token projection into the LLM's embedding space, so the tokens' content, e.g. from stage 1, "
+            "is kept and the LM loss only learns how to present it to the LLM).",
+            "choices": list(LM_STAGE_TRAINABLE),
+        },
+    )
     probe_loss_weight: float = field(
         default=0.0,
         metadata={
@@ -182,6 +211,12 @@ class ConnectorTrainingArguments(TrainingArguments):
         super().__post_init__()
         if self.alignment_steps < 0:
             raise ValueError(f"alignment_steps must be >= 0, got {self.alignment_steps}")
+        if self.probe_head not in PROBE_HEADS:
+            raise ValueError(f"probe_head must be one of {PROBE_HEADS}, got {self.probe_head!r}")
+        if self.lm_stage_trainable not in LM_STAGE_TRAINABLE:
+            raise ValueError(
+                f"lm_stage_trainable must be one of {LM_STAGE_TRAINABLE}, got {self.lm_stage_trainable!r}"
+            )
         if self.probe_loss_weight < 0:
             raise ValueError(f"probe_loss_weight must be >= 0, got {self.probe_loss_weight}")
 

@@ -94,7 +94,7 @@ def build_datasets(
     datasets = {
         "train": BevInstructionDataset(
             data_args.dataset_dir, data_args.train_split, tokenizer, config, weathers=data_args.train_weathers,
-            max_samples=data_args.max_train_samples, **common,
+            max_samples=data_args.max_train_samples, balance_tasks=data_args.balance_tasks, **common,
         ),
         "eval": BevInstructionDataset(
             data_args.dataset_dir, data_args.eval_split, tokenizer, config, weathers=data_args.eval_weathers,
@@ -154,9 +154,12 @@ def _training_summary(
     stage_one = (
         ""
         if alignment is None
-        else f"First {alignment.steps} steps of label-probe alignment without the LLM (learning rate "
-        f"{training_args.alignment_learning_rate:g}), then the language-model loss. "
+        else f"First {alignment.steps} steps of label-probe alignment without the LLM (peak learning rate "
+        f"{training_args.alignment_learning_rate:g}, {training_args.probe_head.replace('_', '-')} probe head), "
+        "then the language-model loss. "
     )
+    if getattr(training_args, "lm_stage_trainable", "connector") == "projection":
+        stage_one += "The language-model stage trained the final token projection only. "
     probe_weight = float(getattr(training_args, "probe_loss_weight", 0.0))
     if probe_weight > 0:
         stage_one += f"The label probe's loss (weight {probe_weight:g}) was added to the LM loss. "
@@ -218,7 +221,8 @@ def run_training(
     probe = None
     if float(getattr(training_args, "probe_loss_weight", 0.0)) > 0:
         torch.manual_seed(training_args.seed)
-        probe = LabelProbe(config, len(TASKS))  # trained by stage 1 (if any), then jointly with the LM loss
+        # trained by stage 1 (if any), then jointly with the LM loss
+        probe = LabelProbe(config, len(TASKS), head=training_args.probe_head)
     alignment = None
     alignment_steps = int(
         getattr(training_args, "alignment_steps", 0)
@@ -229,8 +233,13 @@ def run_training(
             model, datasets["train"], collator, steps=alignment_steps, tasks=TASKS,
             learning_rate=training_args.alignment_learning_rate, weight_decay=training_args.weight_decay,
             batch_size=training_args.per_device_train_batch_size, seed=training_args.seed,
-            eval_dataset=datasets["eval"], probe=probe,
+            eval_dataset=datasets["eval"], probe=probe, probe_head=training_args.probe_head,
         )  # fmt: skip
+    connector = find_connector(model)[0]
+    if training_args.lm_stage_trainable == "projection":
+        # Applied on resume too, so a resumed run keeps training the same parameters.
+        for name, parameter in connector.named_parameters():
+            parameter.requires_grad_(name.startswith("projection."))
     trainer = ConnectorTrainer(
         model=model,
         args=training_args,
@@ -252,6 +261,7 @@ def run_training(
             trainer.evaluate(datasets["test"], metric_key_prefix="test"), "test"
         )
     trainer.detach_label_probe()  # the returned model is the backbone + connector, as without joint training
+    connector.requires_grad_(True)  # as attach() leaves it, whatever the LM stage trained
     num_trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
     result = TrainingResult(
         output_dir=str(training_args.output_dir),

@@ -3,7 +3,8 @@
     python examples/alignment_probe.py --steps 100,100,200 [--schedule cosine] -- RECIPE FLAGS
 
 The recipe flags are those of `recipes/train.py` (`--config`, `--alignment_learning_rate`, `--dataset_dir`,
-`--cache_name`, any `BevConnectorConfig` field such as `--helper_fusion max` or `--use_helpers False`, `--max_eval_samples`, ...).
+`--cache_name`, `--probe_head shared`, any `BevConnectorConfig` field such as `--helper_fusion max` or
+`--use_helpers False`, `--max_eval_samples`, ...).
 The connector and one `LabelProbe` are aligned without the LLM (`bev_connector.alignment.align_connector`) for
 each chunk of `--steps` in turn; after each chunk one JSON line gives the probe's accuracy per task on the
 validation split and on every fifth training sample. A gap between the two says the connector fits the training
@@ -49,7 +50,7 @@ def main(argv: list[str] | None = None) -> None:
     config = find_connector(model)[0].config
     collator = BevDataCollator(pad_token_id=int(tokenizer.pad_token_id), keep_metadata=True)
     torch.manual_seed(training_args.seed)
-    probe = LabelProbe(config, len(TASKS))
+    probe = LabelProbe(config, len(TASKS), head=training_args.probe_head)
     train_subset = torch.utils.data.Subset(datasets["train"], list(range(0, len(datasets["train"]), 5)))
     done = 0
     for chunk in chunks:

@@ -17,12 +17,13 @@ from safetensors.torch import load_file
 from smoke_dataset import CACHE_NAME, smoke_dataset
 from torch.utils.data import Dataset
 
+from bev_connector import BevConnectorConfig
 from bev_connector.alignment import LabelProbe, align_connector
 from bev_connector.data.collator import METADATA_KEYS, BevDataCollator
 from bev_connector.data.dataset import TASKS, open_feature_cache
-from bev_connector.recipe_args import parse_recipe_args
+from bev_connector.recipe_args import ConnectorTrainingArguments, parse_recipe_args
 from bev_connector.training import PROBE_STATE_FILE, ConnectorTrainer
-from bev_connector.training_recipe import build_datasets, build_model, run_training
+from bev_connector.training_recipe import build_datasets, build_model, prepare_run, run_training
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = str(ROOT / "recipes" / "configs" / "tiny.yaml")
@@ -79,6 +80,53 @@ def test_alignment_fits_the_training_labels_and_moves_only_the_connector(smoke, 
     assert not any("probe" in name for name in model.state_dict())  # the probe is not kept
 
 
+class _LosOnly(Dataset):
+    """The dataset's items labelled 1 for LoS questions and 0 for the others: for one frame the answer then
+    depends on the question alone."""
+
+    def __init__(self, base: Dataset) -> None:
+        self.base = base
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+    def __getitem__(self, index: int) -> dict:
+        item = self.base[index]
+        return {**item, "class_label": int(item["task_index"] == TASKS.index("los"))}
+
+
+@pytest.mark.parametrize("use_qformer", [True, False])
+def test_a_shared_probe_tells_the_tasks_apart_only_through_the_instruction(smoke, tmp_path, use_qformer):
+    flags = () if use_qformer else ("--use_qformer", "false")
+    model_args, data_args, connector_args, training_args = _args(smoke, tmp_path, *flags)
+    cache = open_feature_cache(data_args.dataset_dir, data_args.cache_name)
+    torch.manual_seed(0)
+    model, tokenizer = build_model(model_args, connector_args.overrides(), cache)
+    assert model.connector.config.use_qformer is use_qformer
+    datasets = build_datasets(data_args, tokenizer, model.connector.config, cache, seed=0)
+    collator = BevDataCollator(pad_token_id=int(tokenizer.pad_token_id), keep_metadata=True)
+    train = _LosOnly(datasets["train"])
+    result = align_connector(model, train, collator, steps=100, tasks=TASKS, batch_size=8, seed=0,
+                             eval_dataset=train, probe_head="shared")  # fmt: skip
+    accuracy = result.validation_accuracy
+    if use_qformer:
+        # The instruction-aware Q-Former routes: the one read-out answers each task.
+        assert all(accuracy[task] == 1.0 for task in TASKS), accuracy
+    else:
+        # Without it the tokens of a frame are the same for every question, so one read-out cannot tell a LoS
+        # question (label 1) from an availability question (label 0) on the same frame.
+        assert accuracy["los"] + accuracy["availability"] < 2.0, accuracy
+
+
+def test_the_probe_head_is_checked():
+    config = BevConnectorConfig(llm_hidden_size=8)
+    shared = LabelProbe(config, len(TASKS), head="shared")
+    assert shared.classifier.out_features == 1
+    assert LabelProbe(config, len(TASKS)).classifier.out_features == len(TASKS)
+    with pytest.raises(ValueError, match="probe head must be one of"):
+        LabelProbe(config, len(TASKS), head="both")
+
+
 def test_the_recipe_aligns_first_records_it_and_skips_it_on_resume(smoke, tmp_path):
     out = tmp_path / "aligned"
     result = run_training(*_args(smoke, out, "--alignment_steps", "4", "--max_steps", "3"))
@@ -86,6 +134,7 @@ def test_the_recipe_aligns_first_records_it_and_skips_it_on_resume(smoke, tmp_pa
     summary = json.loads((out / "all_results.json").read_text())["alignment"]
     assert summary["steps"] == 4 and set(summary["validation_probe_accuracy"]) <= set(TASKS)
     assert "First 4 steps of label-probe alignment without the LLM" in ModelCard.load(out / "README.md").text
+    assert "per-task probe head" in ModelCard.load(out / "README.md").text
     assert set(load_file(out / "model.safetensors")) == set(result.model.connector.state_dict())
 
     resumed_dir = tmp_path / "resumed"
@@ -174,6 +223,20 @@ def test_the_recipe_trains_jointly_checkpoints_the_probe_and_saves_the_connector
         run_training(*_args(smoke, tmp_path / "bad", "--probe_loss_weight", "-1"))
 
 
+def test_the_lm_stage_can_train_the_token_projection_only(smoke, tmp_path):
+    out = tmp_path / "projection"
+    args = _args(smoke, out, "--max_steps", "2", "--lm_stage_trainable", "projection")
+    initial, _, _ = prepare_run(*args[:3], args[3].seed)  # the connector run_training starts from
+    result = run_training(*args)
+    before, after = initial.connector.state_dict(), result.model.connector.state_dict()
+    changed = {name for name in after if not torch.equal(after[name], before[name])}
+    assert changed and all(name.startswith("projection.") for name in changed), sorted(changed)[:5]
+    assert all(p.requires_grad for p in result.model.connector.parameters())  # left as attach() makes it
+    assert "trained the final token projection only" in ModelCard.load(out / "README.md").text
+    with pytest.raises(ValueError, match="lm_stage_trainable must be one of"):
+        ConnectorTrainingArguments(output_dir=str(tmp_path / "bad"), lm_stage_trainable="all")
+
+
 def test_alignment_rejects_an_unknown_schedule(smoke, tmp_path):
     model_args, data_args, connector_args, training_args = _args(smoke, tmp_path)
     cache = open_feature_cache(data_args.dataset_dir, data_args.cache_name)
@@ -197,3 +260,22 @@ def test_alignment_probe_example_reports_each_chunk(smoke, tmp_path, capsys):
         assert set(row["validation"]) == set(row["train_subset"]) and set(row["validation"]) <= set(TASKS)
         assert all(0.0 <= value <= 1.0 for value in (*row["validation"].values(), *row["train_subset"].values()))
     assert not (tmp_path / "unused").exists()  # no checkpoint is written
+
+
+def test_verdict_readout_example_matches_the_trainers_evaluation(smoke, tmp_path, capsys):
+    spec = importlib.util.spec_from_file_location("verdict_readout", ROOT / "examples" / "verdict_readout.py")
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    out = tmp_path / "trained"
+    result = run_training(*_args(smoke, out, "--max_steps", "2"))
+    capsys.readouterr()
+    example.main(["--connector", str(out), "--splits", "train", "--train-stride", "1", "--", "--config", TINY,
+                  "--dataset_dir", str(smoke), "--cache_name", CACHE_NAME, "--output_dir", str(tmp_path / "unused")])  # fmt: skip
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
+    assert rows and {row["task"] for row in rows} <= set(TASKS)
+    trainer_metrics = result.metrics["train"]  # the smoke recipe evaluates on the training split
+    for row in rows:
+        assert row["split"] == "train"
+        assert row["accuracy"] == pytest.approx(trainer_metrics[f"accuracy_{row['task']}"], abs=1e-4)
+        assert row["n"] == trainer_metrics[f"n_{row['task']}"]
+        assert row["majority"] == pytest.approx(trainer_metrics[f"majority_{row['task']}"], abs=1e-4)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import datasets
 import numpy as np
 import pytest
@@ -13,12 +15,17 @@ from bev_connector.backbone_loading import load_backbone
 from bev_connector.data.dataset import (
     TASKS,
     BevInstructionDataset,
+    balanced_task_indices,
     connector_fields_from_cache,
     load_samples,
     open_feature_cache,
 )
 from bev_connector.data.templates import answer_for
 from bev_connector.prompting import PLACEHOLDER_TOKEN, add_placeholder_token
+from bev_connector.recipe_args import parse_recipe_args
+from bev_connector.training_recipe import build_datasets
+
+TINY = str(Path(__file__).resolve().parents[1] / "recipes" / "configs" / "tiny.yaml")
 
 
 @pytest.fixture(scope="module")
@@ -88,6 +95,40 @@ def test_task_filter_and_seeded_subset(smoke, tokenizer, config):
     first = BevInstructionDataset(smoke, "train", tokenizer, config, max_samples=5, seed=3)
     again = BevInstructionDataset(smoke, "train", tokenizer, config, max_samples=5, seed=3)
     assert len(first) == 5 and first.sample_id == again.sample_id
+
+
+def test_balanced_task_indices_repeat_the_rarer_tasks():
+    assert balanced_task_indices(["los", "los", "los", "blockage"], seed=0) == [0, 1, 2, 3, 3, 3]
+    # 4 LoS rows against 3 blockage rows: every blockage row once, one of them twice (seeded), LoS untouched.
+    indices = balanced_task_indices(["los", "blockage", "los", "blockage", "los", "blockage", "los"], seed=0)
+    assert [i for i in indices if i in (0, 2, 4, 6)] == [0, 2, 4, 6]
+    blockage = [i for i in indices if i in (1, 3, 5)]
+    assert len(blockage) == 4 and set(blockage) == {1, 3, 5}
+    assert indices == balanced_task_indices(["los", "blockage", "los", "blockage", "los", "blockage", "los"], 0)
+    assert balanced_task_indices([], seed=0) == []
+
+
+def test_balanced_tasks_keep_every_sample_and_each_task_as_often(smoke, tokenizer, config):
+    plain = BevInstructionDataset(smoke, "train", tokenizer, config)
+    balanced = BevInstructionDataset(smoke, "train", tokenizer, config, balance_tasks=True)
+    counts = {task: balanced.task.count(task) for task in set(plain.task)}
+    assert len(set(plain.task.count(task) for task in set(plain.task))) > 1  # the smoke split is unbalanced
+    assert set(counts.values()) == {max(plain.task.count(task) for task in TASKS)}
+    assert set(balanced.sample_id) == set(plain.sample_id)
+    # A repeated row is the same sample: the same tokens and label.
+    first = {sample_id: index for index, sample_id in enumerate(plain.sample_id)}
+    for index in range(len(balanced)):
+        twin = plain[first[balanced.sample_id[index]]]
+        item = balanced[index]
+        assert torch.equal(item["input_ids"], twin["input_ids"]) and item["class_label"] == twin["class_label"]
+
+
+def test_the_recipe_balances_the_training_split_only(smoke, tokenizer, config):
+    _, data_args, _, _ = parse_recipe_args(["--config", TINY, "--dataset_dir", str(smoke), "--cache_name", CACHE_NAME,
+                                            "--eval_split", "train", "--output_dir", "unused", "--balance_tasks", "true"])  # fmt: skip
+    built = build_datasets(data_args, tokenizer, config, open_feature_cache(smoke, CACHE_NAME), seed=0)
+    assert len({built["train"].task.count(task) for task in TASKS}) == 1
+    assert sorted(built["eval"].sample_id) == sorted(load_samples(smoke, "train")["sample_id"])  # not repeated
 
 
 def test_verdict_tokens_come_from_the_templates(smoke, tokenizer, config):

@@ -123,6 +123,28 @@ def check_cache_matches(cache: BevFeatureCache, config: BevConnectorConfig) -> N
             )
 
 
+def balanced_task_indices(tasks: Sequence[str], seed: int) -> list[int]:
+    """Row indices that repeat each task's rows until every task has as many as the most frequent one.
+
+    Each task's rows are taken whole as often as they fit, then a seeded random subset fills the remainder, so
+    no row of a task appears more than once more than another. The result is in row order of the repeats
+    (a training sampler shuffles it).
+
+    Example: tasks `[los, los, los, blockage]` -> `[0, 1, 2, 3, 3, 3]`.
+    """
+    rows: dict[str, list[int]] = {}
+    for index, task in enumerate(tasks):
+        rows.setdefault(task, []).append(index)
+    target = max((len(r) for r in rows.values()), default=0)
+    rng = np.random.default_rng(seed)
+    indices: list[int] = []
+    for task_rows in rows.values():
+        whole, remainder = divmod(target, len(task_rows))
+        indices += task_rows * whole
+        indices += sorted(rng.choice(task_rows, size=remainder, replace=False).tolist())
+    return sorted(indices)
+
+
 def _check_subset(name: str, values: Sequence[str] | None, allowed: Sequence[str]) -> list[str] | None:
     if values is None:
         return None
@@ -146,7 +168,10 @@ class BevInstructionDataset(Dataset):
         weathers: keep only these weathers (`noon`, `night`, `rain`).
         num_helpers: keep helpers `1..num_helpers` and mask the others (0 = ego only); `None` keeps all.
         max_samples: keep at most this many samples (a seeded random subset).
-        seed: seed of that subset.
+        balance_tasks: repeat the samples of the rarer tasks until each task has as many samples as the most
+            frequent one (`balanced_task_indices`; applied after `max_samples`). For training: blockage is asked
+            on clear frames only, so it is the rarest task. Within a task the class balance is kept.
+        seed: seed of that subset and of the balancing.
         system_prompt: system message for chat templates (`None`: the connector config's `system_prompt`, the
             one it was trained with, or the template's own default when that is `None` too).
         layout: `"placeholder"` (the connector's tokens replace `<bev>` tokens in the chat prompt) or `"prefix"`.
@@ -169,6 +194,7 @@ class BevInstructionDataset(Dataset):
         weathers: Sequence[str] | None = None,
         num_helpers: int | None = None,
         max_samples: int | None = None,
+        balance_tasks: bool = False,
         seed: int = 0,
         system_prompt: str | None = None,
         layout: str = "placeholder",
@@ -198,6 +224,8 @@ class BevInstructionDataset(Dataset):
             samples = samples.filter(lambda weather: weather in weathers, input_columns="weather")
         if max_samples is not None and len(samples) > max_samples:
             samples = samples.shuffle(seed=seed).select(range(max_samples))
+        if balance_tasks and len(samples) > 0:
+            samples = samples.select(balanced_task_indices(samples["task"], seed))
         if len(samples) == 0:
             raise ValueError(
                 f"split {split!r} of {self.dataset_dir} has no samples for tasks={tasks} weathers={weathers}"
