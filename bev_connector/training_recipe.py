@@ -151,11 +151,12 @@ def _dataset_name(dataset_dir: str) -> str:
 def _training_summary(
     training_args: TrainingArguments, datasets: dict[str, Any], steps: int, alignment: AlignmentResult | None
 ) -> str:
+    probe_head = getattr(training_args, "probe_head", "per_task").replace("_", "-")
     stage_one = (
         ""
         if alignment is None
         else f"First {alignment.steps} steps of label-probe alignment without the LLM (peak learning rate "
-        f"{training_args.alignment_learning_rate:g}, {training_args.probe_head.replace('_', '-')} probe head), "
+        f"{training_args.alignment_learning_rate:g}, {probe_head} probe head), "
         "then the language-model loss. "
     )
     if getattr(training_args, "lm_stage_trainable", "connector") == "projection":
@@ -219,10 +220,11 @@ def run_training(
     collator = BevDataCollator(pad_token_id=int(tokenizer.pad_token_id), keep_metadata=True)
     resume = _resume_checkpoint(training_args)
     probe = None
+    probe_head = getattr(training_args, "probe_head", "per_task")  # ConnectorTrainingArguments checks it
     if float(getattr(training_args, "probe_loss_weight", 0.0)) > 0:
         torch.manual_seed(training_args.seed)
         # trained by stage 1 (if any), then jointly with the LM loss
-        probe = LabelProbe(config, len(TASKS), head=training_args.probe_head)
+        probe = LabelProbe(config, len(TASKS), head=probe_head)
     alignment = None
     alignment_steps = int(
         getattr(training_args, "alignment_steps", 0)
@@ -233,10 +235,10 @@ def run_training(
             model, datasets["train"], collator, steps=alignment_steps, tasks=TASKS,
             learning_rate=training_args.alignment_learning_rate, weight_decay=training_args.weight_decay,
             batch_size=training_args.per_device_train_batch_size, seed=training_args.seed,
-            eval_dataset=datasets["eval"], probe=probe, probe_head=training_args.probe_head,
+            eval_dataset=datasets["eval"], probe=probe, probe_head=probe_head,
         )  # fmt: skip
     connector = find_connector(model)[0]
-    if training_args.lm_stage_trainable == "projection":
+    if getattr(training_args, "lm_stage_trainable", "connector") == "projection":
         # Applied on resume too, so a resumed run keeps training the same parameters.
         for name, parameter in connector.named_parameters():
             parameter.requires_grad_(name.startswith("projection."))
