@@ -166,8 +166,8 @@ def build_compute_metrics(task_names: Sequence[str]) -> Callable[[EvalPrediction
     """`compute_metrics` for `ConnectorTrainer`: accuracy per task from the first-token scores.
 
     Reports `accuracy_<task>`, `majority_<task>` (share of the most frequent class among that task's evaluated
-    labels), `n_<task>`, `auc_<task>` (ROC AUC of the verdict margin `log p(class 1) - log p(class 0)`; NaN
-    with one class only), and `macro_accuracy` (mean over the tasks that were scored). When the predictions carry
+    labels), `n_<task>`, `auc_<task>` (ROC AUC of the verdict margin `log p(class 1) - log p(class 0)`; left
+    out when the task's labels hold one class only), and `macro_accuracy` (mean over the tasks that were scored). When the predictions carry
     a third column (a joint `LabelProbe`'s logit), also `probe_accuracy_<task>` and `probe_auc_<task>`. An AUC
     near 0.5 says the LLM does not tell the classes apart; a high AUC with an accuracy at the majority says it
     does but its verdict sits on one side of the threshold.
@@ -188,10 +188,13 @@ def build_compute_metrics(task_names: Sequence[str]) -> Callable[[EvalPrediction
             metrics[f"accuracy_{task}"] = accuracy
             metrics[f"majority_{task}"] = float(max(truth.mean(), 1.0 - truth.mean()))
             metrics[f"n_{task}"] = float(rows.sum())
-            metrics[f"auc_{task}"] = roc_auc(truth, scores[rows, 1] - scores[rows, 0])
+            both_classes = 0 < truth.sum() < truth.size  # else the AUC is undefined and left out
+            if both_classes:
+                metrics[f"auc_{task}"] = roc_auc(truth, scores[rows, 1] - scores[rows, 0])
             if scores.shape[1] > 2:
                 metrics[f"probe_accuracy_{task}"] = float(((scores[rows, 2] > 0) == truth).mean())
-                metrics[f"probe_auc_{task}"] = roc_auc(truth, scores[rows, 2])
+                if both_classes:
+                    metrics[f"probe_auc_{task}"] = roc_auc(truth, scores[rows, 2])
             accuracies.append(accuracy)
         if accuracies:
             metrics["macro_accuracy"] = float(np.mean(accuracies))

@@ -42,7 +42,7 @@ def test_compute_metrics_per_task_accuracy_and_majority_rate():
     assert metrics["accuracy_blockage"] == 0.5 and metrics["n_blockage"] == 2
     assert "accuracy_availability" not in metrics  # its only row could not be scored
     assert metrics["macro_accuracy"] == 0.5
-    assert math.isnan(metrics["auc_los"]) and math.isnan(metrics["auc_blockage"])  # one class each
+    assert "auc_los" not in metrics and "auc_blockage" not in metrics  # one class each: undefined
 
 
 def test_compute_metrics_auc_ranks_the_verdict_margin_and_the_probe_logit():
