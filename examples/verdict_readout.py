@@ -16,34 +16,35 @@ training episodes and does not carry over, even where a label probe on the same 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, Subset
+from transformers import EvalPrediction
 
 from bev_connector.data.collator import METADATA_KEYS, BevDataCollator
-from bev_connector.eval.metrics import TASKS, roc_auc
+from bev_connector.eval.metrics import TASKS
 from bev_connector.recipe_args import parse_recipe_args
-from bev_connector.training import first_token_class_scores
-from bev_connector.training_recipe import prepare_run
+from bev_connector.training import build_compute_metrics, first_token_class_scores
+from bev_connector.training_recipe import build_datasets, prepare_run
 
 
-def verdict_margins(model, dataset, collator, batch_size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """`(task index [N], label [N], margin log p(class 1) - log p(class 0) [N])` over `dataset`."""
-    candidates = (
-        dataset.dataset.class_first_tokens() if isinstance(dataset, Subset) else dataset.class_first_tokens()
-    )
-    tasks, labels, margins = [], [], []
+def verdict_scores(model, dataset, collator, candidates, batch_size: int) -> tuple[np.ndarray, np.ndarray]:
+    """`(scores [N, 2], meta [N, 2])` over `dataset`: the log-probabilities of each task's two first answer tokens
+    (`candidates [num_tasks, 2]`) and `(task index, class label)`, as `ConnectorTrainer.prediction_step` gives
+    them to `build_compute_metrics`."""
+    scores, meta = [], []
     with torch.no_grad():
         for batch in DataLoader(dataset, batch_size=batch_size, collate_fn=collator):
-            meta = {key: batch.pop(key) for key in METADATA_KEYS if key in batch}
+            info = {key: batch.pop(key) for key in METADATA_KEYS if key in batch}
             outputs = model(**batch)
-            scores = first_token_class_scores(outputs.logits, outputs.labels, candidates[meta["task_index"]])
-            tasks.append(meta["task_index"].numpy())
-            labels.append(meta["class_label"].numpy())
-            margins.append((scores[:, 1] - scores[:, 0]).numpy())
-    return np.concatenate(tasks), np.concatenate(labels), np.concatenate(margins)
+            scores.append(
+                first_token_class_scores(outputs.logits, outputs.labels, candidates[info["task_index"]])
+            )
+            meta.append(torch.stack([info["task_index"], info["class_label"]], dim=-1))
+    return torch.cat(scores).numpy(), torch.cat(meta).numpy()
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -58,40 +59,47 @@ def main(argv: list[str] | None = None) -> None:
     args, recipe_argv = parser.parse_known_args(argv)
     if args.train_stride < 1:
         parser.error(f"--train-stride must be >= 1, got {args.train_stride}")
+    splits = args.splits.split(",")
     recipe_argv = [a for a in recipe_argv if a != "--"]
-    for split in args.splits.split(","):
-        model_args, data_args, connector_args, training_args = parse_recipe_args(
-            [
-                *recipe_argv,
-                "--connector_path",
-                args.connector,
-                "--eval_split",
-                split,
-                "--max_eval_samples",
-                "1000000",
-            ]
-        )
-        model, tokenizer, datasets = prepare_run(model_args, data_args, connector_args, training_args.seed)
-        model.eval()
-        dataset = datasets["eval"]
+    model_args, data_args, connector_args, training_args = parse_recipe_args(
+        [
+            *recipe_argv,
+            "--connector_path",
+            args.connector,
+            "--eval_split",
+            splits[0],
+            "--max_eval_samples",
+            "1000000",
+        ]
+    )
+    # One load of the backbone and connector; the first split is the run's evaluation split.
+    model, tokenizer, datasets = prepare_run(model_args, data_args, connector_args, training_args.seed)
+    model.eval()
+    collator = BevDataCollator(pad_token_id=int(tokenizer.pad_token_id), keep_metadata=True)
+    candidates = datasets["eval"].class_first_tokens()
+    compute_metrics = build_compute_metrics(TASKS)
+    for split in splits:
+        if split == data_args.eval_split:
+            dataset = datasets["eval"]
+        elif split == data_args.train_split:
+            dataset = datasets["train"]
+        else:
+            other = dataclasses.replace(data_args, eval_split=split)
+            dataset = build_datasets(other, tokenizer, datasets["eval"].config, datasets["eval"].cache,
+                                     training_args.seed)["eval"]  # fmt: skip
         if split == data_args.train_split:
             dataset = Subset(dataset, list(range(0, len(dataset), args.train_stride)))
-        collator = BevDataCollator(pad_token_id=int(tokenizer.pad_token_id), keep_metadata=True)
-        task_index, label, margin = verdict_margins(model, dataset, collator, args.batch_size)
+        scores, meta = verdict_scores(model, dataset, collator, candidates, args.batch_size)
+        metrics = compute_metrics(EvalPrediction(scores, meta))
         for index, task in enumerate(TASKS):
-            rows = (task_index == index) & np.isfinite(margin)
-            if not rows.any():
+            if f"accuracy_{task}" not in metrics:
                 continue
-            truth, said_yes = label[rows], margin[rows] > 0
-            row = {
-                "split": split,
-                "task": task,
-                "n": int(rows.sum()),
-                "accuracy": round(float((said_yes == truth).mean()), 4),
-                "auc": round(roc_auc(truth, margin[rows]), 4),
-                "yes_rate": round(float(said_yes.mean()), 4),
-                "majority": round(float(max(truth.mean(), 1.0 - truth.mean())), 4),
-            }
+            rows = (meta[:, 0] == index) & ~np.isnan(scores).any(axis=1)
+            row = {"split": split, "task": task, "n": int(metrics[f"n_{task}"])}
+            for name in ("accuracy", "auc"):
+                row[name] = round(metrics.get(f"{name}_{task}", float("nan")), 4)
+            row["yes_rate"] = round(float((scores[rows, 1] > scores[rows, 0]).mean()), 4)
+            row["majority"] = round(metrics[f"majority_{task}"], 4)
             print(json.dumps(row), flush=True)
 
 
