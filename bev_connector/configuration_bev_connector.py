@@ -96,6 +96,11 @@ class BevConnectorConfig(PretrainedConfig):
             aggregator, so the connector knows which cells the link crosses, and inject one more token, `F_link`:
             the aggregated map sampled along that segment. The forward then needs `rsu_position [B, 3]`. The
             training recipe's configs turn it on.
+        instruction_aware_link_token (`bool`, defaults to `False`):
+            Modulate `F_link` by the instruction (FiLM from the mean of its LLM embeddings, zero-initialised).
+            Off, `F_link` is the same whatever is asked, and the frozen LLM must learn from the question which part
+            of it to read; on, the connector can put the asked task's answer along one direction. Needs
+            `use_link_geometry`.
         modality (`str`, defaults to `"camera+lidar"`):
             Which sensors the frozen encoder used for the BEV features this connector reads: `"camera+lidar"`,
             `"camera"` or `"lidar"`. Recorded so that features and connector match.
@@ -138,6 +143,7 @@ class BevConnectorConfig(PretrainedConfig):
         use_qformer: bool = True,
         use_ego_cross_attention: bool = True,
         use_link_geometry: bool = False,
+        instruction_aware_link_token: bool = False,
         modality: str = "camera+lidar",
         dropout: float = 0.0,
         initializer_range: float = 0.02,
@@ -172,6 +178,7 @@ class BevConnectorConfig(PretrainedConfig):
         self.use_qformer = use_qformer
         self.use_ego_cross_attention = use_ego_cross_attention
         self.use_link_geometry = use_link_geometry
+        self.instruction_aware_link_token = instruction_aware_link_token
         self.modality = modality
         self.dropout = dropout
         self.initializer_range = initializer_range
@@ -208,13 +215,18 @@ class BevConnectorConfig(PretrainedConfig):
                 raise ValueError(f"BevConnectorConfig.{name} must be a positive integer, got {value!r}")
         switches = [
             "use_temporal_fusion", "use_multi_agent_warp", "use_helpers", "use_qformer", "use_ego_cross_attention",
-            "use_link_geometry",
+            "use_link_geometry", "instruction_aware_link_token",
         ]  # fmt: skip
         for name in switches:
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(
                     f"BevConnectorConfig.{name} must be True or False, got {getattr(self, name)!r}"
                 )
+        if self.instruction_aware_link_token and not self.use_link_geometry:
+            raise ValueError(
+                "BevConnectorConfig.instruction_aware_link_token=True needs use_link_geometry=True (it modulates "
+                "the link token)"
+            )
         if not self.bev_range_m > 0:
             raise ValueError(f"BevConnectorConfig.bev_range_m must be > 0 metres, got {self.bev_range_m!r}")
         if self.bev_height != self.bev_width:

@@ -120,6 +120,10 @@ class FanInScaledConv2d(nn.Conv2d):
     """A convolution initialised with std `1/sqrt(fan_in)`, for the same reason as `FanInScaledLinear`."""
 
 
+class ZeroInitLinear(nn.Linear):
+    """A linear map initialised to zero (weight and bias): a conditioning branch that starts switched off."""
+
+
 class TemporalSelfAttention(nn.Module):
     """Per-cell temporal self-attention over the aligned window (BEVFormer TSA generalised to `T` frames).
 
@@ -373,6 +377,11 @@ class LinkToken(nn.Module):
     samples, in order from the ego outwards, and the segment's length over `bev_range_m` are projected to the
     Q-Former width. Pooling or attention over the whole map averages the few cells the line of sight crosses with
     every other cell; this token reads exactly those cells, which decide LoS and an imminent blockage.
+
+    With `instruction_aware_link_token` the normalised token is modulated by the instruction (FiLM):
+    `F_link * (1 + gamma) + beta`, with `[gamma; beta]` a linear map of the instruction's mean LLM embedding,
+    initialised to zero so the token starts as it would be without it. The token then depends on the question,
+    so it can carry the asked task's answer along one direction.
     """
 
     def __init__(self, config: BevConnectorConfig) -> None:
@@ -382,13 +391,41 @@ class LinkToken(nn.Module):
             LINK_POINTS * config.aggregator_channels + 1, config.qformer_hidden_size
         )
         self.norm = nn.LayerNorm(config.qformer_hidden_size)
+        self.instruction_film = (
+            nn.Sequential(
+                nn.LayerNorm(config.llm_hidden_size),
+                ZeroInitLinear(config.llm_hidden_size, 2 * config.qformer_hidden_size),
+            )
+            if config.instruction_aware_link_token
+            else None
+        )
 
-    def forward(self, aggregated: torch.Tensor, rsu_xy: torch.Tensor) -> torch.Tensor:
-        """`B_agg [B, C_agg, H, W]` and the RSU in the ego frame `[B, 2]` -> `[B, 1, D_q]`."""
+    def forward(
+        self,
+        aggregated: torch.Tensor,
+        rsu_xy: torch.Tensor,
+        instruction_embeds: torch.Tensor | None = None,
+        instruction_mask: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """`B_agg [B, C_agg, H, W]` and the RSU in the ego frame `[B, 2]` -> `[B, 1, D_q]`.
+
+        `instruction_embeds [B, L, llm_hidden_size]` and `instruction_mask [B, L]` modulate the token when the
+        config asks for it; without an instruction the token is left as it is.
+        """
         samples = sample_along_link(aggregated, rsu_xy, LINK_POINTS, self.bev_range_m)
         length = rsu_xy.norm(dim=-1, keepdim=True) / self.bev_range_m
         features = torch.cat([samples.flatten(1), length.to(samples.dtype)], dim=1)
-        return self.norm(self.projection(features))[:, None]
+        token = self.norm(self.projection(features))
+        if self.instruction_film is not None and instruction_embeds is not None:
+            embeds = instruction_embeds.to(token.dtype)
+            if instruction_mask is None:
+                weights = torch.ones(embeds.shape[:2], dtype=token.dtype, device=token.device)
+            else:
+                weights = instruction_mask.to(device=token.device, dtype=token.dtype)
+            mean = (embeds * weights[..., None]).sum(1) / weights.sum(1, keepdim=True).clamp_min(1.0)
+            gamma, beta = self.instruction_film(mean).chunk(2, dim=-1)
+            token = token * (1.0 + gamma) + beta
+        return token[:, None]
 
 
 class EgoCrossAttention(nn.Module):
@@ -460,6 +497,9 @@ class BevInjectionConnectorPreTrainedModel(PreTrainedModel):
         elif isinstance(module, (FanInScaledLinear, FanInScaledConv2d)):
             fan_in = module.weight[0].numel()
             init.normal_(module.weight, mean=0.0, std=fan_in**-0.5)
+        elif isinstance(module, ZeroInitLinear):
+            init.zeros_(module.weight)
+            init.zeros_(module.bias)
 
 
 class BevInjectionConnector(BevInjectionConnectorPreTrainedModel):
@@ -734,7 +774,7 @@ class BevInjectionConnector(BevInjectionConnectorPreTrainedModel):
 
         tokens = [ego_tokens, bev_tokens]
         if self.link_token is not None:
-            tokens.append(self.link_token(aggregated, rsu_xy))
+            tokens.append(self.link_token(aggregated, rsu_xy, instruction_embeds, instruction_mask))
         inputs_embeds = self.projection(torch.cat(tokens, dim=1))
         num_ego, num_bev = ego_tokens.shape[1], bev_tokens.shape[1]
         attention_mask = torch.ones(inputs_embeds.shape[:2], dtype=torch.long, device=inputs_embeds.device)

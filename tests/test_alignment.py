@@ -95,26 +95,35 @@ class _LosOnly(Dataset):
         return {**item, "class_label": int(item["task_index"] == TASKS.index("los"))}
 
 
-@pytest.mark.parametrize("use_qformer", [True, False])
-def test_a_shared_probe_tells_the_tasks_apart_only_through_the_instruction(smoke, tmp_path, use_qformer):
-    flags = () if use_qformer else ("--use_qformer", "false")
+@pytest.mark.parametrize(
+    "flags, reads_the_instruction",
+    [
+        ((), True),  # the instruction-aware Q-Former
+        (("--use_qformer", "false"), False),
+        (("--use_qformer", "false", "--instruction_aware_link_token", "true"), True),  # the link token alone
+    ],
+)
+def test_a_shared_probe_tells_the_tasks_apart_only_through_the_instruction(
+    smoke, tmp_path, flags, reads_the_instruction
+):
     model_args, data_args, connector_args, training_args = _args(smoke, tmp_path, *flags)
     cache = open_feature_cache(data_args.dataset_dir, data_args.cache_name)
     torch.manual_seed(0)
     model, tokenizer = build_model(model_args, connector_args.overrides(), cache)
-    assert model.connector.config.use_qformer is use_qformer
+    assert model.connector.config.use_qformer is not ("--use_qformer" in flags)
     datasets = build_datasets(data_args, tokenizer, model.connector.config, cache, seed=0)
     collator = BevDataCollator(pad_token_id=int(tokenizer.pad_token_id), keep_metadata=True)
     train = _LosOnly(datasets["train"])
     result = align_connector(model, train, collator, steps=100, tasks=TASKS, batch_size=8, seed=0,
                              eval_dataset=train, probe_head="shared")  # fmt: skip
     accuracy = result.validation_accuracy
-    if use_qformer:
-        # The instruction-aware Q-Former routes: the one read-out answers each task.
+    if reads_the_instruction:
+        # The instruction-aware Q-Former, or the instruction-aware link token, routes: the one read-out answers
+        # each task.
         assert all(accuracy[task] == 1.0 for task in TASKS), accuracy
     else:
-        # Without it the tokens of a frame are the same for every question, so one read-out cannot tell a LoS
-        # question (label 1) from an availability question (label 0) on the same frame.
+        # Without either the tokens of a frame are the same for every question, so one read-out cannot tell a
+        # LoS question (label 1) from an availability question (label 0) on the same frame.
         assert accuracy["los"] + accuracy["availability"] < 2.0, accuracy
 
 

@@ -110,3 +110,40 @@ def test_sampling_along_the_link_reads_the_cells_the_segment_crosses():
     assert away.abs().max() == 0
     off_grid = sample_along_link(bev + 1.0, torch.tensor([[60.0, 0.0]]), 16, rng)[0, :, 0]
     assert off_grid[0] == 1.0 and off_grid[-1] == 0.0  # zero beyond the grid's edge
+
+
+def test_an_instruction_aware_link_token_starts_as_the_plain_one_and_learns_to_follow_the_question():
+    plain = build(tiny_config(use_link_geometry=True))
+    aware = build(tiny_config(use_link_geometry=True, instruction_aware_link_token=True))
+    film = aware.link_token.instruction_film[-1]
+    assert torch.count_nonzero(film.weight) == 0 and torch.count_nonzero(film.bias) == 0  # zero-initialised
+    # Same weights everywhere else: at initialisation the tokens are the plain connector's, for any question.
+    missing, unexpected = aware.load_state_dict(plain.state_dict(), strict=False)
+    assert not unexpected and all("instruction_film" in name for name in missing)
+    inputs = {**make_inputs(), "rsu_position": _rsu()}
+    torch.testing.assert_close(run(aware, inputs).inputs_embeds, run(plain, inputs).inputs_embeds)
+    # Once the branch has weights, another question changes the link token, and only through the link token
+    # of a connector whose Q-Former is switched off.
+    torch.nn.init.normal_(film.weight, std=0.5)
+    other = {**inputs, "instruction_embeds": torch.randn_like(inputs["instruction_embeds"])}
+    before, after = run(aware, inputs), run(aware, other)
+    assert relative_change(after.link_tokens, before.link_tokens) > 1e-2
+    # Padding is left out of the instruction's mean.
+    padded = {
+        **inputs,
+        "instruction_embeds": torch.cat([inputs["instruction_embeds"], torch.randn(B, 3, LLM)], 1),
+        "instruction_mask": torch.cat([torch.ones(B, 5), torch.zeros(B, 3)], 1).long(),
+    }
+    torch.testing.assert_close(run(aware, padded).link_tokens, before.link_tokens)
+    no_qformer = build(tiny_config(use_link_geometry=True, instruction_aware_link_token=True, use_qformer=False))
+    torch.nn.init.normal_(no_qformer.link_token.instruction_film[-1].weight, std=0.5)
+    before, after = run(no_qformer, inputs), run(no_qformer, other)
+    torch.testing.assert_close(after.bev_tokens, before.bev_tokens)
+    assert relative_change(after.link_tokens, before.link_tokens) > 1e-2
+
+
+def test_an_instruction_aware_link_token_needs_the_link():
+    with pytest.raises(ValueError, match="instruction_aware_link_token=True needs use_link_geometry=True"):
+        tiny_config(instruction_aware_link_token=True)
+    with pytest.raises(ValueError, match="instruction_aware_link_token must be True or False"):
+        tiny_config(use_link_geometry=True, instruction_aware_link_token="yes")
