@@ -237,6 +237,9 @@ def run_training(
             batch_size=training_args.per_device_train_batch_size, seed=training_args.seed,
             eval_dataset=datasets["eval"], probe=probe, probe_head=probe_head,
         )  # fmt: skip
+        if int(os.environ.get("RANK", "0")) == 0:
+            # the stage's probe accuracy now, not only in all_results.json when the LM stage ends
+            print(json.dumps({"alignment": alignment.summary()}), flush=True)
     connector = find_connector(model)[0]
     if getattr(training_args, "lm_stage_trainable", "connector") == "projection":
         # Applied on resume too, so a resumed run keeps training the same parameters.

@@ -136,12 +136,15 @@ def test_the_probe_head_is_checked():
         LabelProbe(config, len(TASKS), head="both")
 
 
-def test_the_recipe_aligns_first_records_it_and_skips_it_on_resume(smoke, tmp_path):
+def test_the_recipe_aligns_first_records_it_and_skips_it_on_resume(smoke, tmp_path, capsys):
     out = tmp_path / "aligned"
     result = run_training(*_args(smoke, out, "--alignment_steps", "4", "--max_steps", "3"))
     assert result.alignment is not None and result.alignment.steps == 4
     summary = json.loads((out / "all_results.json").read_text())["alignment"]
     assert summary["steps"] == 4 and set(summary["validation_probe_accuracy"]) <= set(TASKS)
+    # printed when the stage ends, before the LM stage's logs
+    printed = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith('{"alignment"')]
+    assert printed == [{"alignment": summary}]
     assert "First 4 steps of label-probe alignment without the LLM" in ModelCard.load(out / "README.md").text
     assert "per-task probe head" in ModelCard.load(out / "README.md").text
     assert set(load_file(out / "model.safetensors")) == set(result.model.connector.state_dict())
@@ -288,3 +291,55 @@ def test_verdict_readout_example_matches_the_trainers_evaluation(smoke, tmp_path
         assert row["accuracy"] == pytest.approx(trainer_metrics[f"accuracy_{row['task']}"], abs=1e-4)
         assert row["n"] == trainer_metrics[f"n_{row['task']}"]
         assert row["majority"] == pytest.approx(trainer_metrics[f"majority_{row['task']}"], abs=1e-4)
+
+
+def _load_example(name: str):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "examples" / f"{name}.py")
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    return example
+
+
+def test_token_probe_fits_a_held_out_label_that_one_feature_carries():
+    example = _load_example("token_probe")
+    generator = torch.Generator().manual_seed(0)
+    features = torch.randn(200, 6, generator=generator) * torch.tensor([1.0, 5.0, 1.0, 1.0, 1.0, 1.0])
+    labels = (features[:, 2] > 0.3).long()  # one feature decides, on a scale unlike the others'
+    probe = example.fit_logistic_probe(features[:150], labels[:150], l2=0.01)
+    held_out = probe(features[150:])
+    assert held_out.shape == (50,)
+    assert ((held_out > 0).long() == labels[150:]).float().mean() >= 0.9
+    noise = example.fit_logistic_probe(features[:150], torch.randint(0, 2, (150,), generator=generator), 0.01)
+    assert abs(float(noise(features[150:]).mean())) < 1.0  # random labels: logits stay near the prior
+
+
+def test_token_probe_example_reads_every_token_group_of_a_trained_connector(smoke, tmp_path, capsys):
+    example = _load_example("token_probe")
+    out = tmp_path / "trained"
+    model_args, data_args, connector_args, training_args = _args(smoke, out, "--max_steps", "1")
+    run_training(model_args, data_args, connector_args, training_args)
+    model, tokenizer, datasets = prepare_run(
+        *parse_recipe_args(["--config", TINY, "--dataset_dir", str(smoke), "--cache_name", CACHE_NAME,
+                            "--eval_split", "train", "--output_dir", str(tmp_path / "unused"),
+                            "--connector_path", str(out)])[:3], seed=0
+    )  # fmt: skip
+    collator = BevDataCollator(pad_token_id=int(tokenizer.pad_token_id), keep_metadata=True)
+    groups, meta = example.token_groups(model.eval(), datasets["train"], collator, batch_size=4)
+    hidden = model.connector.config.llm_hidden_size
+    assert set(groups) == {"ego", "bev", "link"}  # the tiny recipe draws the link
+    assert all(tuple(g.shape) == (len(datasets["train"]), hidden) for g in groups.values())
+    assert meta.shape == (len(datasets["train"]), 2)
+    capsys.readouterr()
+    example.main(["--connector", str(out), "--eval-split", "train", "--", "--config", TINY, "--dataset_dir",
+                  str(smoke), "--cache_name", CACHE_NAME, "--output_dir", str(tmp_path / "unused")])  # fmt: skip
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
+    # one row per token group (and all three) for each task whose training samples hold both classes
+    both = [t for i, t in enumerate(TASKS) if len(set(meta[meta[:, 0] == i, 1].tolist())) == 2]
+    assert both and [(row["task"], row["tokens"]) for row in rows] == [
+        (task, name) for task in both for name in ("ego", "bev", "link", "all")
+    ]
+    for row in rows:
+        count = int((meta[:, 0] == TASKS.index(row["task"])).sum())
+        assert row["split"] == "train" and row["n"] == row["n_fit"] == count
+        assert row["auc"] == row["fit_auc"]  # scored on the samples it was fitted on
+        assert 0.0 <= row["accuracy"] <= 1.0 and 0.5 <= row["majority"] <= 1.0
