@@ -195,6 +195,27 @@ def prepare_run(
     return model, tokenizer, build_datasets(data_args, tokenizer, config, cache, seed)
 
 
+def prepare_readout(
+    recipe_argv: list[str], connector_path: str, eval_split: str
+) -> tuple[Any, Any, dict[str, Any], BevDataCollator, tuple[Any, ...]]:
+    """A trained connector on its backbone, in eval mode, for reading it out over whole splits.
+
+    `recipe_argv` are `recipes/train.py` flags (a `--` among them is dropped); the connector is loaded from
+    `connector_path` and `eval_split` is read in full.
+
+    Returns:
+        `(model, tokenizer, datasets, collator, parsed)`: `prepare_run`'s three, a collator that keeps each
+        sample's metadata, and the four parsed argument objects.
+    """
+    argv = [arg for arg in recipe_argv if arg != "--"]
+    parsed = parse_recipe_args(
+        [*argv, "--connector_path", connector_path, "--eval_split", eval_split, "--max_eval_samples", "1000000"]
+    )
+    model, tokenizer, datasets = prepare_run(*parsed[:3], parsed[3].seed)
+    collator = BevDataCollator(pad_token_id=int(tokenizer.pad_token_id), keep_metadata=True)
+    return model.eval(), tokenizer, datasets, collator, parsed
+
+
 def run_training(
     model_args: ModelArguments,
     data_args: DataArguments,

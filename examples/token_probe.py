@@ -24,10 +24,9 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from bev_connector.data.collator import METADATA_KEYS, BevDataCollator
+from bev_connector.data.collator import METADATA_KEYS
 from bev_connector.eval.metrics import TASKS, roc_auc
-from bev_connector.recipe_args import parse_recipe_args
-from bev_connector.training_recipe import prepare_run
+from bev_connector.training_recipe import prepare_readout
 
 
 def token_groups(model, dataset, collator, batch_size: int) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
@@ -85,15 +84,7 @@ def main(argv: list[str] | None = None) -> None:
     args, recipe_argv = parser.parse_known_args(argv)
     if not args.l2 >= 0:
         parser.error(f"--l2 must be >= 0, got {args.l2}")
-    recipe_argv = [a for a in recipe_argv if a != "--"]
-    model_args, data_args, connector_args, training_args = parse_recipe_args(
-        [*recipe_argv, "--connector_path", args.connector, "--eval_split", args.eval_split,
-         "--max_eval_samples", "1000000"]
-    )  # fmt: skip
-    model, tokenizer, datasets = prepare_run(model_args, data_args, connector_args, training_args.seed)
-    model.eval()
-    collator = BevDataCollator(pad_token_id=int(tokenizer.pad_token_id), keep_metadata=True)
-    torch.manual_seed(training_args.seed)
+    model, _, datasets, collator, _ = prepare_readout(recipe_argv, args.connector, args.eval_split)
     train, train_meta = token_groups(model, datasets["train"], collator, args.batch_size)
     held_out, held_out_meta = token_groups(model, datasets["eval"], collator, args.batch_size)
     combinations = {name: [name] for name in train} | {"all": list(train)}

@@ -24,11 +24,10 @@ import torch
 from torch.utils.data import DataLoader, Subset
 from transformers import EvalPrediction
 
-from bev_connector.data.collator import METADATA_KEYS, BevDataCollator
+from bev_connector.data.collator import METADATA_KEYS
 from bev_connector.eval.metrics import TASKS
-from bev_connector.recipe_args import parse_recipe_args
 from bev_connector.training import build_compute_metrics, first_token_class_scores
-from bev_connector.training_recipe import build_datasets, prepare_run
+from bev_connector.training_recipe import build_datasets, prepare_readout
 
 
 def verdict_scores(model, dataset, collator, candidates, batch_size: int) -> tuple[np.ndarray, np.ndarray]:
@@ -60,22 +59,9 @@ def main(argv: list[str] | None = None) -> None:
     if args.train_stride < 1:
         parser.error(f"--train-stride must be >= 1, got {args.train_stride}")
     splits = args.splits.split(",")
-    recipe_argv = [a for a in recipe_argv if a != "--"]
-    model_args, data_args, connector_args, training_args = parse_recipe_args(
-        [
-            *recipe_argv,
-            "--connector_path",
-            args.connector,
-            "--eval_split",
-            splits[0],
-            "--max_eval_samples",
-            "1000000",
-        ]
-    )
     # One load of the backbone and connector; the first split is the run's evaluation split.
-    model, tokenizer, datasets = prepare_run(model_args, data_args, connector_args, training_args.seed)
-    model.eval()
-    collator = BevDataCollator(pad_token_id=int(tokenizer.pad_token_id), keep_metadata=True)
+    model, tokenizer, datasets, collator, parsed = prepare_readout(recipe_argv, args.connector, splits[0])
+    data_args, training_args = parsed[1], parsed[3]
     candidates = datasets["eval"].class_first_tokens()
     compute_metrics = build_compute_metrics(TASKS)
     for split in splits:
