@@ -59,6 +59,27 @@ def takes_logits_to_keep(model: nn.Module) -> bool:
     return "logits_to_keep" in inspect.signature(base_model_of(model).forward).parameters
 
 
+def _contiguous_input(module: nn.Module, args: tuple[Any, ...]) -> tuple[Any, ...]:
+    hidden, *rest = args
+    return (hidden.contiguous(), *rest)
+
+
+def make_lm_head_input_contiguous(model: nn.Module) -> None:
+    """Give the backbone's vocabulary projection a contiguous input (a forward pre-hook, registered once).
+
+    `logits_to_keep` slices the last positions of the hidden states `[B, L, H]`, a non-contiguous view, and on a
+    CPU a linear layer over such a view falls back to a batched matmul that copies its `[V, H]` weight once per
+    row (pytorch/pytorch#151934). For SmolLM2 in bfloat16 (batch 8, 96 positions, 36 kept, 2 threads) that made
+    the projection 43x and the backbone's forward + backward 2.0x slower (benchmarks/bench_lm_head_input.py);
+    in float32 1.4x and 1.03x. Copying the few kept positions costs next to nothing.
+    """
+    head = base_model_of(model).get_output_embeddings()
+    if head is None or getattr(head, "_bev_contiguous_input", False):
+        return
+    head.register_forward_pre_hook(_contiguous_input)
+    head._bev_contiguous_input = True
+
+
 def text_config_of(model: nn.Module) -> Any:
     """The config of the backbone's language model (`text_config` for VLMs such as Mllama or Llava)."""
     config = base_model_of(model).config

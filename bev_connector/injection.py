@@ -115,6 +115,7 @@ class BevInjectedModel(nn.Module):
         self.connector = connector
         self._activation_checkpointing = False
         self._takes_logits_to_keep = backbones.takes_logits_to_keep(backbone)
+        backbones.make_lm_head_input_contiguous(backbone)
         if not backbones.is_peft_model(backbone):
             backbones.freeze(backbone)
         backbone.eval()

@@ -148,6 +148,31 @@ def test_logits_on_the_answer_span_give_the_full_sequences_loss(family_model, la
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
 
 
+def test_vocabulary_projection_reads_a_contiguous_input(family_model):
+    """The answer-span slice reaches the LM head as a contiguous tensor (a strided view takes a slow CPU path),
+    in training and in generation, and attaching twice registers the hook once."""
+    _, model, tokenizer = family_model
+    head = model.backbone.get_output_embeddings()
+    seen = []
+    probe = head.register_forward_pre_hook(lambda module, args: seen.append(args[0].is_contiguous()))
+    try:
+        attach(model.backbone, tokenizer=tokenizer, **TINY_CONNECTOR)
+        with torch.no_grad():
+            cut = model(**encode(model, tokenizer, "placeholder"), **bev_batch(model.config))
+            model.generate(
+                **encode(model, tokenizer, "placeholder", answers=None),
+                **bev_batch(model.config),
+                max_new_tokens=2,
+                do_sample=False,
+                pad_token_id=tokenizer.pad_token_id,
+            )
+    finally:
+        probe.remove()
+    assert cut.logits.shape[1] < cut.attention_mask.shape[1]  # the answer span only: a slice of the hidden states
+    assert len(head._forward_pre_hooks) == 1
+    assert len(seen) >= 3 and all(seen)
+
+
 @pytest.mark.parametrize("layout", LAYOUTS)
 def test_generate_agrees_with_teacher_forcing(family_model, layout):
     """Greedy generate() through the wrapper = argmax of the wrapper's own forward over prompt + generated."""
