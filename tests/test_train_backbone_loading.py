@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+import transformers
 from injection_helpers import (
     ANSWERS,
     INSTRUCTIONS,
@@ -11,6 +12,7 @@ from injection_helpers import (
     assert_steps_move_the_connector_only,
     bev_batch,
 )
+from transformers.testing_utils import CaptureLogger
 
 from bev_connector import attach, encode_examples
 from bev_connector.backbone_loading import (
@@ -58,6 +60,20 @@ def test_embedded_smollm2_is_found_in_the_wheel_and_dtypes_are_checked():
         resolve_dtype("fp8")
     with pytest.raises(ValueError, match="backbone must be"):
         load_backbone("")
+
+
+def test_embedded_smollm2_loads_as_a_dense_model_of_the_asked_dtype():
+    """The real embedded LLM: a 30-layer Llama of plain bfloat16 linear layers, no packed GGUF modules, and no
+    warning about them in the log."""
+    logger = transformers.logging.get_logger("transformers.quantizers.quantizer_gguf")
+    with CaptureLogger(logger) as captured:
+        model, tokenizer = load_backbone("smollm2", dtype="bfloat16")
+    assert "packed" not in captured.out
+    assert type(model).__name__ == "LlamaForCausalLM" and model.config.num_hidden_layers == 30
+    linears = [m for m in model.modules() if "Linear" in type(m).__name__]
+    assert linears and all(type(m) is torch.nn.Linear for m in linears)
+    assert {m.weight.dtype for m in linears} == {torch.bfloat16}
+    assert model.config._name_or_path == "smollm2" and tokenizer.eos_token is not None
 
 
 def test_bfloat16_if_native_follows_the_hardware_and_a_bfloat16_backbone_trains_the_float32_connector():
