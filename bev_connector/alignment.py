@@ -142,6 +142,7 @@ def align_connector(
     probe: LabelProbe | None = None,
     schedule: str = "cosine",
     probe_head: str = "per_task",
+    progress: bool = True,
 ) -> AlignmentResult:
     """Train `model.connector` with a `LabelProbe` for `steps` AdamW steps; the LLM is not run.
 
@@ -159,6 +160,7 @@ def align_connector(
         probe_head: the new probe's `head` (`"per_task"` or `"shared"`, see `LabelProbe`); unused with `probe`.
         schedule: `"cosine"` (linear warm-up over 5 % of the steps, then cosine decay to 0, so the connector
             ends at rest rather than at one noisy step of a constant rate) or `"constant"`.
+        progress: show a progress bar.
     """
     if schedule not in ALIGNMENT_SCHEDULES:
         raise ValueError(f"alignment schedule must be one of {ALIGNMENT_SCHEDULES}, got {schedule!r}")
@@ -185,7 +187,7 @@ def align_connector(
     result = AlignmentResult(steps=0, seconds=0.0)
     start = time.perf_counter()
     running, count = 0.0, 0
-    progress = tqdm(total=steps, desc="align connector (no LLM)")
+    progress = tqdm(total=steps, desc="align connector (no LLM)", disable=not progress)
     while result.steps < steps:
         for batch in loader:
             logits = _probe_logits(model, probe, batch)

@@ -257,6 +257,7 @@ def run_training(
             learning_rate=training_args.alignment_learning_rate, weight_decay=training_args.weight_decay,
             batch_size=training_args.per_device_train_batch_size, seed=training_args.seed,
             eval_dataset=datasets["eval"], probe=probe, probe_head=probe_head,
+            progress=not training_args.disable_tqdm,
         )  # fmt: skip
         if int(os.environ.get("RANK", "0")) == 0:
             # the stage's probe accuracy now, not only in all_results.json when the LM stage ends

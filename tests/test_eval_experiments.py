@@ -7,6 +7,8 @@ that a rerun resumes instead of recomputing.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import shlex
 
@@ -22,8 +24,19 @@ from bev_connector.recipe_args import parse_recipe_args
 @pytest.fixture(scope="module")
 def experiment(tmp_path_factory):
     out = tmp_path_factory.mktemp("experiments") / "smoke"
-    results = run_experiments("smoke", out, progress=False)
+    stderr = io.StringIO()
+    with contextlib.redirect_stderr(stderr):
+        results = run_experiments("smoke", out, progress=False)
+    (out / "stderr.txt").write_text(stderr.getvalue())
     return out, results
+
+
+def test_without_progress_no_stage_draws_a_progress_bar(experiment):
+    """progress=False (`--no-progress`) reaches every stage: the alignment, the Trainer, the heads, scoring."""
+    out, _ = experiment
+    stderr = (out / "stderr.txt").read_text()
+    for bar in ("align connector", "train lstm", "score candidates", "it/s]", "s/it]"):
+        assert bar not in stderr, (bar, stderr[-2000:])
 
 
 def test_every_table_and_figure_is_produced(experiment):

@@ -188,7 +188,9 @@ def run_pretraining(args: EncoderPretrainingArguments, training_args: TrainingAr
             dataset = SemanticMapDataset(args.dataset_dir, config, [split], args.eval_frame_stride)
         except ValueError:  # a preset without this split (e.g. no validation episode)
             continue
-        report["bev_iou"][split] = evaluate_bev_iou(model, dataset, batch_size=args.eval_batch_size)
+        report["bev_iou"][split] = evaluate_bev_iou(
+            model, dataset, batch_size=args.eval_batch_size, progress=not training_args.disable_tqdm
+        )
     save_frozen_encoder(model, training_args.output_dir, report)
     report["output_dir"] = str(training_args.output_dir)
     return report

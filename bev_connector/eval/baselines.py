@@ -223,6 +223,7 @@ def train_sequence_head(
     validation_labels: torch.Tensor,
     arguments: HeadTrainingArguments | None = None,
     description: str = "head",
+    progress: bool = True,
 ) -> TrainedHead:
     """Train one head from scratch; return the weights of the epoch with the lowest validation loss.
 
@@ -233,6 +234,7 @@ def train_sequence_head(
         validation_bev, validation_labels: the same for the validation split (early stopping only).
         arguments: optimiser and stopping settings; the seed fixes initialisation and shuffling.
         description: label of the progress bar.
+        progress: show the progress bar.
     """
     arguments = arguments or HeadTrainingArguments()
     train_labels = train_labels.long()
@@ -253,7 +255,9 @@ def train_sequence_head(
     )
     best = (math.inf, 0, copy.deepcopy(model.state_dict()))
     history: list[dict] = []
-    progress = tqdm(range(arguments.max_epochs), desc=f"train {description}", leave=False)
+    progress = tqdm(
+        range(arguments.max_epochs), desc=f"train {description}", leave=False, disable=not progress
+    )
     for epoch in progress:
         model.train()
         order = torch.randperm(train_bev.shape[0], generator=generator)

@@ -177,7 +177,7 @@ class ExperimentRunner:
             encoder_dir = self.out / "encoders" / modality
             argv = pretrain_encoder_argv(
                 self.dataset_dir, encoder_dir, modality, self._repo_file(self.preset.encoder_config),
-                self.preset.encoder, self.preset.seed,
+                {**self.preset.encoder, **({} if self.progress else {"disable_tqdm": True})}, self.preset.seed,
             )  # fmt: skip
             self.commands["pretrain_encoder"][modality] = "python recipes/pretrain_encoder.py " + " ".join(
                 map(shlex.quote, argv)
@@ -230,6 +230,8 @@ class ExperimentRunner:
                 values[key] = getattr(preset, key)
         if preset.system_prompt is not None:
             values["system_prompt"] = preset.system_prompt
+        if not self.progress:
+            values["disable_tqdm"] = True
         for key, value in values.items():
             argv += [f"--{key}", *_flag(value)]
         return argv
@@ -503,6 +505,24 @@ class ExperimentRunner:
     # -------------------------------------------------------------------------------------------- all
     def run(self) -> dict[str, Any]:
         """Run (or resume) every stage and write `results.json`, `report.md` and the plots."""
+        if self.progress:
+            return self._run()
+        # the libraries' own bars too (loading and saving weights, dataset maps), restored afterwards
+        import datasets
+        import transformers
+
+        bars_on = transformers.utils.logging.is_progress_bar_enabled(), datasets.is_progress_bar_enabled()
+        transformers.utils.logging.disable_progress_bar()
+        datasets.disable_progress_bars()
+        try:
+            return self._run()
+        finally:
+            if bars_on[0]:
+                transformers.utils.logging.enable_progress_bar()
+            if bars_on[1]:
+                datasets.enable_progress_bars()
+
+    def _run(self) -> dict[str, Any]:
         start = time.perf_counter()
         self.prepare_dataset()
         self._check_same_dataset()

@@ -264,7 +264,8 @@ def run_sequence_heads(
         train_bev, train_labels = train.distinct()
         validation_bev, validation_labels = validation.distinct()
         trained = train_sequence_head(
-            config, train_bev, train_labels, validation_bev, validation_labels, arguments, f"{kind}/{task}"
+            config, train_bev, train_labels, validation_bev, validation_labels, arguments, f"{kind}/{task}",
+            progress=progress,
         )
         predictions = predict_labels(trained.model, test.inputs())
         samples = test.samples
