@@ -25,7 +25,7 @@ os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 import torch  # noqa: E402
 
 from bev_connector.backbone_loading import load_backbone  # noqa: E402
-from bev_connector.backbones import _contiguous_input  # noqa: E402
+from bev_connector.backbones import make_lm_head_input_contiguous  # noqa: E402
 
 
 def median_seconds(fn, steps: int) -> float:
@@ -70,7 +70,7 @@ def main() -> None:
     timings: dict[str, dict[str, list[float]]] = {"lm_head_forward": {}, "backbone_step": {}}
     for _ in range(2):  # alternate the variants so that drift in the machine's speed hits both
         for variant in ("strided", "contiguous"):
-            hook = head.register_forward_pre_hook(_contiguous_input) if variant == "contiguous" else None
+            hook = make_lm_head_input_contiguous(model) if variant == "contiguous" else None
             for name, fn in (("lm_head_forward", head_forward), ("backbone_step", backbone_step)):
                 timings[name].setdefault(variant, []).append(median_seconds(fn, args.steps))
             if hook is not None:

@@ -19,6 +19,7 @@ from typing import Any
 
 import torch
 from torch import nn
+from torch.utils.hooks import RemovableHandle
 from transformers import PreTrainedModel
 
 # Forward keyword arguments whose dimension 1 runs over the text tokens, per argument name.
@@ -64,7 +65,7 @@ def _contiguous_input(module: nn.Module, args: tuple[Any, ...]) -> tuple[Any, ..
     return (hidden.contiguous(), *rest)
 
 
-def make_lm_head_input_contiguous(model: nn.Module) -> None:
+def make_lm_head_input_contiguous(model: nn.Module) -> RemovableHandle | None:
     """Give the backbone's vocabulary projection a contiguous input (a forward pre-hook, registered once).
 
     `logits_to_keep` slices the last positions of the hidden states `[B, L, H]`, a non-contiguous view, and on a
@@ -72,12 +73,13 @@ def make_lm_head_input_contiguous(model: nn.Module) -> None:
     row (pytorch/pytorch#151934). For SmolLM2 in bfloat16 (batch 8, 96 positions, 36 kept, 2 threads) that made
     the projection 43x and the backbone's forward + backward 2.0x slower (benchmarks/bench_lm_head_input.py);
     in float32 1.4x and 1.03x. Copying the few kept positions costs next to nothing.
+
+    Returns the hook's handle, or `None` when there is no LM head or the hook is already on it.
     """
     head = base_model_of(model).get_output_embeddings()
-    if head is None or getattr(head, "_bev_contiguous_input", False):
-        return
-    head.register_forward_pre_hook(_contiguous_input)
-    head._bev_contiguous_input = True
+    if head is None or _contiguous_input in head._forward_pre_hooks.values():
+        return None
+    return head.register_forward_pre_hook(_contiguous_input)
 
 
 def text_config_of(model: nn.Module) -> Any:
