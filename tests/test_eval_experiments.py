@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import math
 import shlex
 
 import pytest
@@ -72,6 +73,31 @@ def test_evaluation_uses_exactly_the_held_out_test_samples(experiment):
             assert not {r["episode_id"] for r in records} & (train_episodes | validation_episodes)
     heads = json.loads((out / "heads" / "gru.json").read_text())
     assert {r["sample_id"] for r in heads["records"]} <= test_ids
+
+
+def test_likelihood_and_head_records_carry_the_score_behind_their_verdict(experiment):
+    """The margin log p(Yes) - log p(No) (a head's logit margin) decides each verdict and gives the task's AUC."""
+    out, results = experiment
+    content = json.loads((out / "runs" / "bev_injection" / "evaluation.json").read_text())
+    for record in content["likelihood"]["records"]:
+        assert record["prediction"] == int(record["score"] > 0), record
+    assert all(record["score"] is None for record in content["generation"]["records"])
+    heads = json.loads((out / "heads" / "gru.json").read_text())
+    assert all(record["prediction"] == int(record["score"] > 0) for record in heads["records"])
+    likelihood = results["systems"]["bev_injection"]["evaluations"]["likelihood"]["metrics"]
+    checked = 0
+    for task in ("los", "availability", "blockage"):
+        rows = [r for r in content["likelihood"]["records"] if r["task"] == task]
+        if len({r["label"] for r in rows}) < 2:
+            assert math.isnan(likelihood[task]["auc"]), task  # one class only in the smoke test split
+            continue
+        # the Mann-Whitney statistic, pair by pair
+        positives = [r["score"] for r in rows if r["label"] == 1]
+        negatives = [r["score"] for r in rows if r["label"] == 0]
+        pairs = [(p > n) + 0.5 * (p == n) for p in positives for n in negatives]
+        assert likelihood[task]["auc"] == pytest.approx(sum(pairs) / len(pairs)), task
+        checked += 1
+    assert checked >= 1
 
 
 def test_recorded_commands_reproduce_the_runs(experiment):

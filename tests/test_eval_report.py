@@ -7,7 +7,14 @@ import pytest
 from bev_connector.configuration_bev_connector import BevConnectorConfig
 from bev_connector.eval.experiment_plan import PRESETS, get_preset, plan_runs
 from bev_connector.eval.metrics import EvalRecord, evaluate_records
-from bev_connector.eval.report import cell, format_table1, format_table2, write_report
+from bev_connector.eval.report import (
+    cell,
+    format_auc_table,
+    format_report,
+    format_table1,
+    format_table2,
+    write_report,
+)
 
 
 def _records(correct_every: int) -> list[EvalRecord]:
@@ -127,3 +134,19 @@ def test_runner_restricted_to_some_systems_builds_only_their_encoders(tmp_path):
     assert runner.modalities == ["camera+lidar", "lidar"]
     with pytest.raises(ValueError, match="unknown systems"):
         ExperimentRunner("small", tmp_path, systems=["bev_injection", "resnet"], progress=False)
+
+
+def test_auc_table_lists_the_scored_systems_only():
+    results = _results()
+    assert format_auc_table(results) is None  # no record carries a score
+    scored = [
+        EvalRecord(r.sample_id, r.episode_id, r.task, r.weather, r.label, r.prediction, 1.0 - 2.0 * r.label)
+        for r in _records(3)
+    ]  # every score ranks the classes backwards
+    results["systems"]["gru"]["evaluations"]["head"] = evaluate_records(scored, num_resamples=30)
+    table = format_auc_table(results).splitlines()
+    assert table[0] == "| system | LoS/NLoS AUC | availability AUC | blockage AUC |"
+    assert len(table) == 3 and table[2].startswith("| GRU")
+    assert table[2].count("0.0 [0.0, 0.0]") == 3
+    assert "### Ranking: ROC AUC" in format_report(results)
+    assert "### Ranking" not in format_report(_results())

@@ -88,6 +88,38 @@ def test_roc_auc_hand_computed_with_ties():
         roc_auc([0, 1], [0.5, float("nan")])
 
 
+def test_task_auc_comes_from_the_records_scores():
+    # blockage: positives score 2.0, 0.5; negatives 1.0, -1.0, 0.5 -> (2 > all 3) + (0.5 > -1, tie 0.5) = 4.5 / 6.
+    # The verdicts (score > 0) are all 1: accuracy 2/5 at the prior's side, while the ranking is 0.75.
+    scores = [2.0, 0.5, 1.0, -1.0, 0.5]
+    labels = [1, 1, 0, 0, 0]
+    records = [
+        EvalRecord(f"0/{i}/blockage/0", 0, "blockage", "noon", label, 1, score)
+        for i, (label, score) in enumerate(zip(labels, scores, strict=True))
+    ]
+    figures = metrics_by_task(records)["blockage"]
+    assert figures["auc"] == pytest.approx(4.5 / 6) and figures["accuracy"] == pytest.approx(0.4)
+    # one record without a score (e.g. the majority reference, free generation): no AUC for that task
+    unscored = [*records[:-1], EvalRecord("0/9/blockage/0", 0, "blockage", "noon", 0, 1)]
+    assert math.isnan(metrics_by_task(unscored)["blockage"]["auc"])
+    with pytest.raises(ValueError, match="score must be finite"):
+        metrics_by_task([EvalRecord("0/0/los/0", 0, "los", "noon", 1, 1, float("inf"))])
+
+
+def test_auc_has_a_bootstrap_interval_and_survives_the_round_trip():
+    records = [
+        EvalRecord(f"{i % 4}/{i}/los/0", i % 4, "los", "noon", i % 2, i % 2, (i % 2) - 0.5 + 0.1 * (i % 3))
+        for i in range(24)
+    ]
+    report = evaluate_records(records, num_resamples=30, seed=0)
+    assert report["metrics"]["los"]["auc"] == 1.0  # every positive above every negative
+    assert report["intervals"]["los"]["auc"] == [1.0, 1.0]
+    assert records_from_dicts(records_to_dicts(records)) == records
+    # rows written before records had scores read back without one
+    old_rows = [{k: v for k, v in row.items() if k != "score"} for row in records_to_dicts(records)]
+    assert all(record.score is None for record in records_from_dicts(old_rows))
+
+
 def test_macro_accuracy_is_the_unweighted_mean_of_the_three_tasks():
     records = [
         # los: 2 samples, 1 right -> 0.5

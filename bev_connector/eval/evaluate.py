@@ -14,6 +14,13 @@ from .scoring import DatasetItems, DecodedAnswer, decode_by_generation, decode_b
 DECODINGS = ("likelihood", "generation")
 
 
+def verdict_margin(answer: DecodedAnswer) -> float | None:
+    """`score(1) - score(0)` of a likelihood-decoded answer (`log p(Yes) - log p(No)`); `None` without scores."""
+    if 1 in answer.scores and 0 in answer.scores:
+        return float(answer.scores[1] - answer.scores[0])
+    return None
+
+
 def records_from_answers(dataset: Any, answers: Sequence[DecodedAnswer]) -> list[EvalRecord]:
     """Join decoded answers with the truth and metadata of a `BevInstructionDataset` (same order)."""
     if len(answers) != len(dataset):
@@ -32,6 +39,7 @@ def records_from_answers(dataset: Any, answers: Sequence[DecodedAnswer]) -> list
                 weather=dataset.weather[index],
                 label=int(dataset.label[index]),
                 prediction=answer.prediction,
+                score=verdict_margin(answer),
             )
         )
     return records

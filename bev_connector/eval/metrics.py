@@ -12,6 +12,12 @@ Which figure the paper reports per task (DESIGN.md §5, Table I):
 - blockage: accuracy, precision and recall of the positive class ("will be blocked");
 - the overall figure: the macro-average of the three accuracies.
 
+Beyond the paper, each task also gets the ROC AUC of the records' scores (`EvalRecord.score`: the verdict margin
+`log p(Yes) - log p(No)` of likelihood decoding, a head's logit margin), which needs no threshold: on a task as
+unbalanced as blockage it tells a model that ranks the samples right but answers on the wrong side of its
+threshold from one that does not tell the classes apart. It is NaN for records without scores (free generation,
+the majority class).
+
 Confidence intervals come from a percentile bootstrap that resamples **whole episodes** with replacement
 (a cluster bootstrap): the samples of one episode share a town, its traffic and consecutive frames, so they are
 strongly correlated, and resampling single samples would give intervals that are too narrow. The same episode
@@ -47,6 +53,8 @@ class EvalRecord:
         weather: `noon`, `night` or `rain`.
         label: the truth, 0 or 1.
         prediction: the decoded answer, 0, 1 or `None` when it could not be decoded.
+        score: how strongly the system answers 1 rather than 0 (e.g. `log p(Yes) - log p(No)`), or `None` when
+            it gives no score; the task's ROC AUC is computed from it.
     """
 
     sample_id: str
@@ -55,6 +63,7 @@ class EvalRecord:
     weather: str
     label: int
     prediction: int | None
+    score: float | None = None
 
 
 def _as_labels(values: Sequence[int], name: str) -> np.ndarray:
@@ -165,8 +174,10 @@ def _binary_metrics_arrays(truth: np.ndarray, predicted: np.ndarray) -> dict[str
     )
 
 
-def _record_arrays(records: Sequence[EvalRecord]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """`(task index [N], labels [N], predictions [N] with -1 for None)`, validated."""
+def _record_arrays(
+    records: Sequence[EvalRecord],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """`(task index [N], labels [N], predictions [N] with -1 for None, scores [N] with NaN for None)`, validated."""
     for record in records:
         if record.task not in TASKS:
             raise ValueError(
@@ -175,21 +186,36 @@ def _record_arrays(records: Sequence[EvalRecord]) -> tuple[np.ndarray, np.ndarra
     tasks = np.asarray([TASKS.index(record.task) for record in records], dtype=np.int64)
     labels = _as_labels([record.label for record in records], "EvalRecord.label")
     predictions = _as_predictions([record.prediction for record in records], labels.size)
-    return tasks, labels, predictions
+    scores = np.asarray([math.nan if r.score is None else float(r.score) for r in records], dtype=np.float64)
+    if np.isinf(scores).any():
+        bad = next(r for r in records if r.score is not None and math.isinf(r.score))
+        raise ValueError(f"EvalRecord.score must be finite or None, got {bad.score} ({bad.sample_id})")
+    return tasks, labels, predictions, scores
 
 
-def _metrics_from_arrays(tasks: np.ndarray, labels: np.ndarray, predictions: np.ndarray) -> dict:
+def _task_auc(labels: np.ndarray, scores: np.ndarray) -> float:
+    """ROC AUC of one task's records; NaN unless every record has a score."""
+    if np.isnan(scores).any():
+        return math.nan
+    return roc_auc(labels, scores)
+
+
+def _metrics_from_arrays(
+    tasks: np.ndarray, labels: np.ndarray, predictions: np.ndarray, scores: np.ndarray
+) -> dict:
     result: dict[str, dict[str, float]] = {}
     for task_index, task in enumerate(TASKS):
         mask = tasks == task_index
         if mask.any():
             result[task] = _binary_metrics_arrays(labels[mask], predictions[mask])
+            result[task]["auc"] = _task_auc(labels[mask], scores[mask])
     result["overall"] = {"macro_accuracy": macro_accuracy(result), "support": int(labels.size)}
     return result
 
 
 def metrics_by_task(records: Sequence[EvalRecord]) -> dict[str, dict[str, float]]:
-    """`binary_metrics` per task present in `records`, plus `macro_accuracy` under the key `"overall"`.
+    """`binary_metrics` per task present in `records` (with the task's `auc` of the records' scores, NaN without
+    them), plus `macro_accuracy` under the key `"overall"`.
 
     `overall["macro_accuracy"]` is the unweighted mean of the task accuracies (the paper's "macro-average"); it is
     NaN unless all three tasks are present, so a missing task cannot pass unnoticed.
@@ -232,7 +258,7 @@ def bootstrap_intervals(
         raise ValueError(f"confidence must be in (0, 1), got {confidence!r}")
     if num_resamples <= 0:
         raise ValueError(f"num_resamples must be a positive integer, got {num_resamples!r}")
-    tasks, labels, predictions = _record_arrays(records)
+    tasks, labels, predictions, scores = _record_arrays(records)
     if unit == "episode":
         episodes = np.asarray([int(record.episode_id) for record in records], dtype=np.int64)
         groups = [np.flatnonzero(episodes == episode) for episode in np.unique(episodes)]
@@ -245,7 +271,8 @@ def bootstrap_intervals(
     for _ in range(num_resamples):
         drawn = rng.integers(0, len(groups), size=len(groups))
         index = np.concatenate([groups[group] for group in drawn])
-        for key, figures in _metrics_from_arrays(tasks[index], labels[index], predictions[index]).items():
+        drawn_figures = _metrics_from_arrays(tasks[index], labels[index], predictions[index], scores[index])
+        for key, figures in drawn_figures.items():
             for metric, value in figures.items():
                 if metric in ("support", "positives", "undecoded"):
                     continue
@@ -307,7 +334,7 @@ def records_to_dicts(records: Iterable[EvalRecord]) -> list[dict]:
 
 
 def records_from_dicts(rows: Iterable[Mapping]) -> list[EvalRecord]:
-    """Inverse of `records_to_dicts`."""
+    """Inverse of `records_to_dicts` (rows written before records had a `score` read as `None`)."""
     return [
         EvalRecord(
             sample_id=str(row["sample_id"]),
@@ -316,6 +343,7 @@ def records_from_dicts(rows: Iterable[Mapping]) -> list[EvalRecord]:
             weather=str(row["weather"]),
             label=int(row["label"]),
             prediction=None if row["prediction"] is None else int(row["prediction"]),
+            score=None if row.get("score") is None else float(row["score"]),
         )
         for row in rows
     ]

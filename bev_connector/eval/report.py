@@ -38,6 +38,7 @@ METRIC_TITLES = {
     "precision": "precision",
     "recall": "recall",
     "macro_accuracy": "acc",
+    "auc": "AUC",
 }
 
 
@@ -92,6 +93,27 @@ def format_table1(results: Mapping[str, Any], decoding: str = "likelihood") -> s
                 cells.append(cell(system_evaluation(results, name, decoding), task, metric, paper))
             lines.append(_row([TASK_TITLES[task], METRIC_TITLES[metric], *cells]))
     return "\n".join(lines)
+
+
+def format_auc_table(results: Mapping[str, Any], decoding: str = "likelihood") -> str | None:
+    """ROC AUC per task of every system whose records carry scores (`EvalRecord.score`), or `None` if none do.
+
+    Not in the paper: accuracy on an unbalanced task (blockage) rewards staying at the prior, and the AUC of the
+    score shows whether a system ranks the cases at all, whatever its threshold.
+    """
+    rows = []
+    for name in results.get("systems", {}):
+        evaluation = system_evaluation(results, name, decoding)
+        if evaluation is None:
+            continue
+        values = [evaluation["metrics"].get(task, {}).get("auc") for task in TASKS]
+        if all(value is None or math.isnan(value) for value in values):
+            continue
+        rows.append(_row([SYSTEM_TITLES.get(name, name), *(cell(evaluation, task, "auc", None) for task in TASKS)]))
+    if not rows:
+        return None
+    header = _row(["system", *(f"{TASK_TITLES[task]} AUC" for task in TASKS)])
+    return "\n".join([header, _row(["---"] * (1 + len(TASKS))), *rows])
 
 
 def format_table2(results: Mapping[str, Any], decoding: str = "likelihood") -> str:
@@ -260,6 +282,19 @@ def format_report(results: Mapping[str, Any]) -> str:
             "",
             format_table1(results, decoding),
             "",
+        ]
+        auc_table = format_auc_table(results, decoding)
+        if auc_table is not None:
+            lines += [
+                f"### Ranking: ROC AUC of each system's score ({decoding} decoding)",
+                "",
+                "The score is the verdict margin `log p(Yes) - log p(No)` for the LLMs and the logit margin for "
+                "the heads; 50 is chance, whatever the threshold.",
+                "",
+                auc_table,
+                "",
+            ]
+        lines += [
             f"## Table II: ablations ({decoding} decoding)",
             "",
             format_table2(results, decoding),

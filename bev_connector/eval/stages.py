@@ -15,7 +15,7 @@ from .baselines import (
     HeadTrainingArguments,
     SequenceHeadConfig,
     majority_label,
-    predict_labels,
+    predict_logits,
     train_sequence_head,
 )
 from .metrics import TASKS, EvalRecord, records_to_dicts
@@ -267,11 +267,12 @@ def run_sequence_heads(
             config, train_bev, train_labels, validation_bev, validation_labels, arguments, f"{kind}/{task}",
             progress=progress,
         )
-        predictions = predict_labels(trained.model, test.inputs())
+        logits = predict_logits(trained.model, test.inputs())  # [N, 2]
+        predictions, margins = logits.argmax(-1).tolist(), (logits[:, 1] - logits[:, 0]).tolist()
         samples = test.samples
         records += [
             EvalRecord(samples["sample_id"][i], int(samples["episode_id"][i]), task, samples["weather"][i],
-                       int(samples["label"][i]), int(predictions[i]))
+                       int(samples["label"][i]), int(predictions[i]), float(margins[i]))
             for i in range(len(test))
         ]  # fmt: skip
         training[task] = {
