@@ -148,5 +148,7 @@ def test_auc_table_lists_the_scored_systems_only():
     assert table[0] == "| system | LoS/NLoS AUC | availability AUC | blockage AUC |"
     assert len(table) == 3 and table[2].startswith("| GRU")
     assert table[2].count("0.0 [0.0, 0.0]") == 3
-    assert "### Ranking: ROC AUC" in format_report(results)
+    assert format_report(results).count("### Ranking: ROC AUC") == 1
+    results["decodings"] = ["likelihood", "generation"]  # generation has no scores: the table is not repeated
+    assert format_report(results).count("### Ranking: ROC AUC") == 1
     assert "### Ranking" not in format_report(_results())

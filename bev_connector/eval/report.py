@@ -283,10 +283,11 @@ def format_report(results: Mapping[str, Any]) -> str:
             format_table1(results, decoding),
             "",
         ]
-        auc_table = format_auc_table(results, decoding)
+        # only likelihood decoding scores the LLMs' verdicts; the heads' one evaluation would repeat under the others
+        auc_table = format_auc_table(results, decoding) if decoding == "likelihood" else None
         if auc_table is not None:
             lines += [
-                f"### Ranking: ROC AUC of each system's score ({decoding} decoding)",
+                "### Ranking: ROC AUC of each system's score",
                 "",
                 "The score is the verdict margin `log p(Yes) - log p(No)` for the LLMs and the logit margin for "
                 "the heads; 50 is chance, whatever the threshold.",
