@@ -13,7 +13,9 @@ Three kinds of names are understood:
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -113,6 +115,30 @@ def _dense_gguf() -> dict[str, Any]:
     return {"quantization_config": GgufConfig(dequantize=True)}
 
 
+@contextlib.contextmanager
+def _gguf_progress_follows_transformers() -> Iterator[None]:
+    """Let `transformers.utils.logging.disable_progress_bar()` (what `--no-progress` calls) reach the GGUF reader.
+
+    transformers' GGUF loader draws its "de-quantizing" bar with plain `tqdm`, which ignores that switch; for the
+    load it gets transformers' own `tqdm`, which follows it (and draws the same bar when bars are on).
+    """
+    try:
+        from transformers import modeling_gguf_pytorch_utils as gguf_utils
+        from transformers.utils import logging as hf_logging
+    except ImportError:
+        yield
+        return
+    original = getattr(gguf_utils, "tqdm", None)
+    if original is None:
+        yield
+        return
+    gguf_utils.tqdm = hf_logging.tqdm
+    try:
+        yield
+    finally:
+        gguf_utils.tqdm = original
+
+
 def load_backbone(
     name_or_path: str,
     *,
@@ -163,10 +189,11 @@ def load_backbone(
             kwargs["dtype"] = torch_dtype
         if name_or_path == EMBEDDED_SMOLLM2:
             folder = str(smollm2_folder())
-            tokenizer = AutoTokenizer.from_pretrained(folder, gguf_file=SMOLLM2_GGUF_FILE)
-            model = AutoModelForCausalLM.from_pretrained(
-                folder, gguf_file=SMOLLM2_GGUF_FILE, **_dense_gguf(), **kwargs
-            )
+            with _gguf_progress_follows_transformers():
+                tokenizer = AutoTokenizer.from_pretrained(folder, gguf_file=SMOLLM2_GGUF_FILE)
+                model = AutoModelForCausalLM.from_pretrained(
+                    folder, gguf_file=SMOLLM2_GGUF_FILE, **_dense_gguf(), **kwargs
+                )
             # Record the name that reloads it instead of the wheel's install path (connector configs, cards).
             model.config._name_or_path = EMBEDDED_SMOLLM2
         else:

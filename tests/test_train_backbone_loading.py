@@ -62,13 +62,19 @@ def test_embedded_smollm2_is_found_in_the_wheel_and_dtypes_are_checked():
         load_backbone("")
 
 
-def test_embedded_smollm2_loads_as_a_dense_model_of_the_asked_dtype():
-    """The real embedded LLM: a 30-layer Llama of plain bfloat16 linear layers, no packed GGUF modules, and no
-    warning about them in the log."""
+def test_embedded_smollm2_loads_as_a_dense_model_of_the_asked_dtype(capsys):
+    """The real embedded LLM: a 30-layer Llama of plain bfloat16 linear layers, no packed GGUF modules, no
+    warning about them in the log, and no de-quantizing bar when progress bars are off (`--no-progress`)."""
     logger = transformers.logging.get_logger("transformers.quantizers.quantizer_gguf")
-    with CaptureLogger(logger) as captured:
-        model, tokenizer = load_backbone("smollm2", dtype="bfloat16")
+    capsys.readouterr()
+    transformers.utils.logging.disable_progress_bar()
+    try:
+        with CaptureLogger(logger) as captured:
+            model, tokenizer = load_backbone("smollm2", dtype="bfloat16")
+    finally:
+        transformers.utils.logging.enable_progress_bar()
     assert "packed" not in captured.out
+    assert "GGUF" not in capsys.readouterr().err
     assert type(model).__name__ == "LlamaForCausalLM" and model.config.num_hidden_layers == 30
     linears = [m for m in model.modules() if "Linear" in type(m).__name__]
     assert linears and all(type(m) is torch.nn.Linear for m in linears)
