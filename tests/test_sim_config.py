@@ -168,6 +168,41 @@ def test_splits_are_by_episode():
     )
 
 
+def test_held_out_splits_cover_every_weather():
+    weathers = ["noon"] * 30 + ["night"] * 10 + ["rain"] * 10  # the paper preset's counts
+
+    def held_out_weathers(splits: list[str], split: str) -> set[str]:
+        return {w for w, s in zip(weathers, splits, strict=True) if s == split}
+
+    # seeds whose plain draw leaves a weather out of the test split (about half of them)
+    short = [seed for seed in range(20) if len(held_out_weathers(assign_splits(50, seed), "test")) < 3]
+    assert short
+    for seed in short:
+        splits = assign_splits(50, seed, weathers)
+        assert splits == assign_splits(50, seed, weathers)  # still seeded
+        assert [splits.count(s) for s in ("train", "validation", "test")] == [40, 5, 5]
+        assert held_out_weathers(splits, "test") == held_out_weathers(splits, "validation") == set(weathers)
+        assert held_out_weathers(splits, "train") == set(weathers)
+        # only the swapped-in episodes and the ones they replaced moved
+        plain = assign_splits(50, seed)
+        moved = [k for k in range(50) if splits[k] != plain[k]]
+        assert moved and all("train" in (splits[k], plain[k]) for k in moved)
+    # a draw that already holds as many weathers as it can is kept (the small preset: 2 test episodes)
+    small = ["noon"] * 10 + ["night"] * 5 + ["rain"] * 5
+    for seed in range(20):
+        plain = assign_splits(20, seed)
+        if all(len({small[k] for k in range(20) if plain[k] == s}) == 2 for s in ("validation", "test")):
+            assert assign_splits(20, seed, small) == plain
+    # a weather with a single episode stays in training
+    lone = ["noon"] * 9 + ["rain"]
+    for seed in range(10):
+        splits = assign_splits(10, seed, lone)
+        if assign_splits(10, seed)[9] == "train":
+            assert splits[9] == "train"
+    with pytest.raises(ValueError, match="weathers must name one weather per episode"):
+        assign_splits(10, 0, ["noon"] * 9)
+
+
 def test_answers_parse_back_and_start_with_the_verdict():
     for task in TASKS:
         assert num_templates(task) >= 3

@@ -135,7 +135,7 @@ def _assemble(out_dir, config, run_info, keep_parts, parquet) -> dict[str, Any]:
     if missing:
         raise RuntimeError(f"cannot assemble: episodes {missing} are not finished in {out / PARTS_DIR}")
     agent_features, frame_features, episode_features, sample_features = features()
-    splits = assign_splits(config.num_episodes, config.seed)
+    splits = assign_splits(config.num_episodes, config.seed, config.episode_weathers())
     parts, part_dirs = [], []
     for index in range(config.num_episodes):
         part_dir = out / PARTS_DIR / episode_dir_name(index)

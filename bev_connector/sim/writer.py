@@ -17,6 +17,8 @@ import json
 import os
 import shutil
 import tempfile
+from collections import Counter
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -168,9 +170,17 @@ def read_episode_json(out_dir: str | os.PathLike, episode_index: int) -> dict[st
         return json.load(handle)
 
 
-def assign_splits(num_episodes: int, seed: int) -> list[str]:
-    """Split of every episode (80/10/10 by episode, seeded); validation and test get one episode each when
-    there are at least 3 episodes, test gets one with 2, a single episode is `train`."""
+def assign_splits(num_episodes: int, seed: int, weathers: Sequence[str] | None = None) -> list[str]:
+    """Split of every episode (80/10/10 by episode, seeded).
+
+    Validation and test get one episode each when there are at least 3 episodes, test gets one with 2, a single
+    episode is `train`. With `weathers` (one per episode), each held-out split then holds as many weathers as it
+    has episodes, up to all of them: a random draw of 5 test episodes out of the `paper` preset's 30 noon / 10
+    night / 10 rain misses a weather for about half the seeds, and Fig. 4 needs every weather in the test split.
+    Where the draw left one out, that weather's first `train` episode in the draw order takes the place of the
+    split's last-drawn episode of its most frequent weather. Only weathers with two or more `train` episodes are
+    moved, so none leaves training; a draw that already covers the weathers is kept as it is.
+    """
     if num_episodes >= 3:
         n_val = max(1, int(round(0.1 * num_episodes)))
         n_test = max(1, int(round(0.1 * num_episodes)))
@@ -178,10 +188,34 @@ def assign_splits(num_episodes: int, seed: int) -> list[str]:
         n_val, n_test = 0, 1
     else:
         n_val, n_test = 0, 0
-    order = np.random.default_rng(np.random.SeedSequence([seed, 0x5B])).permutation(num_episodes)
+    if weathers is not None and len(weathers) != num_episodes:
+        raise ValueError(f"weathers must name one weather per episode ({num_episodes}), got {len(weathers)}")
+    draw = np.random.default_rng(np.random.SeedSequence([seed, 0x5B])).permutation(num_episodes)
+    order = [int(k) for k in draw]
     splits = ["train"] * num_episodes
     for k in order[:n_test]:
-        splits[int(k)] = "test"
+        splits[k] = "test"
     for k in order[n_test : n_test + n_val]:
-        splits[int(k)] = "validation"
+        splits[k] = "validation"
+    if weathers is not None:
+        for split in ("test", "validation"):
+            _cover_weathers(splits, list(weathers), order, split)
     return splits
+
+
+def _cover_weathers(splits: list[str], weathers: list[str], order: list[int], split: str) -> None:
+    """Swap `train` episodes into `split` (in place) until it holds min(its size, all weathers) weathers."""
+    while True:
+        members = [k for k in order if splits[k] == split]
+        counts = Counter(weathers[k] for k in members)
+        if len(counts) >= len(members):
+            return
+        train = [k for k in order if splits[k] == "train"]
+        train_counts = Counter(weathers[k] for k in train)
+        movable = [k for k in train if weathers[k] not in counts and train_counts[weathers[k]] >= 2]
+        if not movable:
+            return
+        incoming = movable[0]
+        most = max(counts.values())
+        outgoing = [k for k in members if counts[weathers[k]] == most][-1]
+        splits[outgoing], splits[incoming] = "train", split
