@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from bev_connector.backbone_loading import has_native_bfloat16
 from bev_connector.configuration_bev_connector import BevConnectorConfig
 from bev_connector.eval.baselines import (
     EGO_LLM_BASELINES,
@@ -98,6 +99,36 @@ def test_training_repeats_with_its_seed(splits):
     for name, tensor in first.state_dict().items():
         assert torch.equal(tensor, again.state_dict()[name]), name
     assert any(not torch.equal(t, other.state_dict()[n]) for n, t in first.state_dict().items())
+
+
+def test_bfloat16_heads_compute_what_float32_heads_do_and_learn(splits):
+    (train_bev, train_labels), (val_bev, val_labels), (test_bev, test_labels) = splits
+    shape = dict(kind="lstm", in_channels=CHANNELS, num_frames=FRAMES, stem_channels=16, hidden_size=32)
+    torch.manual_seed(0)
+    exact = SequenceHead(SequenceHeadConfig(**shape)).eval()
+    rounded = SequenceHead(SequenceHeadConfig(**shape, compute_dtype="bfloat16")).eval()
+    rounded.load_state_dict(exact.state_dict())
+    assert rounded.autocast_dtype == torch.bfloat16 and exact.autocast_dtype is None
+    with torch.no_grad():
+        reference, logits = exact(test_bev[:32]), rounded(test_bev[:32])
+    assert logits.dtype == torch.float32
+    # same weights, products rounded to bfloat16's 8 bits: close, not equal
+    assert not torch.equal(logits, reference)
+    torch.testing.assert_close(logits, reference, atol=0.05, rtol=0.05)
+    assert all(p.dtype == torch.float32 for p in rounded.parameters())
+
+    trained = train_sequence_head(
+        SequenceHeadConfig(**shape, compute_dtype="bfloat16"), train_bev, train_labels, val_bev, val_labels,
+        HeadTrainingArguments(seed=0, max_epochs=25),
+    )  # fmt: skip
+    accuracy = (torch.tensor(predict_labels(trained.model, test_bev)) == test_labels).float().mean().item()
+    assert accuracy >= 0.85, accuracy
+    assert trained.summary()["computed_in"] == "bfloat16"
+
+    native = SequenceHead(SequenceHeadConfig(**shape, compute_dtype="bfloat16_if_native"))
+    assert native.autocast_dtype == (torch.bfloat16 if has_native_bfloat16() else None)
+    with pytest.raises(ValueError, match="compute_dtype must be one of"):
+        SequenceHeadConfig(**shape, compute_dtype="float16")
 
 
 def test_ego_llm_baselines_are_valid_connector_configs():

@@ -32,6 +32,7 @@ EGO_LLM_BASELINES: dict[str, dict] = {
 SEQUENCE_HEAD_KINDS = ("lstm", "gru", "transformer")
 # The paper's depths: 3-layer LSTM, 3-layer GRU, 4-layer Transformer encoder.
 DEFAULT_NUM_LAYERS = {"lstm": 3, "gru": 3, "transformer": 4}
+HEAD_COMPUTE_DTYPES = ("float32", "bfloat16", "bfloat16_if_native")
 
 
 @dataclass
@@ -48,6 +49,11 @@ class SequenceHeadConfig:
         num_layers: layers of the sequence model; `None` takes the paper's depth for `kind`.
         num_heads: attention heads of the Transformer encoder.
         dropout: dropout in the sequence model and before the classifier.
+        compute_dtype: what the head computes in: `"float32"`, `"bfloat16"` (autocast; weights and optimizer
+            state stay float32) or `"bfloat16_if_native"` (bfloat16 where the CPU or GPU multiplies it in hardware,
+            `backbone_loading.has_native_bfloat16`, else float32). On a 2-core CPU with AMX a training step of
+            batch 32 takes about half the float32 time (`benchmarks/bench_head_step.py`); the stem's convolutions
+            dominate it.
     """
 
     kind: str
@@ -59,8 +65,13 @@ class SequenceHeadConfig:
     num_layers: int | None = None
     num_heads: int = 4
     dropout: float = 0.1
+    compute_dtype: str = "float32"
 
     def __post_init__(self) -> None:
+        if self.compute_dtype not in HEAD_COMPUTE_DTYPES:
+            raise ValueError(
+                f"SequenceHeadConfig.compute_dtype must be one of {HEAD_COMPUTE_DTYPES}, got {self.compute_dtype!r}"
+            )
         if self.kind not in SEQUENCE_HEAD_KINDS:
             raise ValueError(
                 f"SequenceHeadConfig.kind must be one of {SEQUENCE_HEAD_KINDS}, got {self.kind!r}"
@@ -108,9 +119,10 @@ class FrameStem(nn.Module):
 class SequenceHead(nn.Module):
     """A non-LLM baseline: shared conv stem per frame, a sequence model over the window, two logits.
 
-    `forward(bev)` takes `bev [B, T, C, H, W]` (the ego's window, oldest frame first) and returns `[B, 2]` logits.
-    All three read out the output at the last frame of the window (the LSTM / GRU: their last layer's final
-    state); the Transformer adds a learned position embedding per frame, since its attention is order-blind.
+    `forward(bev)` takes `bev [B, T, C, H, W]` (the ego's window, oldest frame first) and returns `[B, 2]` float32
+    logits. All three read out the output at the last frame of the window (the LSTM / GRU: their last layer's
+    final state); the Transformer adds a learned position embedding per frame, since its attention is
+    order-blind.
     """
 
     def __init__(self, config: SequenceHeadConfig) -> None:
@@ -135,6 +147,7 @@ class SequenceHead(nn.Module):
             self.position = nn.Parameter(torch.zeros(1, config.num_frames, hidden))
             nn.init.normal_(self.position, std=0.02)
         self.classifier = nn.Sequential(nn.Dropout(config.dropout), nn.Linear(hidden, 2))
+        self.autocast_dtype = _autocast_dtype(config.compute_dtype)
 
     def forward(self, bev: torch.Tensor) -> torch.Tensor:
         if bev.ndim != 5:
@@ -145,13 +158,24 @@ class SequenceHead(nn.Module):
                 f"bev must have T={self.config.num_frames} frames and C={self.config.in_channels} channels, "
                 f"got shape {tuple(bev.shape)}"
             )
-        tokens = self.stem(bev.flatten(0, 1).float()).view(batch, frames, -1)
-        if self.config.kind == "transformer":
-            summary = self.sequence(tokens + self.position)[:, -1]
-        else:
-            outputs, _ = self.sequence(tokens)
-            summary = outputs[:, -1]
-        return self.classifier(summary)
+        with torch.autocast(bev.device.type, self.autocast_dtype, enabled=self.autocast_dtype is not None):
+            tokens = self.stem(bev.flatten(0, 1).float()).view(batch, frames, -1)
+            if self.config.kind == "transformer":
+                summary = self.sequence(tokens + self.position)[:, -1]
+            else:
+                outputs, _ = self.sequence(tokens)
+                summary = outputs[:, -1]
+            logits = self.classifier(summary)
+        return logits.float()
+
+
+def _autocast_dtype(compute_dtype: str) -> torch.dtype | None:
+    """The autocast dtype of a head's `compute_dtype`, `None` for float32."""
+    if compute_dtype == "bfloat16_if_native":
+        from ..backbone_loading import has_native_bfloat16
+
+        compute_dtype = "bfloat16" if has_native_bfloat16() else "float32"
+    return torch.bfloat16 if compute_dtype == "bfloat16" else None
 
 
 @dataclass
@@ -185,7 +209,13 @@ class TrainedHead:
     history: list[dict] = field(default_factory=list)
 
     def summary(self) -> dict:
-        return {"config": asdict(self.model.config), "best_epoch": self.best_epoch, "history": self.history}
+        dtype = self.model.autocast_dtype or torch.float32
+        return {
+            "config": asdict(self.model.config),
+            "computed_in": str(dtype).removeprefix("torch."),
+            "best_epoch": self.best_epoch,
+            "history": self.history,
+        }
 
 
 def _check_split(bev: torch.Tensor, labels: torch.Tensor, name: str) -> None:

@@ -178,7 +178,7 @@ PRESETS: dict[str, ExperimentPreset] = {
             "bev_channels": 16,
         },
         helper_counts=(0, 2, 5),
-        head={"stem_channels": 8, "hidden_size": 16},
+        head={"stem_channels": 8, "hidden_size": 16, "compute_dtype": "bfloat16_if_native"},
         head_training={"max_epochs": 3, "patience": 2, "batch_size": 16},
         generation_systems=("*",),
         max_new_tokens=6,
@@ -222,7 +222,8 @@ PRESETS: dict[str, ExperimentPreset] = {
         connector={"helper_fusion": "max"},
         encoder_config="recipes/configs/encoder_small.yaml",
         encoder={"num_train_epochs": 1, "frame_stride": 3},
-        head={},
+        # the heads' convolutions in bfloat16 where the CPU has it: about half the time (bench_head_step.py)
+        head={"compute_dtype": "bfloat16_if_native"},
         head_training={"max_epochs": 40, "patience": 6},
         max_new_tokens=8,  # the verdict is the answer's first word
         eval_batch_size=16,
@@ -236,6 +237,7 @@ PRESETS: dict[str, ExperimentPreset] = {
         training={"num_train_epochs": 15, "per_device_train_batch_size": 16},
         encoder_config="recipes/configs/encoder_small.yaml",
         encoder={},
+        head={"compute_dtype": "bfloat16_if_native"},
         head_training={"max_epochs": 60, "patience": 8},
         generation_systems=("*",),
         max_new_tokens=32,
