@@ -112,6 +112,15 @@ def test_bfloat16_heads_compute_what_float32_heads_do_and_learn(splits):
     with torch.no_grad():
         reference, logits = exact(test_bev[:32]), rounded(test_bev[:32])
     assert logits.dtype == torch.float32
+    # the classifier itself runs in float32, so the margin (the head's score) is not rounded to bfloat16
+    seen = []
+    handle = rounded.classifier.register_forward_hook(
+        lambda _m, args, out: seen.append((args[0].dtype, out.dtype))
+    )
+    with torch.no_grad():
+        rounded(test_bev[:2])
+    handle.remove()
+    assert seen == [(torch.float32, torch.float32)]
     # same weights, products rounded to bfloat16's 8 bits: close, not equal
     assert not torch.equal(logits, reference)
     torch.testing.assert_close(logits, reference, atol=0.05, rtol=0.05)

@@ -165,8 +165,8 @@ class SequenceHead(nn.Module):
             else:
                 outputs, _ = self.sequence(tokens)
                 summary = outputs[:, -1]
-            logits = self.classifier(summary)
-        return logits.float()
+        # the classifier outside autocast: bfloat16 logits near 4 are 1/32 apart, and the margin is the score
+        return self.classifier(summary.float())
 
 
 def _autocast_dtype(compute_dtype: str) -> torch.dtype | None:
