@@ -170,12 +170,11 @@ class SequenceHead(nn.Module):
 
 
 def _autocast_dtype(compute_dtype: str) -> torch.dtype | None:
-    """The autocast dtype of a head's `compute_dtype`, `None` for float32."""
-    if compute_dtype == "bfloat16_if_native":
-        from ..backbone_loading import has_native_bfloat16
+    """The autocast dtype of a head's `compute_dtype` (resolved as a backbone dtype is), `None` for float32."""
+    from ..backbone_loading import resolve_dtype
 
-        compute_dtype = "bfloat16" if has_native_bfloat16() else "float32"
-    return torch.bfloat16 if compute_dtype == "bfloat16" else None
+    dtype = resolve_dtype(compute_dtype)
+    return None if dtype == torch.float32 else dtype
 
 
 @dataclass
