@@ -15,10 +15,13 @@ attribute paths:
 from __future__ import annotations
 
 import inspect
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import torch
 from torch import nn
+from torch.nn import functional
 from torch.utils.hooks import RemovableHandle
 from transformers import PreTrainedModel
 
@@ -80,6 +83,37 @@ def make_lm_head_input_contiguous(model: nn.Module) -> RemovableHandle | None:
     if head is None or _contiguous_input in head._forward_pre_hooks.values():
         return None
     return head.register_forward_pre_hook(_contiguous_input)
+
+
+@contextmanager
+def vocabulary_projection_in_float32(model: nn.Module) -> Iterator[None]:
+    """Inside the block, the backbone's vocabulary projection returns float32 logits (a forward hook).
+
+    A bfloat16 LM head rounds every logit to 8 significant bits: at SmolLM2's logit scale (16 to 32) the spacing
+    is 1/8, so the margin `log p(Yes) - log p(No)` of likelihood decoding falls on a grid of eighths and 3-7 % of
+    the test questions tie exactly, their verdict then set by the tie rule rather than the model. The hook
+    projects the same hidden states `[B, K, H]` (upcast) with a float32 copy of the weight `[V, H]`, made once
+    on entry; the bfloat16 product is still computed and thrown away, which costs little on the few positions
+    scoring keeps. Gradients are not meant to flow (the copy is detached): use it for evaluation.
+
+    A no-op when the backbone has no `nn.Linear` head or its head is already float32. `model` is the backbone
+    or a wrapper with a `backbone` attribute (`BevInjectedModel`).
+    """
+    head = base_model_of(getattr(model, "backbone", model)).get_output_embeddings()
+    if not isinstance(head, nn.Linear) or head.weight.dtype == torch.float32:
+        yield
+        return
+    weight = head.weight.detach().float()
+    bias = None if head.bias is None else head.bias.detach().float()
+
+    def project_in_float32(module: nn.Module, args: tuple[Any, ...], output: torch.Tensor) -> torch.Tensor:
+        return functional.linear(args[0].float(), weight, bias)
+
+    handle = head.register_forward_hook(project_in_float32)
+    try:
+        yield
+    finally:
+        handle.remove()
 
 
 def text_config_of(model: nn.Module) -> Any:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from bev_connector.backbones import vocabulary_projection_in_float32
 from bev_connector.eval.scoring import (
     build_batch,
     candidate_token_ids,
@@ -176,3 +177,70 @@ def test_dataset_items_are_read_lazily_and_decode_the_same(model_and_items):
     assert [a.prediction for a in answers] == [a.prediction for a in eager]
     assert [a.sample_id for a in answers] == [a.sample_id for a in eager]
     assert len(lazy[0:2]) == 2
+
+
+def _head_inputs_and_logits(model, batch):
+    """The LM head's input hidden states and its own logits for `batch` (a forward hook records them)."""
+    head = model.backbone.get_output_embeddings()
+    seen = {}
+
+    def record(module, args, output):
+        seen["hidden"], seen["logits"] = args[0].detach(), output.detach()
+
+    handle = head.register_forward_hook(record)
+    try:
+        with torch.no_grad():
+            model(**batch, logits_to_keep=1)
+    finally:
+        handle.remove()
+    return seen["hidden"][:, -1], seen["logits"][:, -1]
+
+
+def test_bfloat16_backbone_is_scored_with_float32_logits(model_and_items):
+    _, tokenizer, items = model_and_items
+    backbone, _ = build_tiny_backbone("llama", seed=0)
+    torch.manual_seed(0)
+    model = attach(backbone.to(torch.bfloat16), tokenizer=tokenizer, **CONNECTOR)
+    model.eval()
+    head = model.backbone.get_output_embeddings()
+    hooks_before = dict(head._forward_hooks)
+    verdicts = {task: {1: "sight", 0: "No"} for task in ("los", "blockage")}
+    ids = candidate_token_ids(tokenizer, verdicts["los"])
+    answers = decode_by_likelihood(model, tokenizer, items, verdicts, batch_size=3, progress=False)
+    assert dict(head._forward_hooks) == hooks_before  # the float32 projection is gone after decoding
+
+    hidden, bfloat16_logits = _head_inputs_and_logits(
+        model, build_batch(items, [[] for _ in items], tokenizer.pad_token_id)
+    )
+    assert hidden.dtype == bfloat16_logits.dtype == torch.bfloat16
+    float32_log_probs = torch.log_softmax(hidden.float() @ head.weight.float().T, dim=-1)
+    bfloat16_log_probs = torch.log_softmax(bfloat16_logits.float(), dim=-1)
+    for row, answer in enumerate(answers):
+        for label in (0, 1):
+            token = ids[label][0]
+            assert answer.scores[label] == pytest.approx(float(float32_log_probs[row, token]), abs=1e-5)
+    # the check can tell the two apart: bfloat16 logits are off by more than its tolerance
+    assert float((float32_log_probs - bfloat16_log_probs).abs().max()) > 1e-4
+    # multi-token candidates take the same float32 projection
+    reference = _reference_score(
+        model, tokenizer, items[0], candidate_token_ids(tokenizer, CANDIDATES["los"])[1]
+    )
+    with vocabulary_projection_in_float32(model):
+        fixed = _reference_score(
+            model, tokenizer, items[0], candidate_token_ids(tokenizer, CANDIDATES["los"])[1]
+        )
+    scored = decode_by_likelihood(model, tokenizer, items[:1], CANDIDATES, progress=False)[0].scores[1]
+    assert scored == pytest.approx(fixed, abs=1e-5)
+    assert abs(scored - reference) > 1e-4
+
+
+def test_float32_projection_leaves_a_float32_head_alone(model_and_items):
+    model, tokenizer, items = model_and_items
+    head = model.backbone.get_output_embeddings()
+    batch = build_batch(items, [[] for _ in items], tokenizer.pad_token_id)
+    with torch.no_grad():
+        plain = model(**batch).logits
+        with vocabulary_projection_in_float32(model):
+            assert not head._forward_hooks
+            again = model(**batch).logits
+    assert torch.equal(plain, again)

@@ -4,7 +4,10 @@
   `{1: "Yes", 0: "No"}`) is appended to the prompt, and the sum of the log-probabilities of its tokens under the
   model (connector tokens injected) is its score; the best-scoring candidate is the prediction. When every
   candidate of a task is a single token, one forward pass of the prompt scores them all (the same numbers).
-  It always yields a label, so it measures what the model knows even when its free text is malformed.
+  It always yields a label, so it measures what the model knows even when its free text is malformed. The
+  scored logits are projected in float32 even for a bfloat16 backbone
+  (`backbones.vocabulary_projection_in_float32`): bfloat16 logits would put the Yes / No margins on a grid of
+  eighths, with exact ties.
 - **Generation**: greedy decoding from the prompt, parsed with `parse_answer(task, text)`; an answer the parser
   cannot read is `None` (counted wrong by the metrics). It measures what a user of `generate()` gets.
 
@@ -26,6 +29,7 @@ import torch
 from torch import nn
 from tqdm.auto import tqdm
 
+from ..backbones import takes_logits_to_keep, vocabulary_projection_in_float32
 from ..data.collator import stack_rsu_positions
 
 IGNORE_INDEX = -100  # label the loss (and the scoring) skips
@@ -152,7 +156,10 @@ def next_token_log_probs(
     The assembled sequence is left-packed, so its last position is every row's last prompt token.
     """
     batch = build_batch(items, [[] for _ in items], pad_token_id, _model_device(model))
-    output = model(**batch)
+    backbone = getattr(model, "backbone", None)
+    # the vocabulary projection on the last position only (a fifth of a small LLM's FLOPs on every position)
+    keep = {"logits_to_keep": 1} if backbone is not None and takes_logits_to_keep(backbone) else {}
+    output = model(**batch, **keep)
     mask = getattr(output, "attention_mask", None)
     if mask is not None and not bool(mask[:, -1].all()):
         raise ValueError("the model's assembled sequence is not left-packed: its last position is padding")
@@ -247,24 +254,27 @@ def decode_by_likelihood(
     chunks = list(range(0, len(flat), batch_size))
     bar = tqdm(total=len(steps) + len(chunks), desc="score candidates", disable=not progress)
     try:
-        for start in steps:
-            chunk = single[start : start + batch_size]
-            log_probs = next_token_log_probs(model, [items[index] for index in chunk], tokenizer.pad_token_id)
-            for row, index in enumerate(chunk):
-                for label, ids in encoded[tasks[index]].items():
-                    scores[index][label] = float(log_probs[row, ids[0]])
-            bar.update()
-        for start in chunks:
-            chunk = flat[start : start + batch_size]
-            values = continuation_log_likelihoods(
-                model,
-                [items[index] for index, _, _ in chunk],
-                [ids for _, _, ids in chunk],
-                tokenizer.pad_token_id,
-            )
-            for (index, label, _), value in zip(chunk, values.tolist(), strict=True):
-                scores[index][label] = value
-            bar.update()
+        with vocabulary_projection_in_float32(model):
+            for start in steps:
+                chunk = single[start : start + batch_size]
+                log_probs = next_token_log_probs(
+                    model, [items[index] for index in chunk], tokenizer.pad_token_id
+                )
+                for row, index in enumerate(chunk):
+                    for label, ids in encoded[tasks[index]].items():
+                        scores[index][label] = float(log_probs[row, ids[0]])
+                bar.update()
+            for start in chunks:
+                chunk = flat[start : start + batch_size]
+                values = continuation_log_likelihoods(
+                    model,
+                    [items[index] for index, _, _ in chunk],
+                    [ids for _, _, ids in chunk],
+                    tokenizer.pad_token_id,
+                )
+                for (index, label, _), value in zip(chunk, values.tolist(), strict=True):
+                    scores[index][label] = value
+                bar.update()
     finally:
         bar.close()
         model.train(was_training)
