@@ -92,9 +92,10 @@ def vocabulary_projection_in_float32(model: nn.Module) -> Iterator[None]:
     A bfloat16 LM head rounds every logit to 8 significant bits: at SmolLM2's logit scale (16 to 32) the spacing
     is 1/8, so the margin `log p(Yes) - log p(No)` of likelihood decoding falls on a grid of eighths and 3-7 % of
     the test questions tie exactly, their verdict then set by the tie rule rather than the model. The hook
-    projects the same hidden states `[B, K, H]` (upcast) with a float32 copy of the weight `[V, H]`, made once
-    on entry; the bfloat16 product is still computed and thrown away, which costs little on the few positions
-    scoring keeps. Gradients are not meant to flow (the copy is detached): use it for evaluation.
+    projects the same hidden states `[B, K, H]` (upcast) with a float32 copy of the weight `[V, H]` made at each
+    call (where a sharded model has gathered it); the bfloat16 product is still computed and thrown away, which
+    costs little on the few positions scoring keeps. Meant for evaluation: gradients would flow to the
+    upcast hidden states but the recipe trains with the backbone's own projection.
 
     A no-op when the backbone has no `nn.Linear` head or its head is already float32. `model` is the backbone
     or a wrapper with a `backbone` attribute (`BevInjectedModel`).
@@ -103,11 +104,10 @@ def vocabulary_projection_in_float32(model: nn.Module) -> Iterator[None]:
     if not isinstance(head, nn.Linear) or head.weight.dtype == torch.float32:
         yield
         return
-    weight = head.weight.detach().float()
-    bias = None if head.bias is None else head.bias.detach().float()
 
     def project_in_float32(module: nn.Module, args: tuple[Any, ...], output: torch.Tensor) -> torch.Tensor:
-        return functional.linear(args[0].float(), weight, bias)
+        bias = None if module.bias is None else module.bias.float()
+        return functional.linear(args[0].float(), module.weight.float(), bias)
 
     handle = head.register_forward_hook(project_in_float32)
     try:

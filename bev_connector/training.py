@@ -35,6 +35,7 @@ from transformers import EvalPrediction, Trainer
 from transformers.trainer import SCHEDULER_NAME
 
 from .alignment import LabelProbe
+from .backbones import vocabulary_projection_in_float32
 from .data.collator import IGNORE_INDEX, METADATA_KEYS
 from .eval.metrics import roc_auc
 from .modeling_bev_connector import BevInjectionConnector
@@ -326,7 +327,12 @@ class ConnectorTrainer(Trainer):
         meta = {k: inputs.pop(k) for k in METADATA_KEYS if k in inputs}
         if self.probe_loss_weight > 0 and "task_index" in meta:
             inputs[PROBE_TASK_KWARG] = meta["task_index"]
-        with torch.no_grad(), self.compute_loss_context_manager():
+        # float32 logits, as the test evaluation scores them: bfloat16 ones tie the verdict margins
+        with (
+            torch.no_grad(),
+            self.compute_loss_context_manager(),
+            vocabulary_projection_in_float32(self.model),
+        ):
             outputs = model(**inputs)
         loss = outputs.loss.detach().mean()
         if prediction_loss_only or self.candidate_token_ids is None or "task_index" not in meta:

@@ -38,3 +38,35 @@ def test_trainer_with_activation_checkpointing_trains_the_connector_only(tmp_pat
     assert not any(m.training for m in model.backbone.modules() if isinstance(m, torch.nn.Dropout))
     assert checksum(model.backbone) == backbone_before
     assert checksum(model.connector) != connector_before
+
+
+def test_connector_trainer_scores_validation_verdicts_with_float32_logits(tmp_path):
+    from bev_connector.training import ConnectorTrainer, first_token_class_scores
+
+    backbone, tokenizer = build_tiny_backbone("llama", seed=0)
+    torch.manual_seed(0)
+    model = attach(backbone.to(torch.bfloat16), tokenizer=tokenizer, **TINY_CONNECTOR)
+    text = encode_examples(
+        tokenizer, INSTRUCTIONS * 2, ANSWERS * 2, num_injected_tokens=model.config.num_injected_tokens
+    )
+    batch = {**text, **bev_batch(model.config, batch=4)}
+    batch["task_index"] = torch.tensor([0, 2, 0, 2])
+    batch["class_label"] = torch.tensor([1, 0, 1, 0])
+    candidates = torch.tensor([[5, 7], [-1, -1], [9, 11]])  # arbitrary token ids of class 0 / class 1
+    args = TrainingArguments(output_dir=str(tmp_path), report_to=[], use_cpu=True, disable_tqdm=True)
+    trainer = ConnectorTrainer(model=model, args=args, candidate_token_ids=candidates)
+    head = model.backbone.get_output_embeddings()
+    _, scores, _ = trainer.prediction_step(model, dict(batch), prediction_loss_only=False)
+    assert not head._forward_hooks  # the float32 projection is gone after the step
+
+    seen = {}
+    hook = head.register_forward_hook(lambda module, args, output: seen.update(hidden=args[0], logits=output))
+    with torch.no_grad():
+        outputs = model.eval()(**{k: v for k, v in batch.items() if k not in ("task_index", "class_label")})
+    hook.remove()
+    assert seen["logits"].dtype == torch.bfloat16
+    float32_logits = seen["hidden"].float() @ head.weight.float().T
+    expected = first_token_class_scores(float32_logits, outputs.labels, candidates[batch["task_index"]])
+    rounded = first_token_class_scores(seen["logits"], outputs.labels, candidates[batch["task_index"]])
+    assert torch.allclose(scores, expected, atol=1e-5)
+    assert (scores - rounded).abs().max() > 1e-4  # what bfloat16 logits would have given instead
