@@ -94,8 +94,8 @@ def vocabulary_projection_in_float32(model: nn.Module) -> Iterator[None]:
     the test questions tie exactly, their verdict then set by the tie rule rather than the model. The hook
     projects the same hidden states `[B, K, H]` (upcast) with a float32 copy of the weight `[V, H]` made at each
     call (where a sharded model has gathered it); the bfloat16 product is still computed and thrown away, which
-    costs little on the few positions scoring keeps. Meant for evaluation: gradients would flow to the
-    upcast hidden states but the recipe trains with the backbone's own projection.
+    costs little on the few positions scoring keeps. Meant for evaluation; training keeps the backbone's own
+    projection.
 
     A no-op when the backbone has no `nn.Linear` head or its head is already float32. `model` is the backbone
     or a wrapper with a `backbone` attribute (`BevInjectedModel`).
