@@ -73,3 +73,20 @@ def assert_steps_move_the_connector_only(model: nn.Module, batch: dict, steps: i
         optimizer.zero_grad()
     assert checksum(model.backbone) == backbone_before
     assert checksum(model.connector) != connector_before
+
+
+def lm_head_input_and_output(model: nn.Module, inputs: dict) -> tuple[torch.Tensor, torch.Tensor, object]:
+    """`(hidden states into the LM head, its logits, the model's output)` of one no-grad forward on `inputs`."""
+    head = model.backbone.get_output_embeddings()
+    seen = {}
+
+    def record(module: nn.Module, args: tuple, output: torch.Tensor) -> None:
+        seen["hidden"], seen["logits"] = args[0].detach(), output.detach()
+
+    handle = head.register_forward_hook(record)
+    try:
+        with torch.no_grad():
+            output = model(**inputs)
+    finally:
+        handle.remove()
+    return seen["hidden"], seen["logits"], output

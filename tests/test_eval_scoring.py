@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from injection_helpers import lm_head_input_and_output
 
 from bev_connector.backbones import vocabulary_projection_in_float32
 from bev_connector.eval.scoring import (
@@ -179,23 +180,6 @@ def test_dataset_items_are_read_lazily_and_decode_the_same(model_and_items):
     assert len(lazy[0:2]) == 2
 
 
-def _head_inputs_and_logits(model, batch):
-    """The LM head's input hidden states and its own logits for `batch` (a forward hook records them)."""
-    head = model.backbone.get_output_embeddings()
-    seen = {}
-
-    def record(module, args, output):
-        seen["hidden"], seen["logits"] = args[0].detach(), output.detach()
-
-    handle = head.register_forward_hook(record)
-    try:
-        with torch.no_grad():
-            model(**batch, logits_to_keep=1)
-    finally:
-        handle.remove()
-    return seen["hidden"][:, -1], seen["logits"][:, -1]
-
-
 def test_bfloat16_backbone_is_scored_with_float32_logits(model_and_items):
     _, tokenizer, items = model_and_items
     backbone, _ = build_tiny_backbone("llama", seed=0)
@@ -209,9 +193,9 @@ def test_bfloat16_backbone_is_scored_with_float32_logits(model_and_items):
     answers = decode_by_likelihood(model, tokenizer, items, verdicts, batch_size=3, progress=False)
     assert dict(head._forward_hooks) == hooks_before  # the float32 projection is gone after decoding
 
-    hidden, bfloat16_logits = _head_inputs_and_logits(
-        model, build_batch(items, [[] for _ in items], tokenizer.pad_token_id)
-    )
+    batch = build_batch(items, [[] for _ in items], tokenizer.pad_token_id)
+    hidden, bfloat16_logits, _ = lm_head_input_and_output(model, {**batch, "logits_to_keep": 1})
+    hidden, bfloat16_logits = hidden[:, -1], bfloat16_logits[:, -1]
     assert hidden.dtype == bfloat16_logits.dtype == torch.bfloat16
     float32_log_probs = torch.log_softmax(hidden.float() @ head.weight.float().T, dim=-1)
     bfloat16_log_probs = torch.log_softmax(bfloat16_logits.float(), dim=-1)
@@ -222,13 +206,10 @@ def test_bfloat16_backbone_is_scored_with_float32_logits(model_and_items):
     # the check can tell the two apart: bfloat16 logits are off by more than its tolerance
     assert float((float32_log_probs - bfloat16_log_probs).abs().max()) > 1e-4
     # multi-token candidates take the same float32 projection
-    reference = _reference_score(
-        model, tokenizer, items[0], candidate_token_ids(tokenizer, CANDIDATES["los"])[1]
-    )
+    sentence = candidate_token_ids(tokenizer, CANDIDATES["los"])[1]
+    reference = _reference_score(model, tokenizer, items[0], sentence)
     with vocabulary_projection_in_float32(model):
-        fixed = _reference_score(
-            model, tokenizer, items[0], candidate_token_ids(tokenizer, CANDIDATES["los"])[1]
-        )
+        fixed = _reference_score(model, tokenizer, items[0], sentence)
     scored = decode_by_likelihood(model, tokenizer, items[:1], CANDIDATES, progress=False)[0].scores[1]
     assert scored == pytest.approx(fixed, abs=1e-5)
     assert abs(scored - reference) > 1e-4

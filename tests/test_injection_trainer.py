@@ -3,7 +3,14 @@
 from __future__ import annotations
 
 import torch
-from injection_helpers import ANSWERS, INSTRUCTIONS, TINY_CONNECTOR, bev_batch, checksum
+from injection_helpers import (
+    ANSWERS,
+    INSTRUCTIONS,
+    TINY_CONNECTOR,
+    bev_batch,
+    checksum,
+    lm_head_input_and_output,
+)
 from transformers import Trainer, TrainingArguments
 
 from bev_connector import attach, encode_examples
@@ -59,14 +66,11 @@ def test_connector_trainer_scores_validation_verdicts_with_float32_logits(tmp_pa
     _, scores, _ = trainer.prediction_step(model, dict(batch), prediction_loss_only=False)
     assert not head._forward_hooks  # the float32 projection is gone after the step
 
-    seen = {}
-    hook = head.register_forward_hook(lambda module, args, output: seen.update(hidden=args[0], logits=output))
-    with torch.no_grad():
-        outputs = model.eval()(**{k: v for k, v in batch.items() if k not in ("task_index", "class_label")})
-    hook.remove()
-    assert seen["logits"].dtype == torch.bfloat16
-    float32_logits = seen["hidden"].float() @ head.weight.float().T
+    inputs = {k: v for k, v in batch.items() if k not in ("task_index", "class_label")}
+    hidden, logits, outputs = lm_head_input_and_output(model.eval(), inputs)
+    assert logits.dtype == torch.bfloat16
+    float32_logits = hidden.float() @ head.weight.float().T
     expected = first_token_class_scores(float32_logits, outputs.labels, candidates[batch["task_index"]])
-    rounded = first_token_class_scores(seen["logits"], outputs.labels, candidates[batch["task_index"]])
+    rounded = first_token_class_scores(logits, outputs.labels, candidates[batch["task_index"]])
     assert torch.allclose(scores, expected, atol=1e-5)
     assert (scores - rounded).abs().max() > 1e-4  # what bfloat16 logits would have given instead
