@@ -12,6 +12,8 @@ import importlib
 import sys
 from collections.abc import Sequence
 
+from .heap import keep_freed_memory
+
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("bev_connector.sim.cli", "generate a multimodal V2I dataset with the embedded co-simulator"),
@@ -46,6 +48,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    keep_freed_memory()
     argv = list(sys.argv[1:] if argv is None else argv)
     command = _command_name(argv)
     parser = build_parser(command if command in COMMANDS else None)

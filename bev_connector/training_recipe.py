@@ -27,6 +27,7 @@ from .alignment import AlignmentResult, LabelProbe, align_connector
 from .backbone_loading import load_backbone
 from .data.collator import BevDataCollator
 from .data.dataset import TASKS, BevInstructionDataset, connector_fields_from_cache, open_feature_cache
+from .heap import keep_freed_memory
 from .hub import push_connector_to_hub, write_model_card
 from .recipe_args import DataArguments, ModelArguments, parse_recipe_args
 from .training import ConnectorTrainer, build_compute_metrics, find_connector
@@ -335,6 +336,7 @@ def run_training(
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of `recipes/train.py`: parse `--config` + flags, train, print the final metrics as JSON."""
+    keep_freed_memory()
     argv = list(sys.argv[1:] if argv is None else argv)
     command = " ".join(["python recipes/train.py", *map(shlex.quote, argv)])
     result = run_training(*parse_recipe_args(argv), command=command)

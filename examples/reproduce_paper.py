@@ -20,7 +20,9 @@ os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 
 def main(argv: list[str] | None = None) -> int:
     from bev_connector.eval import cli
+    from bev_connector.heap import keep_freed_memory
 
+    keep_freed_memory()
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     cli.configure(parser)
     args = parser.parse_args(argv)

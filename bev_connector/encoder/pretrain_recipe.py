@@ -22,6 +22,7 @@ from typing import Any
 import yaml
 from transformers import HfArgumentParser, Trainer, TrainingArguments, set_seed
 
+from ..heap import keep_freed_memory
 from .configuration_bev_encoder import BevEncoderConfig
 from .modeling_bev_encoder import BevEncoderForSemanticMap
 from .pretraining import (
@@ -198,6 +199,7 @@ def run_pretraining(args: EncoderPretrainingArguments, training_args: TrainingAr
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of `recipes/pretrain_encoder.py`: prints the report as JSON."""
+    keep_freed_memory()
     report = run_pretraining(*parse_pretraining_args(argv))
     print(json.dumps(report, indent=2))
     return 0
