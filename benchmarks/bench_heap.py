@@ -62,16 +62,17 @@ def run_child(args: argparse.Namespace) -> None:
 
 
 def connector_workload(torch, batch_size: int):
+    from bench_train_step import CONNECTOR
     from connector_speed import inputs_for
 
     from bev_connector.alignment import LabelProbe
     from bev_connector.configuration_bev_connector import BevConnectorConfig
     from bev_connector.modeling_bev_connector import BevInjectionConnector
 
+    # the demo's connector: the recipe's sizes, helpers max-pooled, the link drawn on the grid
     config = BevConnectorConfig(
-        llm_hidden_size=576, helper_fusion="max", use_link_geometry=True, num_query_tokens=8,
-        qformer_hidden_size=128, qformer_num_hidden_layers=2, qformer_num_attention_heads=4,
-        qformer_intermediate_size=256,
+        llm_hidden_size=576, bev_channels=32, bev_height=64, bev_width=64, helper_fusion="max",
+        use_link_geometry=True, **CONNECTOR,
     )  # fmt: skip
     connector = BevInjectionConnector(config).train()
     probe = LabelProbe(config, num_tasks=3)

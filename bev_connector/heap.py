@@ -5,7 +5,7 @@ it on `free`. A connector step allocates and frees tensors of 10-100 MB dozens o
 windows is 75 MB in float32), so without this every step touched about 1 GB of new pages, and the kernel's page
 faults took a third of the step or more (`benchmarks/bench_heap.py`). With `mmap` switched off and the trim
 threshold raised, freed blocks stay in the heap and the next step reuses them. The cost: the process keeps the
-memory it has freed until it exits (alignment steps: peak resident memory 1.73 GB instead of 1.26 GB).
+memory it has freed until it exits (alignment steps: peak resident memory 1.70 GB instead of 1.25 GB).
 
 The command-line entry points (`bev-connector ...`, `recipes/*.py`) call `keep_freed_memory()` first. It does
 nothing on other C libraries; on a machine with a CUDA device, where the large host allocations are mostly

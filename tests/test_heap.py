@@ -39,9 +39,14 @@ print(json.dumps({"applied": applied, "faults": faults, "mmap_max": os.environ.g
 """
 
 
-def run_probe(extra_env: dict[str, str]) -> dict:
+def environment_without_the_setting(**extra: str) -> dict[str, str]:
+    """This process's environment without the setting's variables (which an earlier in-process call set)."""
     env = {k: v for k, v in os.environ.items() if k not in ENVIRONMENT and k != OPT_OUT_VARIABLE}
-    env.update(extra_env)
+    return {**env, **extra}
+
+
+def run_probe(extra_env: dict[str, str]) -> dict:
+    env = environment_without_the_setting(**extra_env)
     done = subprocess.run(
         [sys.executable, "-c", FAULTS_OF_A_REPEATED_ALLOCATION],
         env=env,
@@ -85,6 +90,6 @@ def test_the_command_line_applies_it_before_any_command():
     code = (
         "import os; from bev_connector.cli import main; main([]); print(os.environ.get('MALLOC_MMAP_MAX_'))"
     )
-    env = {k: v for k, v in os.environ.items() if k not in ENVIRONMENT and k != OPT_OUT_VARIABLE}
+    env = environment_without_the_setting()
     done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     assert done.stdout.strip().splitlines()[-1] == ENVIRONMENT["MALLOC_MMAP_MAX_"]
