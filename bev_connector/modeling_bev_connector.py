@@ -587,7 +587,7 @@ class BevInjectionConnector(BevInjectionConnectorPreTrainedModel):
         # (Reductions per agent rather than boolean indexing, which would copy the whole batch.)
         if (present & ~torch.isfinite(poses.to(bev.device)).all(dim=-1).all(dim=-1)).any():
             raise ValueError("poses contain NaN or inf for a present agent (agent_mask True)")
-        if (present & ~torch.isfinite(bev).flatten(2).all(dim=-1)).any():
+        if (present & ~_all_finite_per_agent(bev)).any():
             raise ValueError("bev contains NaN or inf for a present agent (agent_mask True)")
         if instruction_embeds is not None:
             if not isinstance(instruction_embeds, torch.Tensor) or instruction_embeds.ndim != 3:
@@ -650,17 +650,22 @@ class BevInjectionConnector(BevInjectionConnectorPreTrainedModel):
         current = self.config.current_frame_index
         if self.temporal_fusion is None:
             return frames[:, current]
-        n, t, c, h, w = frames.shape
+        n, t, _, h, w = frames.shape
         T_world_agent = geometry.pose_to_matrix(poses)  # [N, T, 4, 4]
         # Frame tau of the window seen from the agent's own frame at time t: T_now_then.
         T_now_then = geometry.relative_transform(T_world_agent[:, current : current + 1], T_world_agent)
-        aligned, valid = geometry.warp_bev(
-            frames.flatten(0, 1), T_now_then.flatten(0, 1), self.config.bev_range_m
-        )
-        aligned = aligned.view(n, t, c, h, w).clone()
-        valid = valid.view(n, t, 1, h, w).clone()
-        aligned[:, current] = frames[:, current]  # the current frame needs no resampling
-        valid[:, current] = 1.0
+        # Frame by frame, from strided views of the window: no copy of it is made, and the current frame,
+        # which needs no resampling, is taken as it is.
+        aligned, valid = [], []
+        for tau in range(t):
+            if tau == current:
+                aligned.append(frames[:, tau])
+                valid.append(frames.new_ones(n, 1, h, w))
+                continue
+            warped, covered = geometry.warp_bev(frames[:, tau], T_now_then[:, tau], self.config.bev_range_m)
+            aligned.append(warped)
+            valid.append(covered)
+        aligned, valid = torch.stack(aligned, dim=1), torch.stack(valid, dim=1)
         # Outside a past map the aligned frame is already zero (zero padding), and masked out of the attention.
         return self.temporal_fusion(aligned, valid, current)
 
@@ -752,7 +757,10 @@ class BevInjectionConnector(BevInjectionConnectorPreTrainedModel):
         used = bev.shape[1] if cfg.use_helpers else 1
         present = agent_mask[:, :used]
         # Absent agents are replaced at the door (zero maps, the ego's poses), so nothing of theirs flows on.
-        frames = torch.where(present[:, :, None, None, None, None], bev[:, :used], 0.0).to(self.dtype)
+        if present.all():  # the usual batch: no pass over the maps
+            frames = bev[:, :used].to(self.dtype)
+        else:
+            frames = torch.where(present[:, :, None, None, None, None], bev[:, :used], 0.0).to(self.dtype)
         poses = poses[:, :used].to(device=bev.device, dtype=torch.float32)
         poses = torch.where(present[:, :, None, None], poses, poses[:, :1].expand_as(poses))
 
@@ -787,6 +795,21 @@ class BevInjectionConnector(BevInjectionConnectorPreTrainedModel):
             link_tokens=inputs_embeds[:, num_ego + num_bev :] if self.link_token is not None else None,
         )
         return output if return_dict or return_dict is None else output.to_tuple()
+
+
+def _all_finite_per_agent(bev: torch.Tensor) -> torch.Tensor:
+    """`[B, A, ...]` -> `[B, A]` bool: True where every value of that agent's maps is finite.
+
+    A NaN or an infinity makes the float32 sum of the values non-finite, so one summing pass clears the usual
+    all-finite batch (`isfinite` + `all` is four passes over a 75 MB training batch); only the agents whose sum
+    is not finite - a bad value, or finite values too large to sum - are checked element by element.
+    """
+    sums = bev.flatten(2).sum(dim=-1, dtype=torch.float32)
+    finite = torch.isfinite(sums)
+    if not finite.all():
+        suspects = (~finite).nonzero(as_tuple=True)
+        finite[suspects] = torch.isfinite(bev[suspects]).flatten(1).all(dim=-1)
+    return finite
 
 
 def _shape(value: object) -> str:

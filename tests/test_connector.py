@@ -12,6 +12,7 @@ from bev_connector.configuration_bev_connector import BevConnectorConfig
 from bev_connector.modeling_bev_connector import (
     BevConnectorOutput,
     BevInjectionConnector,
+    _all_finite_per_agent,
     component_parameter_counts,
     max_fuse,
 )
@@ -487,3 +488,23 @@ def test_temporal_attention_equals_torch_multihead_attention_per_cell():
         )
         got = fusion(frames, valid, current)
     torch.testing.assert_close(got, expected, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
+def test_finite_check_tells_bad_values_from_large_sums(dtype):
+    """The check sums each agent's maps first: a sum that overflows must not pass for a NaN, nor hide one."""
+    top = torch.finfo(dtype).max
+    bev = torch.zeros(2, 3, T, C, HW, HW, dtype=dtype)
+    bev[0, 1] = top  # finite, with a large sum (in float32 it overflows to inf)
+    bev[1, 2, 0, 0, 0, 0] = float("nan")
+    bev[1, 1, 0, 0, 0, 0] = float("inf")
+    bev[1, 1, 0, 0, 0, 1] = -float("inf")  # the two infinities sum to NaN: still caught
+    expected = torch.tensor([[True, True, True], [True, False, False]])
+    assert torch.equal(_all_finite_per_agent(bev), expected)
+    inputs = make_inputs()
+    inputs["bev"] = inputs["bev"].to(dtype)
+    inputs["bev"][1, 1] = top
+    build(tiny_config())(**inputs)  # large finite maps are accepted
+    inputs["bev"][1, 1, 0, 0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="bev contains NaN or inf"):
+        build(tiny_config())(**inputs)
