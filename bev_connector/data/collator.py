@@ -93,7 +93,7 @@ class BevDataCollator:
             "labels": _pad(labels, IGNORE_INDEX, self.padding_side),
             "instruction_input_ids": _pad(instruction_ids, self.pad_token_id, "right"),
             "instruction_attention_mask": _pad([torch.ones_like(ids) for ids in instruction_ids], 0, "right"),
-            "bev": torch.stack([torch.as_tensor(item["bev"]).float() for item in items]),
+            "bev": _stack_float32([torch.as_tensor(item["bev"]) for item in items]),
             "poses": torch.stack([torch.as_tensor(item["poses"]).float() for item in items]),
             "agent_mask": torch.stack([torch.as_tensor(item["agent_mask"]).bool() for item in items]),
         }
@@ -104,3 +104,11 @@ class BevDataCollator:
             for key in ("sample_id", "task", "weather"):
                 batch[key] = [item[key] for item in items]
         return batch
+
+
+def _stack_float32(maps: Sequence[torch.Tensor]) -> torch.Tensor:
+    """`[B, ...]` float32 from same-shape tensors: stacked in their stored dtype (float16 from the feature
+    cache), then converted in one pass, which writes the float32 batch once instead of twice."""
+    if all(m.dtype == maps[0].dtype for m in maps):
+        return torch.stack(list(maps)).float()
+    return torch.stack([m.float() for m in maps])
