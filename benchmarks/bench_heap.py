@@ -69,11 +69,10 @@ def connector_workload(torch, batch_size: int):
     from bev_connector.configuration_bev_connector import BevConnectorConfig
     from bev_connector.modeling_bev_connector import BevInjectionConnector
 
-    # the demo's connector: the recipe's sizes, helpers max-pooled, the link drawn on the grid
+    # the demo's connector (the recipe's sizes, helpers max-pooled, the link drawn on the grid)
     config = BevConnectorConfig(
-        llm_hidden_size=576, bev_channels=32, bev_height=64, bev_width=64, helper_fusion="max",
-        use_link_geometry=True, **CONNECTOR,
-    )  # fmt: skip
+        llm_hidden_size=576, bev_channels=32, bev_height=64, bev_width=64, **CONNECTOR
+    )
     connector = BevInjectionConnector(config).train()
     probe = LabelProbe(config, num_tasks=3)
     inputs = inputs_for(config, batch_size, torch.device("cpu"), torch.float32)

@@ -38,8 +38,10 @@ from bev_connector.data.templates import answer_for, instruction_for  # noqa: E4
 from bev_connector.injection import logits_span  # noqa: E402
 from bev_connector.prompting import IGNORE_INDEX, encode_examples  # noqa: E402
 
+# the demo's connector: the SmolLM2 recipe's sizes and link segment, the small preset's max-pooled helpers
 CONNECTOR = dict(num_frames=3, num_query_tokens=8, ego_token_grid=2, qformer_hidden_size=128,
-                 qformer_num_hidden_layers=2, qformer_num_attention_heads=4, qformer_intermediate_size=256)  # fmt: skip
+                 qformer_num_hidden_layers=2, qformer_num_attention_heads=4, qformer_intermediate_size=256,
+                 helper_fusion="max", use_link_geometry=True)  # fmt: skip
 SYSTEM_PROMPT = "You predict the RSU-to-vehicle radio link from bird's-eye-view features."
 
 
@@ -72,6 +74,7 @@ def synthetic_items(tokenizer, config, batch_size: int, seed: int) -> list[dict]
             "bev": torch.randn(a, t, c, h, w, generator=generator).half(),
             "poses": poses,
             "agent_mask": torch.ones(a, dtype=torch.bool),
+            "rsu_position": torch.tensor([10.0, 5.0, 6.0]),
         })  # fmt: skip
     return items
 
@@ -148,6 +151,7 @@ def main() -> None:
         assembled, _ = model.build_inputs(
             batch["input_ids"], batch["attention_mask"], batch["bev"], batch["poses"], batch["agent_mask"],
             batch["instruction_input_ids"], batch["instruction_attention_mask"], batch["labels"],
+            rsu_position=batch["rsu_position"],
         )  # fmt: skip
         t1 = clock()
         leaf = assembled.inputs_embeds.detach().requires_grad_(True)
@@ -196,7 +200,9 @@ def main() -> None:
         "samples_per_second_fused": round(len(items) / statistics.median(fused), 2),
         "logits_positions": keep,
         "median_fused_full_logits_step_seconds": round(statistics.median(fused_full), 4),
-        "full_logits_over_answer_span_time": round(statistics.median(fused_full) / statistics.median(fused), 3),
+        "full_logits_over_answer_span_time": round(
+            statistics.median(fused_full) / statistics.median(fused), 3
+        ),
         "steps_timed": args.steps,
     }
     print(json.dumps(summary, indent=2))
