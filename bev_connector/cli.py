@@ -1,8 +1,9 @@
 """`bev-connector` command line: one sub-command per job, each implemented next to the code it drives.
 
 A sub-command module defines `configure(parser: argparse.ArgumentParser) -> None` and
-`run(args: argparse.Namespace) -> int`. Modules are imported only when their command runs, so `--help` stays fast
-and the simulator's heavy imports are not paid by the other commands.
+`run(args: argparse.Namespace) -> int`; `args.argv` holds the arguments the command was given (`main(argv)`'s, not
+necessarily `sys.argv`), for commands that record how they were started. Modules are imported only when their
+command runs, so `--help` stays fast and the simulator's heavy imports are not paid by the other commands.
 """
 
 from __future__ import annotations
@@ -56,6 +57,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
+    args.argv = argv
     return int(importlib.import_module(COMMANDS[args.command][0]).run(args) or 0)
 
 

@@ -140,6 +140,18 @@ def test_a_rerun_resumes_without_recomputing(experiment):
     assert again["stage_timings_s"] == results["stage_timings_s"]
 
 
+def test_the_recorded_command_is_the_one_given_to_the_cli(experiment, capsys):
+    """`examples/demo.py` calls `main(argv)` from a script with arguments of its own: the record names `argv`."""
+    from bev_connector.cli import main
+
+    out, _ = experiment
+    argv = ["experiments", "--preset", "smoke", "--out", str(out), "--no-progress"]
+    assert main(argv) == 0  # everything is done: it only assembles the report again
+    capsys.readouterr()
+    recorded = json.loads((out / RESULTS_FILE).read_text())["commands"]["experiments"]
+    assert shlex.split(recorded) == ["bev-connector", *argv]
+
+
 def test_ask_answers_one_test_sample_like_the_evaluation(experiment, capsys):
     from bev_connector.cli import main
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import shlex
-import sys
 from typing import Any
 
 import yaml
@@ -90,7 +89,9 @@ def run(args: argparse.Namespace) -> int:
     from .experiments import run_experiments, summary_line
 
     preset = preset_from_args(args)
-    command = "bev-connector " + " ".join(map(shlex.quote, sys.argv[1:])) if sys.argv[1:] else None
+    # the arguments `bev_connector.cli.main` was given: `examples/demo.py` calls it with its own
+    argv = getattr(args, "argv", None)
+    command = "bev-connector " + " ".join(map(shlex.quote, argv)) if argv else None
     systems = [name.strip() for name in args.systems.split(",") if name.strip()] if args.systems else None
     results = run_experiments(
         preset, args.out, args.dataset, progress=not args.no_progress, command=command, systems=systems
