@@ -22,6 +22,7 @@ from bev_connector.backbone_loading import (
     resolve_dtype,
     smollm2_folder,
 )
+from bev_connector.dense_copy import CACHE_VARIABLE, dense_copy, dense_copy_root
 
 
 def test_tiny_names_build_seeded_models_of_the_asked_size():
@@ -62,15 +63,22 @@ def test_embedded_smollm2_is_found_in_the_wheel_and_dtypes_are_checked():
         load_backbone("")
 
 
-def test_embedded_smollm2_loads_as_a_dense_model_of_the_asked_dtype(capsys):
+def test_embedded_smollm2_loads_as_a_dense_model_from_its_gguf_file_and_alike_from_its_dense_copy(
+    capsys, tmp_path, monkeypatch
+):
     """The real embedded LLM: a 30-layer Llama of plain bfloat16 linear layers, no packed GGUF modules, no
-    warning about them in the log, and no de-quantizing bar when progress bars are off (`--no-progress`)."""
+    warning about them in the log, and no de-quantizing bar when progress bars are off (`--no-progress`); the
+    dense copy written by the first load, and read by the next, gives the same weights, buffers, tokens and
+    logits as the GGUF file."""
     logger = transformers.logging.get_logger("transformers.quantizers.quantizer_gguf")
     capsys.readouterr()
     transformers.utils.logging.disable_progress_bar()
     try:
         with CaptureLogger(logger) as captured:
+            monkeypatch.setenv(CACHE_VARIABLE, "off")
             model, tokenizer = load_backbone("smollm2", dtype="bfloat16")
+            monkeypatch.setenv(CACHE_VARIABLE, str(tmp_path))
+            converted, _ = load_backbone("smollm2", dtype="bfloat16")
     finally:
         transformers.utils.logging.enable_progress_bar()
     assert "packed" not in captured.out
@@ -80,6 +88,68 @@ def test_embedded_smollm2_loads_as_a_dense_model_of_the_asked_dtype(capsys):
     assert linears and all(type(m) is torch.nn.Linear for m in linears)
     assert {m.weight.dtype for m in linears} == {torch.bfloat16}
     assert model.config._name_or_path == "smollm2" and tokenizer.eos_token is not None
+
+    (copy,) = (tmp_path / "smollm2").iterdir()
+    weights = copy / "model.safetensors"
+    written = weights.stat().st_mtime_ns
+    again, again_tokenizer = load_backbone("smollm2", dtype="bfloat16")
+    assert weights.stat().st_mtime_ns == written  # read, not converted again
+    assert again.config._name_or_path == "smollm2" and not again.training
+    ids = tokenizer(INSTRUCTIONS[0] + " " + ANSWERS[0], return_tensors="pt")["input_ids"]
+    with torch.no_grad():
+        logits = model(ids).logits
+    for other in (converted, again):
+        for kind in ("named_parameters", "named_buffers"):  # buffers: the rotary frequencies stay float32
+            theirs = dict(getattr(other, kind)())
+            for name, tensor in getattr(model, kind)():
+                assert theirs[name].dtype == tensor.dtype and torch.equal(theirs[name], tensor), name
+        with torch.no_grad():
+            assert torch.equal(other(ids).logits, logits)
+    assert again_tokenizer(INSTRUCTIONS)["input_ids"] == tokenizer(INSTRUCTIONS)["input_ids"]
+    assert again_tokenizer.chat_template == tokenizer.chat_template
+    assert again_tokenizer.pad_token == tokenizer.pad_token
+
+
+def test_a_dense_copy_is_written_once_per_source_and_never_left_half_written(tmp_path, monkeypatch):
+    source = tmp_path / "model.gguf"
+    source.write_bytes(b"weights, first release")
+    root = tmp_path / "copies"
+    calls = []
+
+    def convert():
+        calls.append(source.read_bytes())
+        return load_backbone("tiny:llama")
+
+    folder = dense_copy(source, "tiny", convert, root=root)
+    assert folder is not None and folder.parent == root / "tiny" and len(calls) == 1
+    loaded, _ = load_backbone(str(folder))
+    reference, _ = load_backbone("tiny:llama")
+    assert all(
+        torch.equal(a, b)
+        for a, b in zip(loaded.state_dict().values(), reference.state_dict().values(), strict=True)
+    )
+    assert dense_copy(source, "tiny", convert, root=root) == folder and len(calls) == 1
+
+    source.write_bytes(b"weights, second release")
+    second = dense_copy(source, "tiny", convert, root=root)
+    assert second not in (None, folder) and len(calls) == 2
+
+    def interrupted():
+        raise KeyboardInterrupt
+
+    source.write_bytes(b"weights, third release")
+    with pytest.raises(KeyboardInterrupt):
+        dense_copy(source, "tiny", interrupted, root=root)
+    assert sorted(p.name for p in (root / "tiny").iterdir()) == sorted([folder.name, second.name])
+
+    not_a_folder = tmp_path / "file"
+    not_a_folder.write_text("")
+    with pytest.warns(UserWarning, match="could not write the dense copy of backbone 'tiny'"):
+        assert dense_copy(source, "tiny", convert, root=not_a_folder) is None
+    monkeypatch.setenv(CACHE_VARIABLE, "off")
+    assert dense_copy_root() is None and dense_copy(source, "tiny", convert) is None and len(calls) == 2
+    monkeypatch.setenv(CACHE_VARIABLE, str(tmp_path / "mine"))
+    assert dense_copy_root() == tmp_path / "mine"
 
 
 def test_bfloat16_if_native_follows_the_hardware_and_a_bfloat16_backbone_trains_the_float32_connector():
