@@ -53,6 +53,10 @@ class LabelProbe(nn.Module):
             which direction to read. A shared probe can only succeed when the instruction-aware Q-Former puts the
             asked task's answer along one common "yes" direction: the routing is then done by the connector,
             and the LLM reads the same direction for every question.
+
+    A connector with a readout token (`use_readout_token`) already holds this read-out: the probe then has no
+    parameters of its own and returns the connector's `readout_logits` at each sample's task, so the alignment
+    trains the very logits the readout token embeds.
     """
 
     def __init__(self, config: BevConnectorConfig, num_tasks: int, head: str = "per_task") -> None:
@@ -60,11 +64,22 @@ class LabelProbe(nn.Module):
         if head not in PROBE_HEADS:
             raise ValueError(f"probe head must be one of {PROBE_HEADS}, got {head!r}")
         self.head = head
+        self.reads_readout_token = bool(config.use_readout_token)
+        if self.reads_readout_token:
+            if head != "per_task" or num_tasks != config.num_readout_tasks:
+                raise ValueError(
+                    f"a connector with a readout token is probed per task over its {config.num_readout_tasks} "
+                    f"readout logits, got head={head!r} and {num_tasks} tasks"
+                )
+            return
         width = config.llm_hidden_size * (3 if config.use_link_geometry else 2)
         self.norm = nn.LayerNorm(width, elementwise_affine=False)
         self.classifier = nn.Linear(width, num_tasks if head == "per_task" else 1)
 
     def forward(self, output: BevConnectorOutput, task_index: torch.Tensor) -> torch.Tensor:
+        if self.reads_readout_token:
+            logits = output.readout_logits.float()  # [B, num_tasks]
+            return logits.gather(1, task_index.view(-1, 1).to(logits.device)).squeeze(1)
         parts = [output.ego_tokens.mean(1), output.bev_tokens.mean(1)]
         if output.link_tokens is not None:
             parts.append(output.link_tokens[:, 0])

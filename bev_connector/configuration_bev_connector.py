@@ -101,6 +101,15 @@ class BevConnectorConfig(PretrainedConfig):
             Off, `F_link` is the same whatever is asked, and the frozen LLM must learn from the question which part
             of it to read; on, the connector can put the asked task's answer along one direction. Needs
             `use_link_geometry`.
+        use_readout_token (`bool`, defaults to `False`):
+            Inject one more token, `F_read`, after the others: the connector's own logit for each of the
+            `num_readout_tasks` tasks, read linearly from `[mean F'_ego; mean F_bev; F_link]`, squashed by tanh and
+            embedded. The frozen LLM can then find the asked task's verdict in one token rather than spread over
+            all of them. The training recipe's label probe trains these logits instead of a read-out of its own.
+            Beyond the paper.
+        num_readout_tasks (`int`, defaults to 3):
+            Tasks the readout token carries a logit for, in the order of `task_index` (LoS, availability,
+            blockage).
         modality (`str`, defaults to `"camera+lidar"`):
             Which sensors the frozen encoder used for the BEV features this connector reads: `"camera+lidar"`,
             `"camera"` or `"lidar"`. Recorded so that features and connector match.
@@ -144,6 +153,8 @@ class BevConnectorConfig(PretrainedConfig):
         use_ego_cross_attention: bool = True,
         use_link_geometry: bool = False,
         instruction_aware_link_token: bool = False,
+        use_readout_token: bool = False,
+        num_readout_tasks: int = 3,
         modality: str = "camera+lidar",
         dropout: float = 0.0,
         initializer_range: float = 0.02,
@@ -179,6 +190,8 @@ class BevConnectorConfig(PretrainedConfig):
         self.use_ego_cross_attention = use_ego_cross_attention
         self.use_link_geometry = use_link_geometry
         self.instruction_aware_link_token = instruction_aware_link_token
+        self.use_readout_token = use_readout_token
+        self.num_readout_tasks = num_readout_tasks
         self.modality = modality
         self.dropout = dropout
         self.initializer_range = initializer_range
@@ -198,8 +211,9 @@ class BevConnectorConfig(PretrainedConfig):
     @property
     def num_injected_tokens(self) -> int:
         """Tokens the connector injects into the LLM: `g*g` ego tokens + `N_q` BEV tokens (+ 1 link token with
-        `use_link_geometry`)."""
-        return self.ego_token_grid**2 + self.num_query_tokens + int(self.use_link_geometry)
+        `use_link_geometry`, + 1 readout token with `use_readout_token`)."""
+        extra = int(self.use_link_geometry) + int(self.use_readout_token)
+        return self.ego_token_grid**2 + self.num_query_tokens + extra
 
     def validate(self) -> None:
         """Raise a `ValueError` naming the first field whose value cannot work."""
@@ -208,6 +222,7 @@ class BevConnectorConfig(PretrainedConfig):
             "bev_patch_size", "temporal_num_heads", "num_query_tokens", "qformer_hidden_size",
             "qformer_num_hidden_layers", "qformer_num_attention_heads", "qformer_intermediate_size",
             "qformer_cross_attention_frequency", "max_instruction_tokens", "ego_token_grid", "llm_hidden_size",
+            "num_readout_tasks",
         ]  # fmt: skip
         for name in positive:
             value = getattr(self, name)
@@ -215,7 +230,7 @@ class BevConnectorConfig(PretrainedConfig):
                 raise ValueError(f"BevConnectorConfig.{name} must be a positive integer, got {value!r}")
         switches = [
             "use_temporal_fusion", "use_multi_agent_warp", "use_helpers", "use_qformer", "use_ego_cross_attention",
-            "use_link_geometry", "instruction_aware_link_token",
+            "use_link_geometry", "instruction_aware_link_token", "use_readout_token",
         ]  # fmt: skip
         for name in switches:
             if not isinstance(getattr(self, name), bool):

@@ -59,7 +59,11 @@ class BevConnectorOutput(ModelOutput):
         bev_tokens (`torch.FloatTensor` of shape `[B, N_q, llm_hidden_size]`):
             `F_bev`, projected (the `N_q` rows of `inputs_embeds` after the ego tokens).
         link_tokens (`torch.FloatTensor` of shape `[B, 1, llm_hidden_size]`, *optional*):
-            `F_link`, projected (the last row of `inputs_embeds`), with `use_link_geometry`.
+            `F_link`, projected (the row of `inputs_embeds` after the BEV tokens), with `use_link_geometry`.
+        readout_tokens (`torch.FloatTensor` of shape `[B, 1, llm_hidden_size]`, *optional*):
+            `F_read` (the last row of `inputs_embeds`), with `use_readout_token`.
+        readout_logits (`torch.FloatTensor` of shape `[B, num_readout_tasks]`, *optional*):
+            The connector's own logit per task, which `F_read` embeds, with `use_readout_token`.
         aggregated_bev (`torch.FloatTensor` of shape `[B, aggregator_channels, H, W]`):
             `B_agg`, the fused multi-agent map in the ego frame (for inspection and plots).
     """
@@ -70,6 +74,8 @@ class BevConnectorOutput(ModelOutput):
     bev_tokens: torch.FloatTensor | None = None
     aggregated_bev: torch.FloatTensor | None = None
     link_tokens: torch.FloatTensor | None = None
+    readout_tokens: torch.FloatTensor | None = None
+    readout_logits: torch.FloatTensor | None = None
 
 
 def planar_sincos_embedding(rows: int, cols: int, dim: int, *, device, dtype) -> torch.Tensor:
@@ -447,6 +453,36 @@ class EgoCrossAttention(nn.Module):
         return ego_tokens + attended
 
 
+class ReadoutToken(nn.Module):
+    """`F_read`: the connector's own logit for every task, embedded as one more token.
+
+    The logits are a linear read-out of `[mean F'_ego; mean F_bev; F_link]` (the projected tokens, normalised
+    without learned weights: the input of the training recipe's `LabelProbe`, which trains them). The token is
+    `W tanh(logits) + b`, with `W` and `b` at the element scale of the LLM's input embeddings, so each task's
+    verdict sits along its own fixed direction of one token. The LLM still has to tell from the question which
+    direction to read, as it does for LoS against availability; it no longer has to find the verdict in whichever
+    of the other tokens the connector happened to put it.
+    """
+
+    def __init__(self, config: BevConnectorConfig) -> None:
+        super().__init__()
+        width = config.llm_hidden_size * (3 if config.use_link_geometry else 2)
+        self.norm = nn.LayerNorm(width, elementwise_affine=False)
+        self.logits = nn.Linear(width, config.num_readout_tasks)
+        self.embedding = ReadoutEmbedding(config.num_readout_tasks, config.llm_hidden_size)
+        self.target_embedding_std = config.target_embedding_std
+
+    def forward(self, tokens: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """`[F'_ego [B, g*g, D], F_bev [B, N_q, D](, F_link [B, 1, D])]` -> `(F_read [B, 1, D], logits [B, T])`."""
+        pooled = torch.cat([t.mean(1) for t in tokens], dim=-1)
+        logits = self.logits(self.norm(pooled))
+        return self.embedding(torch.tanh(logits))[:, None], logits
+
+
+class ReadoutEmbedding(nn.Linear):
+    """`[B, T] -> [B, D]`; weight and bias drawn at the LLM's embedding scale (`_init_weights`)."""
+
+
 class OutputScaleLayerNorm(nn.LayerNorm):
     """LayerNorm whose per-channel weight is initialised to `target_embedding_std` instead of 1."""
 
@@ -500,6 +536,9 @@ class BevInjectionConnectorPreTrainedModel(PreTrainedModel):
         elif isinstance(module, ZeroInitLinear):
             init.zeros_(module.weight)
             init.zeros_(module.bias)
+        elif isinstance(module, ReadoutEmbedding):
+            init.normal_(module.weight, mean=0.0, std=self.config.target_embedding_std)
+            init.normal_(module.bias, mean=0.0, std=self.config.target_embedding_std)
 
 
 class BevInjectionConnector(BevInjectionConnectorPreTrainedModel):
@@ -508,7 +547,7 @@ class BevInjectionConnector(BevInjectionConnectorPreTrainedModel):
     Submodules (their names are the keys of `component_parameter_counts`): `temporal_fusion` (if
     `use_temporal_fusion`), `aggregator`, `qformer` (if `use_qformer`) or `bev_pooling` (otherwise),
     `ego_tokens`, `ego_cross_attention` (if `use_ego_cross_attention`), `link_token` (if `use_link_geometry`),
-    `projection`.
+    `projection`, `readout_token` (if `use_readout_token`).
     """
 
     def __init__(self, config: BevConnectorConfig) -> None:
@@ -527,6 +566,7 @@ class BevInjectionConnector(BevInjectionConnectorPreTrainedModel):
         self.ego_cross_attention = EgoCrossAttention(config) if config.use_ego_cross_attention else None
         self.link_token = LinkToken(config) if config.use_link_geometry else None
         self.projection = TokenProjection(config)
+        self.readout_token = ReadoutToken(config) if config.use_readout_token else None
         self.post_init()
 
     # ----------------------------------------------------------------------------------------------- checks
@@ -744,8 +784,9 @@ class BevInjectionConnector(BevInjectionConnectorPreTrainedModel):
 
         Returns:
             `BevConnectorOutput` with `inputs_embeds [B, N_inj, llm_hidden_size]` (`N_inj = g*g + N_q`, + 1 with
-            `use_link_geometry`), `attention_mask [B, N_inj]`, `ego_tokens [B, g*g, llm_hidden_size]`,
-            `bev_tokens [B, N_q, llm_hidden_size]`, `link_tokens [B, 1, llm_hidden_size]` (or `None`),
+            `use_link_geometry`, + 1 with `use_readout_token`), `attention_mask [B, N_inj]`, `ego_tokens [B, g*g,
+            llm_hidden_size]`, `bev_tokens [B, N_q, llm_hidden_size]`, `link_tokens [B, 1, llm_hidden_size]`,
+            `readout_tokens [B, 1, llm_hidden_size]` and `readout_logits [B, num_readout_tasks]` (or `None`),
             `aggregated_bev`.
         """
         agent_mask = self._validate_inputs(bev, poses, agent_mask, instruction_embeds, instruction_mask)
@@ -785,14 +826,23 @@ class BevInjectionConnector(BevInjectionConnectorPreTrainedModel):
             tokens.append(self.link_token(aggregated, rsu_xy, instruction_embeds, instruction_mask))
         inputs_embeds = self.projection(torch.cat(tokens, dim=1))
         num_ego, num_bev = ego_tokens.shape[1], bev_tokens.shape[1]
+        parts = {
+            "ego_tokens": inputs_embeds[:, :num_ego],
+            "bev_tokens": inputs_embeds[:, num_ego : num_ego + num_bev],
+            "link_tokens": inputs_embeds[:, num_ego + num_bev :] if self.link_token is not None else None,
+        }
+        readout_logits = None
+        if self.readout_token is not None:
+            readout, readout_logits = self.readout_token([p for p in parts.values() if p is not None])
+            inputs_embeds = torch.cat([inputs_embeds, readout.to(inputs_embeds.dtype)], dim=1)
         attention_mask = torch.ones(inputs_embeds.shape[:2], dtype=torch.long, device=inputs_embeds.device)
         output = BevConnectorOutput(
             inputs_embeds=inputs_embeds,
             attention_mask=attention_mask,
-            ego_tokens=inputs_embeds[:, :num_ego],
-            bev_tokens=inputs_embeds[:, num_ego : num_ego + num_bev],
             aggregated_bev=aggregated,
-            link_tokens=inputs_embeds[:, num_ego + num_bev :] if self.link_token is not None else None,
+            readout_tokens=inputs_embeds[:, -1:] if self.readout_token is not None else None,
+            readout_logits=readout_logits,
+            **parts,
         )
         return output if return_dict or return_dict is None else output.to_tuple()
 
@@ -825,6 +875,7 @@ COMPONENTS = (
     "ego_cross_attention",
     "link_token",
     "projection",
+    "readout_token",
 )
 
 
@@ -837,7 +888,7 @@ def component_parameter_counts(model_or_config: BevInjectionConnector | BevConne
 
     Returns:
         `{"temporal_fusion", "aggregator", "qformer", "bev_pooling", "ego_tokens", "ego_cross_attention",
-        "link_token", "projection", "total"}` -> number of parameters (0 for a component the config switches off).
+        "link_token", "projection", "readout_token", "total"}` -> number of parameters (0 for a component the config switches off).
     """
     if isinstance(model_or_config, BevConnectorConfig):
         with torch.device("meta"):

@@ -155,8 +155,8 @@ def test_parameter_counts_follow_the_switches():
     full = component_parameter_counts(tiny_config())
     assert sum(v for k, v in full.items() if k != "total") == full["total"]
     assert full["total"] == sum(p.numel() for p in build(tiny_config()).parameters())
-    assert full["bev_pooling"] == full["link_token"] == 0
-    assert all(full[k] > 0 for k in full if k not in ("bev_pooling", "link_token"))
+    assert full["bev_pooling"] == full["link_token"] == full["readout_token"] == 0
+    assert all(full[k] > 0 for k in full if k not in ("bev_pooling", "link_token", "readout_token"))
     linked = component_parameter_counts(tiny_config(use_link_geometry=True))
     # the link token's projection (16 samples of B_agg + the length) and LayerNorm; 2 more ConvFuser channels
     width, channels = tiny_config().qformer_hidden_size, tiny_config().aggregator_channels

@@ -1,0 +1,105 @@
+"""The readout token `F_read` (`use_readout_token`): the connector's own logit per task, embedded as the last
+injected token; the label probe of the training recipe trains those logits and has no read-out of its own."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from safetensors.torch import load_file
+from test_alignment import _args, _Relabelled, smoke  # noqa: F401  (smoke: the module's dataset fixture)
+from test_connector import B, build, make_inputs, relative_change, run, tiny_config
+from test_link_geometry import _rsu
+
+from bev_connector import BevConnectorConfig
+from bev_connector.alignment import LabelProbe, align_connector
+from bev_connector.data.collator import METADATA_KEYS, BevDataCollator
+from bev_connector.data.dataset import TASKS, open_feature_cache
+from bev_connector.modeling_bev_connector import component_parameter_counts
+from bev_connector.training_recipe import build_datasets, build_model, run_training
+
+
+def test_the_readout_token_embeds_the_connectors_own_logits_after_the_other_tokens():
+    plain = build(tiny_config(use_link_geometry=True))
+    config = tiny_config(use_link_geometry=True, use_readout_token=True)
+    model = build(config)
+    assert config.num_injected_tokens == plain.config.num_injected_tokens + 1
+    # Every other weight is the plain connector's, so the tokens before F_read are its tokens.
+    missing, unexpected = model.load_state_dict(plain.state_dict(), strict=False)
+    assert not unexpected and missing and all(name.startswith("readout_token.") for name in missing)
+    inputs = {**make_inputs(), "rsu_position": _rsu()}
+    out, reference = run(model, inputs), run(plain, inputs)
+    assert out.inputs_embeds.shape == (B, config.num_injected_tokens, config.llm_hidden_size)
+    torch.testing.assert_close(out.inputs_embeds[:, :-1], reference.inputs_embeds)
+    torch.testing.assert_close(out.link_tokens, reference.link_tokens)
+    assert out.readout_logits.shape == (B, config.num_readout_tasks)
+    assert torch.equal(out.readout_tokens, out.inputs_embeds[:, -1:])
+    readout = model.readout_token
+    pooled = torch.cat([out.ego_tokens.mean(1), out.bev_tokens.mean(1), out.link_tokens[:, 0]], dim=-1)
+    torch.testing.assert_close(out.readout_logits, readout.logits(readout.norm(pooled)))
+    torch.testing.assert_close(out.readout_tokens[:, 0], readout.embedding(torch.tanh(out.readout_logits)))
+    # it starts at the element scale of the LLM's embeddings, like the other tokens
+    rms = out.readout_tokens.pow(2).mean().sqrt().item()
+    assert 0.5 * config.target_embedding_std < rms < 2 * config.target_embedding_std
+    # another read-out changes F_read and nothing else
+    torch.nn.init.normal_(readout.logits.weight, std=1.0)
+    changed = run(model, inputs)
+    torch.testing.assert_close(changed.inputs_embeds[:, :-1], out.inputs_embeds[:, :-1])
+    assert relative_change(changed.readout_tokens, out.readout_tokens) > 1e-2
+    counts = component_parameter_counts(config)
+    assert counts["readout_token"] == sum(p.numel() for p in readout.parameters()) > 0
+    assert component_parameter_counts(plain.config)["readout_token"] == 0
+
+
+def test_the_readout_settings_are_checked():
+    with pytest.raises(ValueError, match="use_readout_token must be True or False"):
+        BevConnectorConfig(use_readout_token="yes")
+    with pytest.raises(ValueError, match="num_readout_tasks must be a positive integer"):
+        BevConnectorConfig(use_readout_token=True, num_readout_tasks=0)
+    config = BevConnectorConfig(llm_hidden_size=8, use_readout_token=True)
+    assert list(LabelProbe(config, len(TASKS)).parameters()) == []
+    with pytest.raises(ValueError, match="probed per task over its 3 readout logits"):
+        LabelProbe(config, len(TASKS), head="shared")
+    with pytest.raises(ValueError, match="probed per task over its 3 readout logits"):
+        LabelProbe(config, 2)
+
+
+def test_alignment_trains_the_readout_logits_the_token_embeds(smoke, tmp_path):  # noqa: F811
+    model_args, data_args, connector_args, _ = _args(smoke, tmp_path, "--use_readout_token", "true")
+    cache = open_feature_cache(data_args.dataset_dir, data_args.cache_name)
+    torch.manual_seed(0)
+    model, tokenizer = build_model(model_args, connector_args.overrides(), cache)
+    assert model.connector.readout_token is not None
+    datasets = build_datasets(data_args, tokenizer, model.connector.config, cache, seed=0)
+    collator = BevDataCollator(pad_token_id=int(tokenizer.pad_token_id), keep_metadata=True)
+    train = _Relabelled(datasets["train"])
+    probe = LabelProbe(model.connector.config, len(TASKS))
+    result = align_connector(model, train, collator, steps=150, tasks=TASKS, batch_size=8, seed=0,
+                             eval_dataset=train, log_every=50, probe=probe)  # fmt: skip
+    assert result.loss_history[-1][1] < 0.1 < 0.5 < result.loss_history[0][1]
+    assert all(result.validation_accuracy[task] == 1.0 for task in TASKS)
+    # the probe's logits are the connector's own: their signs are the labels, and F_read carries them
+    batch = collator([train[i] for i in range(12)])
+    with torch.no_grad():
+        _, output = model.build_inputs(**{k: v for k, v in batch.items() if k not in METADATA_KEYS})
+    asked = output.readout_logits.gather(1, batch["task_index"].view(-1, 1)).squeeze(1)
+    assert torch.equal((asked > 0).long(), batch["class_label"])
+    expected = model.connector.readout_token.embedding(torch.tanh(output.readout_logits))
+    torch.testing.assert_close(output.readout_tokens[:, 0], expected)
+
+
+def test_the_recipe_trains_and_saves_a_connector_with_a_readout_token(smoke, tmp_path):  # noqa: F811
+    out = tmp_path / "readout"
+    flags = ("--use_readout_token", "true", "--alignment_steps", "4", "--max_steps", "3",
+             "--probe_loss_weight", "1.0")  # fmt: skip
+    result = run_training(*_args(smoke, out, *flags))
+    assert result.alignment is not None and result.alignment.steps == 4
+    saved = json.loads((out / "config.json").read_text())
+    assert saved["use_readout_token"] is True and saved["num_readout_tasks"] == len(TASKS)
+    weights = load_file(out / "model.safetensors")
+    assert set(weights) == set(result.model.connector.state_dict())
+    assert any(name.startswith("readout_token.") for name in weights)
+    assert not any("probe" in name for name in weights)
+    metrics = json.loads((out / "all_results.json").read_text())["metrics"]
+    assert {f"probe_accuracy_{task}" for task in TASKS} <= {k.removeprefix("eval_") for k in metrics["train"]}
