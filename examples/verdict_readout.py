@@ -7,7 +7,9 @@ The recipe flags are those of `recipes/train.py` that pick the backbone and data
 `--dataset_dir`, `--cache_name`, ...); `--connector DIR` is the trained connector (a `save_pretrained` folder
 or a checkpoint). For each split and task one JSON line gives the LLM's verdict accuracy (the first answer token,
 "Yes" against "No", as `ConnectorTrainer` scores it), the ROC AUC of its margin `log p(Yes) - log p(No)`, the
-share of "Yes" verdicts and the majority rate. On the training split every `--train-stride`-th sample is read.
+share of "Yes" verdicts and the majority rate; for a connector with a readout token (`use_readout_token`) also
+the accuracy and AUC of its own logit for the task, the one that token embeds. On the training split every
+`--train-stride`-th sample is read.
 
 An AUC well above 0.5 on training data and near 0.5 on validation says the LLM's reading of that task fitted the
 training episodes and does not carry over, even where a label probe on the same tokens does.
@@ -25,16 +27,19 @@ from torch.utils.data import DataLoader, Subset
 from transformers import EvalPrediction
 
 from bev_connector.data.collator import METADATA_KEYS
-from bev_connector.eval.metrics import TASKS
+from bev_connector.eval.metrics import TASKS, roc_auc
 from bev_connector.training import build_compute_metrics, first_token_class_scores
 from bev_connector.training_recipe import build_datasets, prepare_readout
 
 
-def verdict_scores(model, dataset, collator, candidates, batch_size: int) -> tuple[np.ndarray, np.ndarray]:
-    """`(scores [N, 2], meta [N, 2])` over `dataset`: the log-probabilities of each task's two first answer tokens
-    (`candidates [num_tasks, 2]`) and `(task index, class label)`, as `ConnectorTrainer.prediction_step` gives
-    them to `build_compute_metrics`."""
-    scores, meta = [], []
+def verdict_scores(
+    model, dataset, collator, candidates, batch_size: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """`(scores [N, 2], meta [N, 2], readout [N] or None)` over `dataset`: the log-probabilities of each task's two
+    first answer tokens (`candidates [num_tasks, 2]`) and `(task index, class label)`, as
+    `ConnectorTrainer.prediction_step` gives them to `build_compute_metrics`, and for a connector with a readout
+    token its own logit at each sample's task (what that token embeds)."""
+    scores, meta, readout = [], [], []
     with torch.no_grad():
         for batch in DataLoader(dataset, batch_size=batch_size, collate_fn=collator):
             info = {key: batch.pop(key) for key in METADATA_KEYS if key in batch}
@@ -43,7 +48,13 @@ def verdict_scores(model, dataset, collator, candidates, batch_size: int) -> tup
                 first_token_class_scores(outputs.logits, outputs.labels, candidates[info["task_index"]])
             )
             meta.append(torch.stack([info["task_index"], info["class_label"]], dim=-1))
-    return torch.cat(scores).numpy(), torch.cat(meta).numpy()
+            own = outputs.connector_output.readout_logits
+            if own is not None:
+                readout.append(
+                    own.float().gather(1, info["task_index"].view(-1, 1).to(own.device)).squeeze(1)
+                )
+    own_logits = torch.cat(readout).numpy() if readout else None
+    return torch.cat(scores).numpy(), torch.cat(meta).numpy(), own_logits
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -75,7 +86,7 @@ def main(argv: list[str] | None = None) -> None:
                                      training_args.seed)["eval"]  # fmt: skip
         if split == data_args.train_split:
             dataset = Subset(dataset, list(range(0, len(dataset), args.train_stride)))
-        scores, meta = verdict_scores(model, dataset, collator, candidates, args.batch_size)
+        scores, meta, own_logits = verdict_scores(model, dataset, collator, candidates, args.batch_size)
         metrics = compute_metrics(EvalPrediction(scores, meta))
         for index, task in enumerate(TASKS):
             if f"accuracy_{task}" not in metrics:
@@ -86,6 +97,11 @@ def main(argv: list[str] | None = None) -> None:
                 row[name] = round(metrics.get(f"{name}_{task}", float("nan")), 4)
             row["yes_rate"] = round(float((scores[rows, 1] > scores[rows, 0]).mean()), 4)
             row["majority"] = round(metrics[f"majority_{task}"], 4)
+            if own_logits is not None:
+                truth = meta[meta[:, 0] == index, 1]
+                own = own_logits[meta[:, 0] == index]
+                row["readout_logit_accuracy"] = round(float(((own > 0) == truth).mean()), 4)
+                row["readout_logit_auc"] = round(roc_auc(truth, own), 4)
             print(json.dumps(row), flush=True)
 
 

@@ -8,7 +8,8 @@ import json
 import pytest
 import torch
 from safetensors.torch import load_file
-from test_alignment import _args, _Relabelled, smoke  # noqa: F401  (smoke: the module's dataset fixture)
+from smoke_dataset import CACHE_NAME
+from test_alignment import TINY, _args, _load_example, _Relabelled, smoke  # noqa: F401  (smoke: a fixture)
 from test_connector import B, build, make_inputs, relative_change, run, tiny_config
 from test_link_geometry import _rsu
 
@@ -103,3 +104,23 @@ def test_the_recipe_trains_and_saves_a_connector_with_a_readout_token(smoke, tmp
     assert not any("probe" in name for name in weights)
     metrics = json.loads((out / "all_results.json").read_text())["metrics"]
     assert {f"probe_accuracy_{task}" for task in TASKS} <= {k.removeprefix("eval_") for k in metrics["train"]}
+
+
+def test_verdict_readout_reports_the_readout_logits_as_the_trainer_scores_them(smoke, tmp_path, capsys):  # noqa: F811
+    example = _load_example("verdict_readout")
+    out = tmp_path / "trained"
+    flags = ("--use_readout_token", "true", "--probe_loss_weight", "1.0", "--max_steps", "2")
+    result = run_training(*_args(smoke, out, *flags))
+    capsys.readouterr()
+    example.main(["--connector", str(out), "--splits", "train", "--train-stride", "1", "--", "--config", TINY,
+                  "--dataset_dir", str(smoke), "--cache_name", CACHE_NAME, "--output_dir", str(tmp_path / "unused"),
+                  "--use_readout_token", "true"])  # fmt: skip
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
+    trainer_metrics = result.metrics["train"]  # the smoke recipe evaluates on the training split
+    assert rows and {row["task"] for row in rows} <= set(TASKS)
+    for row in rows:
+        task = row["task"]
+        assert row["accuracy"] == pytest.approx(trainer_metrics[f"accuracy_{task}"], abs=1e-4)
+        assert row["readout_logit_accuracy"] == pytest.approx(
+            trainer_metrics[f"probe_accuracy_{task}"], abs=1e-4
+        )
