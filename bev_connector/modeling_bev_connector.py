@@ -470,7 +470,6 @@ class ReadoutToken(nn.Module):
         self.norm = nn.LayerNorm(width, elementwise_affine=False)
         self.logits = nn.Linear(width, config.num_readout_tasks)
         self.embedding = ReadoutEmbedding(config.num_readout_tasks, config.llm_hidden_size)
-        self.target_embedding_std = config.target_embedding_std
 
     def forward(self, tokens: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         """`[F'_ego [B, g*g, D], F_bev [B, N_q, D](, F_link [B, 1, D])]` -> `(F_read [B, 1, D], logits [B, T])`."""
@@ -888,7 +887,8 @@ def component_parameter_counts(model_or_config: BevInjectionConnector | BevConne
 
     Returns:
         `{"temporal_fusion", "aggregator", "qformer", "bev_pooling", "ego_tokens", "ego_cross_attention",
-        "link_token", "projection", "readout_token", "total"}` -> number of parameters (0 for a component the config switches off).
+        "link_token", "projection", "readout_token", "total"}` -> number of parameters (0 for a component the
+        config switches off).
     """
     if isinstance(model_or_config, BevConnectorConfig):
         with torch.device("meta"):
