@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import contextlib
 import importlib.util
-import warnings
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -24,7 +23,7 @@ from typing import Any
 import torch
 from transformers import AutoConfig, AutoModelForCausalLM, AutoTokenizer, PreTrainedModel
 
-from .dense_copy import dense_copy
+from .dense_copy import dense_copy, load_dense_copy
 
 EMBEDDED_SMOLLM2 = "smollm2"
 SMOLLM2_GGUF_FILE = "SmolLM2-135M-Instruct.Q4_1.gguf"
@@ -160,14 +159,16 @@ def _load_embedded_smollm2(kwargs: dict[str, Any]) -> tuple[PreTrainedModel, Any
         folder / SMOLLM2_GGUF_FILE, EMBEDDED_SMOLLM2, lambda: _load_gguf(folder, {"dtype": torch.float32})
     )
     if copy is not None:
-        try:
-            return AutoModelForCausalLM.from_pretrained(copy, **kwargs), AutoTokenizer.from_pretrained(copy)
-        except (OSError, ValueError) as error:
-            warnings.warn(
-                f"the dense copy of backbone 'smollm2' at {copy} does not load ({error}); loading the GGUF file "
-                "instead (delete that folder to have it written again)",
-                stacklevel=3,
-            )
+        loaded = load_dense_copy(
+            copy,
+            EMBEDDED_SMOLLM2,
+            lambda path: (
+                AutoModelForCausalLM.from_pretrained(path, **kwargs),
+                AutoTokenizer.from_pretrained(path),
+            ),
+        )
+        if loaded is not None:
+            return loaded
     return _load_gguf(folder, kwargs)
 
 

@@ -10,7 +10,8 @@ Copies live under `$BEV_CONNECTOR_CACHE` (default `$XDG_CACHE_HOME/bev_connector
 `~/.cache/bev_connector`), one folder per GGUF file's SHA-256 and the transformers and gguf versions that
 converted it, so a new wheel or a new converter writes a new copy. `BEV_CONNECTOR_CACHE=off` loads the GGUF file
 every time. A copy is written to a temporary folder and renamed into place, so an interrupted write leaves no
-folder that looks complete.
+folder that looks complete; a copy that no longer loads (a disk error, a hand edit) is removed with a warning and
+written again on the next load.
 """
 
 from __future__ import annotations
@@ -23,12 +24,14 @@ import tempfile
 import warnings
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
+from safetensors import SafetensorError
 from transformers import PreTrainedModel
 
 CACHE_VARIABLE = "BEV_CONNECTOR_CACHE"
 DISABLED = {"off", "0", "false", "no", "none"}
+Loaded = TypeVar("Loaded")
 
 
 def dense_copy_root() -> Path | None:
@@ -101,3 +104,18 @@ def dense_copy(
         if partial is not None and partial.exists():
             shutil.rmtree(partial, ignore_errors=True)
     return target
+
+
+def load_dense_copy(copy: Path, name: str, load: Callable[[Path], Loaded]) -> Loaded | None:
+    """`load(copy)`, or `None` with a warning where the copy does not load; that copy is then removed, so the next
+    `dense_copy` call writes it again."""
+    try:
+        return load(copy)
+    except (OSError, ValueError, SafetensorError) as error:
+        warnings.warn(
+            f"the dense copy of backbone {name!r} at {copy} does not load ({error}); removing it and loading the "
+            "GGUF file instead (the next load writes a new copy)",
+            stacklevel=2,
+        )
+        shutil.rmtree(copy, ignore_errors=True)
+        return None

@@ -22,7 +22,7 @@ from bev_connector.backbone_loading import (
     resolve_dtype,
     smollm2_folder,
 )
-from bev_connector.dense_copy import CACHE_VARIABLE, dense_copy, dense_copy_root
+from bev_connector.dense_copy import CACHE_VARIABLE, dense_copy, dense_copy_root, load_dense_copy
 
 
 def test_tiny_names_build_seeded_models_of_the_asked_size():
@@ -150,6 +150,16 @@ def test_a_dense_copy_is_written_once_per_source_and_never_left_half_written(tmp
     assert dense_copy_root() is None and dense_copy(source, "tiny", convert) is None and len(calls) == 2
     monkeypatch.setenv(CACHE_VARIABLE, str(tmp_path / "mine"))
     assert dense_copy_root() == tmp_path / "mine"
+
+    # a copy that no longer loads is removed, with a warning, and written again by the next call
+    assert load_dense_copy(second, "tiny", lambda path: load_backbone(str(path))) is not None
+    weights = second / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[:1000])
+    with pytest.warns(UserWarning, match="does not load .*removing it"):
+        assert load_dense_copy(second, "tiny", lambda path: load_backbone(str(path))) is None
+    assert not second.exists()
+    source.write_bytes(b"weights, second release")
+    assert dense_copy(source, "tiny", convert, root=root) == second and len(calls) == 3
 
 
 def test_bfloat16_if_native_follows_the_hardware_and_a_bfloat16_backbone_trains_the_float32_connector():
