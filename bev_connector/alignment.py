@@ -32,7 +32,7 @@ from transformers import get_constant_schedule, get_cosine_schedule_with_warmup
 
 from .configuration_bev_connector import BevConnectorConfig
 from .data.collator import METADATA_KEYS
-from .modeling_bev_connector import BevConnectorOutput
+from .modeling_bev_connector import BevConnectorOutput, token_summary
 
 ALIGNMENT_SCHEDULES = ("cosine", "constant")
 PROBE_HEADS = ("per_task", "shared")
@@ -80,10 +80,8 @@ class LabelProbe(nn.Module):
         if self.reads_readout_token:
             logits = output.readout_logits.float()  # [B, num_tasks]
             return logits.gather(1, task_index.view(-1, 1).to(logits.device)).squeeze(1)
-        parts = [output.ego_tokens.mean(1), output.bev_tokens.mean(1)]
-        if output.link_tokens is not None:
-            parts.append(output.link_tokens[:, 0])
-        logits = self.classifier(self.norm(torch.cat(parts, dim=-1).float()))  # [B, num_tasks] or [B, 1]
+        summary = token_summary(output.ego_tokens, output.bev_tokens, output.link_tokens)
+        logits = self.classifier(self.norm(summary.float()))  # [B, num_tasks] or [B, 1]
         if self.head == "shared":
             return logits[:, 0]
         return logits.gather(1, task_index.view(-1, 1).to(logits.device)).squeeze(1)

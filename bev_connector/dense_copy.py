@@ -16,6 +16,7 @@ written again on the next load.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import importlib.metadata
 import os
@@ -52,8 +53,16 @@ def _version(package: str) -> str:
 
 def copy_key(source: Path) -> str:
     """Hex key of a copy of `source`: its bytes and the versions of the code that converts it."""
+    stat = source.stat()
+    return _hashed_key(str(source.resolve()), stat.st_size, stat.st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=8)
+def _hashed_key(path: str, size: int, mtime_ns: int) -> str:
+    # Hashing the ~100 MB file costs about 0.1 s, a fifth of a load from the copy: once per process and file
+    # version (size and modification time are part of the cache key, so a replaced file is hashed again).
     digest = hashlib.sha256()
-    with open(source, "rb") as handle:
+    with open(path, "rb") as handle:
         for block in iter(lambda: handle.read(1 << 22), b""):
             digest.update(block)
     digest.update(f"transformers={_version('transformers')};gguf={_version('gguf')}".encode())

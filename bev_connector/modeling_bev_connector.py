@@ -453,6 +453,17 @@ class EgoCrossAttention(nn.Module):
         return ego_tokens + attended
 
 
+def token_summary(
+    ego_tokens: torch.Tensor, bev_tokens: torch.Tensor, link_tokens: torch.Tensor | None
+) -> torch.Tensor:
+    """`[mean F'_ego; mean F_bev (; F_link)]`: `[B, g*g, D]`, `[B, N_q, D]`, `[B, 1, D]` or None -> `[B, 2D or 3D]`,
+    what the readout token and the training recipe's `LabelProbe` read."""
+    parts = [ego_tokens.mean(1), bev_tokens.mean(1)]
+    if link_tokens is not None:
+        parts.append(link_tokens[:, 0])
+    return torch.cat(parts, dim=-1)
+
+
 class ReadoutToken(nn.Module):
     """`F_read`: the connector's own logit for every task, embedded as one more token.
 
@@ -471,10 +482,12 @@ class ReadoutToken(nn.Module):
         self.logits = nn.Linear(width, config.num_readout_tasks)
         self.embedding = ReadoutEmbedding(config.num_readout_tasks, config.llm_hidden_size)
 
-    def forward(self, tokens: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-        """`[F'_ego [B, g*g, D], F_bev [B, N_q, D](, F_link [B, 1, D])]` -> `(F_read [B, 1, D], logits [B, T])`."""
-        pooled = torch.cat([t.mean(1) for t in tokens], dim=-1)
-        logits = self.logits(self.norm(pooled))
+    def forward(
+        self, ego_tokens: torch.Tensor, bev_tokens: torch.Tensor, link_tokens: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """`F'_ego [B, g*g, D]`, `F_bev [B, N_q, D]`, `F_link [B, 1, D]` or None -> `(F_read [B, 1, D], logits
+        [B, T])`."""
+        logits = self.logits(self.norm(token_summary(ego_tokens, bev_tokens, link_tokens)))
         return self.embedding(torch.tanh(logits))[:, None], logits
 
 
@@ -832,7 +845,7 @@ class BevInjectionConnector(BevInjectionConnectorPreTrainedModel):
         }
         readout_logits = None
         if self.readout_token is not None:
-            readout, readout_logits = self.readout_token([p for p in parts.values() if p is not None])
+            readout, readout_logits = self.readout_token(**parts)
             inputs_embeds = torch.cat([inputs_embeds, readout.to(inputs_embeds.dtype)], dim=1)
         attention_mask = torch.ones(inputs_embeds.shape[:2], dtype=torch.long, device=inputs_embeds.device)
         output = BevConnectorOutput(
