@@ -56,7 +56,8 @@ class LabelProbe(nn.Module):
 
     A connector with a readout token (`use_readout_token`) already holds this read-out: the probe then has no
     parameters of its own and returns the connector's `readout_logits` at each sample's task, so the alignment
-    trains the very logits the readout token embeds.
+    trains the very logits the readout token embeds. With `readout_asked_task`, wherever the recipe trains the
+    probe it also trains the token's task classifier (`task_classifier_loss`).
     """
 
     def __init__(self, config: BevConnectorConfig, num_tasks: int, head: str = "per_task") -> None:
@@ -113,9 +114,20 @@ class AlignmentResult:
         }
 
 
-def _probe_logits(model: nn.Module, probe: LabelProbe, batch: dict[str, Any]) -> torch.Tensor:
+def task_classifier_loss(output: BevConnectorOutput, task_index: torch.Tensor) -> torch.Tensor | None:
+    """Cross-entropy of the readout token's task classifier (`readout_asked_task`) against each sample's
+    `task_index [B]`; None for a connector without one. The recipe adds it wherever it trains the probe."""
+    if output.readout_task_logits is None:
+        return None
+    logits = output.readout_task_logits.float()
+    return nn.functional.cross_entropy(logits, task_index.to(logits.device))
+
+
+def _probe_logits(
+    model: nn.Module, probe: LabelProbe, batch: dict[str, Any]
+) -> tuple[torch.Tensor, BevConnectorOutput]:
     _, output = model.build_inputs(**{key: value for key, value in batch.items() if key not in METADATA_KEYS})
-    return probe(output, batch["task_index"])
+    return probe(output, batch["task_index"]), output
 
 
 def probe_accuracy(
@@ -131,7 +143,7 @@ def probe_accuracy(
     total = torch.zeros(len(tasks))
     with torch.no_grad():
         for batch in DataLoader(dataset, batch_size=batch_size, collate_fn=collator):
-            predicted = (_probe_logits(model, probe, batch) > 0).long().cpu()
+            predicted = (_probe_logits(model, probe, batch)[0] > 0).long().cpu()
             task_index = batch["task_index"].cpu()
             hits = (predicted == batch["class_label"].cpu()).float()
             correct.index_add_(0, task_index, hits)
@@ -203,10 +215,13 @@ def align_connector(
     progress = tqdm(total=steps, desc="align connector (no LLM)", disable=not progress)
     while result.steps < steps:
         for batch in loader:
-            logits = _probe_logits(model, probe, batch)
+            logits, output = _probe_logits(model, probe, batch)
             loss = nn.functional.binary_cross_entropy_with_logits(
                 logits, batch["class_label"].to(logits).float()
             )
+            task_loss = task_classifier_loss(output, batch["task_index"])
+            if task_loss is not None:
+                loss = loss + task_loss
             if not torch.isfinite(loss):
                 raise ValueError(f"connector alignment diverged at step {result.steps}: loss={loss.item()}")
             optimizer.zero_grad(set_to_none=True)

@@ -110,6 +110,12 @@ class BevConnectorConfig(PretrainedConfig):
         num_readout_tasks (`int`, defaults to 3):
             Tasks the readout token carries a logit for, in the order of `task_index` (LoS, availability,
             blockage).
+        readout_asked_task (`bool`, defaults to `False`):
+            With `use_readout_token`: `F_read` embeds only the asked task's verdict, along one direction shared by
+            every task. A linear task classifier on the mean of the instruction's LLM embeddings weighs the
+            per-task verdicts (the training recipe's label probe trains it on the samples' task). The frozen LLM
+            then reads the same direction whatever is asked, instead of having to pick a task's direction from
+            the question. Needs the instruction at every call.
         modality (`str`, defaults to `"camera+lidar"`):
             Which sensors the frozen encoder used for the BEV features this connector reads: `"camera+lidar"`,
             `"camera"` or `"lidar"`. Recorded so that features and connector match.
@@ -155,6 +161,7 @@ class BevConnectorConfig(PretrainedConfig):
         instruction_aware_link_token: bool = False,
         use_readout_token: bool = False,
         num_readout_tasks: int = 3,
+        readout_asked_task: bool = False,
         modality: str = "camera+lidar",
         dropout: float = 0.0,
         initializer_range: float = 0.02,
@@ -192,6 +199,7 @@ class BevConnectorConfig(PretrainedConfig):
         self.instruction_aware_link_token = instruction_aware_link_token
         self.use_readout_token = use_readout_token
         self.num_readout_tasks = num_readout_tasks
+        self.readout_asked_task = readout_asked_task
         self.modality = modality
         self.dropout = dropout
         self.initializer_range = initializer_range
@@ -230,7 +238,7 @@ class BevConnectorConfig(PretrainedConfig):
                 raise ValueError(f"BevConnectorConfig.{name} must be a positive integer, got {value!r}")
         switches = [
             "use_temporal_fusion", "use_multi_agent_warp", "use_helpers", "use_qformer", "use_ego_cross_attention",
-            "use_link_geometry", "instruction_aware_link_token", "use_readout_token",
+            "use_link_geometry", "instruction_aware_link_token", "use_readout_token", "readout_asked_task",
         ]  # fmt: skip
         for name in switches:
             if not isinstance(getattr(self, name), bool):
@@ -241,6 +249,11 @@ class BevConnectorConfig(PretrainedConfig):
             raise ValueError(
                 "BevConnectorConfig.instruction_aware_link_token=True needs use_link_geometry=True (it modulates "
                 "the link token)"
+            )
+        if self.readout_asked_task and not self.use_readout_token:
+            raise ValueError(
+                "BevConnectorConfig.readout_asked_task=True needs use_readout_token=True (it selects what the "
+                "readout token embeds)"
             )
         if not self.bev_range_m > 0:
             raise ValueError(f"BevConnectorConfig.bev_range_m must be > 0 metres, got {self.bev_range_m!r}")

@@ -64,6 +64,8 @@ class BevConnectorOutput(ModelOutput):
             `F_read` (the last row of `inputs_embeds`), with `use_readout_token`.
         readout_logits (`torch.FloatTensor` of shape `[B, num_readout_tasks]`, *optional*):
             The connector's own logit per task, which `F_read` embeds, with `use_readout_token`.
+        readout_task_logits (`torch.FloatTensor` of shape `[B, num_readout_tasks]`, *optional*):
+            The task classifier's logits from the instruction, with `readout_asked_task`.
         aggregated_bev (`torch.FloatTensor` of shape `[B, aggregator_channels, H, W]`):
             `B_agg`, the fused multi-agent map in the ego frame (for inspection and plots).
     """
@@ -76,6 +78,7 @@ class BevConnectorOutput(ModelOutput):
     link_tokens: torch.FloatTensor | None = None
     readout_tokens: torch.FloatTensor | None = None
     readout_logits: torch.FloatTensor | None = None
+    readout_task_logits: torch.FloatTensor | None = None
 
 
 def planar_sincos_embedding(rows: int, cols: int, dim: int, *, device, dtype) -> torch.Tensor:
@@ -473,6 +476,10 @@ class ReadoutToken(nn.Module):
     verdict sits along its own fixed direction of one token. The LLM still has to tell from the question which
     direction to read, as it does for LoS against availability; it no longer has to find the verdict in whichever
     of the other tokens the connector happened to put it.
+
+    With `readout_asked_task` the token is `w * sum_k p_k tanh(logit_k) + b` instead: `p = softmax` of a linear
+    task classifier on the mean and the channel-wise max of the instruction's LLM embeddings (each normalised
+    without learned weights), so the asked task's verdict lies along the one direction `w` for every question.
     """
 
     def __init__(self, config: BevConnectorConfig) -> None:
@@ -480,15 +487,43 @@ class ReadoutToken(nn.Module):
         width = config.llm_hidden_size * (3 if config.use_link_geometry else 2)
         self.norm = nn.LayerNorm(width, elementwise_affine=False)
         self.logits = nn.Linear(width, config.num_readout_tasks)
-        self.embedding = ReadoutEmbedding(config.num_readout_tasks, config.llm_hidden_size)
+        self.task_classifier = None
+        if config.readout_asked_task:
+            self.task_norm = nn.LayerNorm(config.llm_hidden_size, elementwise_affine=False)
+            self.task_classifier = nn.Linear(2 * config.llm_hidden_size, config.num_readout_tasks)
+        self.embedding = ReadoutEmbedding(
+            1 if config.readout_asked_task else config.num_readout_tasks, config.llm_hidden_size
+        )
 
     def forward(
-        self, ego_tokens: torch.Tensor, bev_tokens: torch.Tensor, link_tokens: torch.Tensor | None
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """`F'_ego [B, g*g, D]`, `F_bev [B, N_q, D]`, `F_link [B, 1, D]` or None -> `(F_read [B, 1, D], logits
-        [B, T])`."""
+        self,
+        ego_tokens: torch.Tensor,
+        bev_tokens: torch.Tensor,
+        link_tokens: torch.Tensor | None,
+        instruction_embeds: torch.Tensor | None = None,
+        instruction_mask: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """`F'_ego [B, g*g, D]`, `F_bev [B, N_q, D]`, `F_link [B, 1, D]` or None, and with `readout_asked_task`
+        the instruction `[B, L, D]` + mask `[B, L]` -> `(F_read [B, 1, D], logits [B, T], task_logits [B, T] or
+        None)`."""
         logits = self.logits(self.norm(token_summary(ego_tokens, bev_tokens, link_tokens)))
-        return self.embedding(torch.tanh(logits))[:, None], logits
+        if self.task_classifier is None:
+            return self.embedding(torch.tanh(logits))[:, None], logits, None
+        if instruction_embeds is None:
+            raise ValueError(
+                "readout_asked_task=True picks the verdict from the instruction: pass instruction_embeds "
+                "[B, L, llm_hidden_size] (input_ids with the instruction, or instruction_input_ids)"
+            )
+        text = self.task_norm(instruction_embeds.to(logits.dtype))  # [B, L, D]
+        if instruction_mask is None:
+            instruction_mask = torch.ones(text.shape[:2], device=text.device)
+        weight = instruction_mask.to(device=text.device, dtype=text.dtype)[..., None]
+        mean = (text * weight).sum(1) / weight.sum(1).clamp(min=1.0)
+        # the max picks out the words that name the task, which a shared prompt dilutes in the mean
+        peak = text.masked_fill(weight == 0, float("-inf")).amax(1).clamp(min=-1e4)
+        task_logits = self.task_classifier(torch.cat([mean, peak], dim=-1))
+        verdict = (task_logits.softmax(-1) * torch.tanh(logits)).sum(-1, keepdim=True)  # [B, 1]
+        return self.embedding(verdict)[:, None], logits, task_logits
 
 
 class ReadoutEmbedding(nn.Linear):
@@ -843,9 +878,11 @@ class BevInjectionConnector(BevInjectionConnectorPreTrainedModel):
             "bev_tokens": inputs_embeds[:, num_ego : num_ego + num_bev],
             "link_tokens": inputs_embeds[:, num_ego + num_bev :] if self.link_token is not None else None,
         }
-        readout_logits = None
+        readout_logits = readout_task_logits = None
         if self.readout_token is not None:
-            readout, readout_logits = self.readout_token(**parts)
+            readout, readout_logits, readout_task_logits = self.readout_token(
+                **parts, instruction_embeds=instruction_embeds, instruction_mask=instruction_mask
+            )
             inputs_embeds = torch.cat([inputs_embeds, readout.to(inputs_embeds.dtype)], dim=1)
         attention_mask = torch.ones(inputs_embeds.shape[:2], dtype=torch.long, device=inputs_embeds.device)
         output = BevConnectorOutput(
@@ -854,6 +891,7 @@ class BevInjectionConnector(BevInjectionConnectorPreTrainedModel):
             aggregated_bev=aggregated,
             readout_tokens=inputs_embeds[:, -1:] if self.readout_token is not None else None,
             readout_logits=readout_logits,
+            readout_task_logits=readout_task_logits,
             **parts,
         )
         return output if return_dict or return_dict is None else output.to_tuple()

@@ -154,7 +154,7 @@ def _connector_arguments_class() -> type:
 ConnectorArguments = _connector_arguments_class()
 
 
-LM_STAGE_TRAINABLE = ("connector", "projection")  # what the LM stage of the recipe trains
+LM_STAGE_TRAINABLE = ("connector", "projection", "readout")  # what the LM stage of the recipe trains
 
 
 @dataclass
@@ -191,9 +191,11 @@ class ConnectorTrainingArguments(TrainingArguments):
     lm_stage_trainable: str = field(
         default="connector",
         metadata={
-            "help": "What the language-model stage trains: 'connector' (all of it) or 'projection' (only the "
+            "help": "What the language-model stage trains: 'connector' (all of it), 'projection' (only the "
             "final token projection into the LLM's embedding space, so the tokens' content, e.g. from stage 1, "
-            "is kept and the LM loss only learns how to present it to the LLM).",
+            "is kept and the LM loss only learns how to present it to the LLM) or 'readout' (only the readout "
+            "token of use_readout_token: its per-task logits and their embedding, so the LLM can fit the "
+            "training answers only through the three verdicts that the token carries).",
             "choices": list(LM_STAGE_TRAINABLE),
         },
     )

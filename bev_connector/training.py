@@ -34,7 +34,7 @@ from torch.distributed.checkpoint.state_dict import StateDictOptions, set_model_
 from transformers import EvalPrediction, Trainer
 from transformers.trainer import SCHEDULER_NAME
 
-from .alignment import LabelProbe
+from .alignment import LabelProbe, task_classifier_loss
 from .backbones import vocabulary_projection_in_float32
 from .data.collator import IGNORE_INDEX, METADATA_KEYS
 from .eval.metrics import roc_auc
@@ -300,6 +300,9 @@ class ConnectorTrainer(Trainer):
             probe_loss = nn.functional.binary_cross_entropy_with_logits(
                 logits, meta["class_label"].to(logits).float()
             )
+            task_loss = task_classifier_loss(outputs.connector_output, meta["task_index"])
+            if task_loss is not None:
+                probe_loss = probe_loss + task_loss
             loss = loss + self.probe_loss_weight * probe_loss
         return (loss, outputs) if return_outputs else loss
 

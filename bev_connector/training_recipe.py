@@ -149,6 +149,13 @@ def _dataset_name(dataset_dir: str) -> str:
         return f"bev-connector simulated V2I dataset ({Path(dataset_dir).name})"
 
 
+# lm_stage_trainable -> (parameter-name prefix of what the LM stage trains, its name in the model card)
+_LM_STAGE_PARTS = {
+    "projection": ("projection.", "the final token projection"),
+    "readout": ("readout_token.", "the readout token"),
+}
+
+
 def _training_summary(
     training_args: TrainingArguments, datasets: dict[str, Any], steps: int, alignment: AlignmentResult | None
 ) -> str:
@@ -160,8 +167,9 @@ def _training_summary(
         f"{training_args.alignment_learning_rate:g}, {probe_head} probe head), "
         "then the language-model loss. "
     )
-    if getattr(training_args, "lm_stage_trainable", "connector") == "projection":
-        stage_one += "The language-model stage trained the final token projection only. "
+    lm_stage_trainable = getattr(training_args, "lm_stage_trainable", "connector")
+    if lm_stage_trainable != "connector":
+        stage_one += f"The language-model stage trained {_LM_STAGE_PARTS[lm_stage_trainable][1]} only. "
     probe_weight = float(getattr(training_args, "probe_loss_weight", 0.0))
     if probe_weight > 0:
         stage_one += f"The label probe's loss (weight {probe_weight:g}) was added to the LM loss. "
@@ -238,6 +246,11 @@ def run_training(
     )  # we push the connector ourselves
     model, tokenizer, datasets = prepare_run(model_args, data_args, connector_args, training_args.seed)
     config = find_connector(model)[0].config
+    if getattr(training_args, "lm_stage_trainable", "connector") == "readout" and not config.use_readout_token:
+        raise ValueError(
+            "lm_stage_trainable='readout' trains only the readout token, and this connector has none: "
+            "set use_readout_token: true"
+        )
     candidates = datasets["train"].class_first_tokens()
     collator = BevDataCollator(pad_token_id=int(tokenizer.pad_token_id), keep_metadata=True)
     resume = _resume_checkpoint(training_args)
@@ -264,10 +277,12 @@ def run_training(
             # the stage's probe accuracy now, not only in all_results.json when the LM stage ends
             print(json.dumps({"alignment": alignment.summary()}), flush=True)
     connector = find_connector(model)[0]
-    if getattr(training_args, "lm_stage_trainable", "connector") == "projection":
+    lm_stage_trainable = getattr(training_args, "lm_stage_trainable", "connector")
+    if lm_stage_trainable != "connector":
         # Applied on resume too, so a resumed run keeps training the same parameters.
+        prefix = _LM_STAGE_PARTS[lm_stage_trainable][0]
         for name, parameter in connector.named_parameters():
-            parameter.requires_grad_(name.startswith("projection."))
+            parameter.requires_grad_(name.startswith(prefix))
     trainer = ConnectorTrainer(
         model=model,
         args=training_args,

@@ -7,18 +7,20 @@ import json
 
 import pytest
 import torch
+from huggingface_hub import ModelCard
 from safetensors.torch import load_file
 from smoke_dataset import CACHE_NAME
 from test_alignment import TINY, _args, _load_example, _Relabelled, smoke  # noqa: F401  (smoke: a fixture)
 from test_connector import B, build, make_inputs, relative_change, run, tiny_config
 from test_link_geometry import _rsu
+from torch import nn
 
 from bev_connector import BevConnectorConfig
 from bev_connector.alignment import LabelProbe, align_connector
 from bev_connector.data.collator import METADATA_KEYS, BevDataCollator
 from bev_connector.data.dataset import TASKS, open_feature_cache
 from bev_connector.modeling_bev_connector import component_parameter_counts
-from bev_connector.training_recipe import build_datasets, build_model, run_training
+from bev_connector.training_recipe import build_datasets, build_model, prepare_run, run_training
 
 
 def test_the_readout_token_embeds_the_connectors_own_logits_after_the_other_tokens():
@@ -53,11 +55,40 @@ def test_the_readout_token_embeds_the_connectors_own_logits_after_the_other_toke
     assert component_parameter_counts(plain.config)["readout_token"] == 0
 
 
+def test_an_asked_task_readout_embeds_the_verdict_its_task_classifier_picks_along_one_direction():
+    config = tiny_config(use_link_geometry=True, use_readout_token=True, readout_asked_task=True)
+    model = build(config)
+    readout = model.readout_token
+    assert readout.embedding.weight.shape == (config.llm_hidden_size, 1)
+    inputs = {**make_inputs(), "rsu_position": _rsu()}
+    out = run(model, inputs)
+    assert out.readout_task_logits.shape == out.readout_logits.shape == (B, config.num_readout_tasks)
+    # a classifier sure of task k hands the LLM that task's verdict, whatever the other logits say
+    torch.nn.init.zeros_(readout.task_classifier.weight)
+    for task in range(config.num_readout_tasks):
+        with torch.no_grad():
+            readout.task_classifier.bias.copy_(torch.full((config.num_readout_tasks,), -30.0))
+            readout.task_classifier.bias[task] = 30.0
+        picked = run(model, inputs)
+        verdict = torch.tanh(picked.readout_logits[:, task : task + 1])
+        torch.testing.assert_close(picked.readout_tokens[:, 0], readout.embedding(verdict))
+        torch.testing.assert_close(picked.inputs_embeds[:, :-1], out.inputs_embeds[:, :-1])
+    # padding of the instruction does not change the pick
+    padded = {**inputs, "instruction_embeds": torch.cat([inputs["instruction_embeds"],
+              torch.randn(B, 3, config.llm_hidden_size)], 1)}  # fmt: skip
+    padded["instruction_mask"] = torch.cat([torch.ones(B, 5), torch.zeros(B, 3)], 1).long()
+    torch.testing.assert_close(run(model, padded).readout_task_logits, picked.readout_task_logits)
+    with pytest.raises(ValueError, match="readout_asked_task=True picks the verdict from the instruction"):
+        run(model, {**inputs, "instruction_embeds": None})
+
+
 def test_the_readout_settings_are_checked():
     with pytest.raises(ValueError, match="use_readout_token must be True or False"):
         BevConnectorConfig(use_readout_token="yes")
     with pytest.raises(ValueError, match="num_readout_tasks must be a positive integer"):
         BevConnectorConfig(use_readout_token=True, num_readout_tasks=0)
+    with pytest.raises(ValueError, match="readout_asked_task=True needs use_readout_token=True"):
+        BevConnectorConfig(readout_asked_task=True)
     config = BevConnectorConfig(llm_hidden_size=8, use_readout_token=True)
     assert list(LabelProbe(config, len(TASKS)).parameters()) == []
     with pytest.raises(ValueError, match="probed per task over its 3 readout logits"):
@@ -90,6 +121,36 @@ def test_alignment_trains_the_readout_logits_the_token_embeds(smoke, tmp_path): 
     torch.testing.assert_close(output.readout_tokens[:, 0], expected)
 
 
+def test_alignment_trains_the_task_classifier_of_an_asked_task_readout(smoke, tmp_path):  # noqa: F811
+    flags = ("--use_readout_token", "true", "--readout_asked_task", "true")
+    model_args, data_args, connector_args, _ = _args(smoke, tmp_path, *flags)
+    cache = open_feature_cache(data_args.dataset_dir, data_args.cache_name)
+    torch.manual_seed(0)
+    model, tokenizer = build_model(model_args, connector_args.overrides(), cache)
+    datasets = build_datasets(data_args, tokenizer, model.connector.config, cache, seed=0)
+    collator = BevDataCollator(pad_token_id=int(tokenizer.pad_token_id), keep_metadata=True)
+    train = _Relabelled(datasets["train"])
+    batch = collator([train[i] for i in range(len(train))])
+    inputs = {k: v for k, v in batch.items() if k not in METADATA_KEYS}
+    with torch.no_grad():
+        before = model.build_inputs(**inputs)[1].readout_task_logits
+    start_loss = nn.functional.cross_entropy(before, batch["task_index"]).item()
+    probe = LabelProbe(model.connector.config, len(TASKS))
+    # 3e-3: the tiny LLM's random 32-wide embeddings of the long prompt that every task shares differ little
+    result = align_connector(model, train, collator, steps=300, tasks=TASKS, batch_size=8, seed=0,
+                             eval_dataset=train, log_every=50, probe=probe, learning_rate=3e-3)  # fmt: skip
+    assert all(result.validation_accuracy[task] == 1.0 for task in TASKS)
+    with torch.no_grad():
+        output = model.build_inputs(**inputs)[1]
+    # the classifier learns the task from the instruction alone (slowly here: a uniform guess is ln 3 = 1.10)
+    end_loss = nn.functional.cross_entropy(output.readout_task_logits, batch["task_index"]).item()
+    assert end_loss < 0.6 * start_loss
+    asked = output.readout_logits.gather(1, batch["task_index"].view(-1, 1))
+    verdict = (output.readout_task_logits.softmax(-1) * torch.tanh(output.readout_logits)).sum(-1, keepdim=True)
+    torch.testing.assert_close(output.readout_tokens[:, 0], model.connector.readout_token.embedding(verdict))
+    assert torch.equal((asked[:, 0] > 0).long(), batch["class_label"])
+
+
 def test_the_recipe_trains_and_saves_a_connector_with_a_readout_token(smoke, tmp_path):  # noqa: F811
     out = tmp_path / "readout"
     flags = ("--use_readout_token", "true", "--alignment_steps", "4", "--max_steps", "3",
@@ -104,6 +165,24 @@ def test_the_recipe_trains_and_saves_a_connector_with_a_readout_token(smoke, tmp
     assert not any("probe" in name for name in weights)
     metrics = json.loads((out / "all_results.json").read_text())["metrics"]
     assert {f"probe_accuracy_{task}" for task in TASKS} <= {k.removeprefix("eval_") for k in metrics["train"]}
+
+
+def test_the_lm_stage_can_train_the_readout_token_only(smoke, tmp_path):  # noqa: F811
+    out = tmp_path / "readout_only"
+    flags = ("--use_readout_token", "true", "--readout_asked_task", "true", "--max_steps", "2",
+             "--lm_stage_trainable", "readout", "--probe_loss_weight", "1.0")  # fmt: skip
+    args = _args(smoke, out, *flags)
+    initial, _, _ = prepare_run(*args[:3], args[3].seed)  # the connector run_training starts from
+    result = run_training(*args)
+    before, after = initial.connector.state_dict(), result.model.connector.state_dict()
+    changed = {name for name in after if not torch.equal(after[name], before[name])}
+    # the logits, the task classifier (LM and probe loss) and their embedding (LM loss) move, nothing else does
+    moved = {"readout_token.logits.weight", "readout_token.task_classifier.weight", "readout_token.embedding.weight"}
+    assert moved <= changed, sorted(changed)
+    assert all(name.startswith("readout_token.") for name in changed), sorted(changed)[:5]
+    assert "trained the readout token only" in ModelCard.load(out / "README.md").text
+    with pytest.raises(ValueError, match="this connector has none: set use_readout_token: true"):
+        run_training(*_args(smoke, tmp_path / "bad", "--max_steps", "2", "--lm_stage_trainable", "readout"))
 
 
 def test_verdict_readout_reports_the_readout_logits_as_the_trainer_scores_them(smoke, tmp_path, capsys):  # noqa: F811
