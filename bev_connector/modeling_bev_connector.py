@@ -520,7 +520,8 @@ class ReadoutToken(nn.Module):
         weight = instruction_mask.to(device=text.device, dtype=text.dtype)[..., None]
         mean = (text * weight).sum(1) / weight.sum(1).clamp(min=1.0)
         # the max picks out the words that name the task, which a shared prompt dilutes in the mean
-        peak = text.masked_fill(weight == 0, float("-inf")).amax(1).clamp(min=-1e4)
+        peak = text.masked_fill(weight == 0, float("-inf")).amax(1)
+        peak = torch.where(weight.sum(1) > 0, peak, 0.0)  # a row without instruction tokens: zeros, as its mean
         task_logits = self.task_classifier(torch.cat([mean, peak], dim=-1))
         verdict = (task_logits.softmax(-1) * torch.tanh(logits)).sum(-1, keepdim=True)  # [B, 1]
         return self.embedding(verdict)[:, None], logits, task_logits

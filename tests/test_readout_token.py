@@ -78,6 +78,8 @@ def test_an_asked_task_readout_embeds_the_verdict_its_task_classifier_picks_alon
               torch.randn(B, 3, config.llm_hidden_size)], 1)}  # fmt: skip
     padded["instruction_mask"] = torch.cat([torch.ones(B, 5), torch.zeros(B, 3)], 1).long()
     torch.testing.assert_close(run(model, padded).readout_task_logits, picked.readout_task_logits)
+    padded["instruction_mask"][0] = 0  # a row without instruction tokens gets the classifier's bias, not NaN
+    torch.testing.assert_close(run(model, padded).readout_task_logits[0], readout.task_classifier.bias)
     with pytest.raises(ValueError, match="readout_asked_task=True picks the verdict from the instruction"):
         run(model, {**inputs, "instruction_embeds": None})
 
