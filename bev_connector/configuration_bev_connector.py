@@ -113,9 +113,9 @@ class BevConnectorConfig(PretrainedConfig):
         readout_asked_task (`bool`, defaults to `False`):
             With `use_readout_token`: `F_read` embeds only the asked task's verdict, along one direction shared by
             every task. A linear task classifier on the mean and the channel-wise max of the instruction's LLM
-            embeddings weighs the per-task verdicts (the training recipe's label probe trains it on the samples' task). The frozen LLM
-            then reads the same direction whatever is asked, instead of having to pick a task's direction from
-            the question. Needs the instruction at every call.
+            embeddings weighs the per-task verdicts (the training recipe's label probe trains it on the samples'
+            task). The frozen LLM then reads the same direction whatever is asked, instead of having to pick a
+            task's direction from the question. Needs the instruction at every call.
         modality (`str`, defaults to `"camera+lidar"`):
             Which sensors the frozen encoder used for the BEV features this connector reads: `"camera+lidar"`,
             `"camera"` or `"lidar"`. Recorded so that features and connector match.
