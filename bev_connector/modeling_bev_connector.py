@@ -426,12 +426,7 @@ class LinkToken(nn.Module):
         features = torch.cat([samples.flatten(1), length.to(samples.dtype)], dim=1)
         token = self.norm(self.projection(features))
         if self.instruction_film is not None and instruction_embeds is not None:
-            embeds = instruction_embeds.to(token.dtype)
-            if instruction_mask is None:
-                weights = torch.ones(embeds.shape[:2], dtype=token.dtype, device=token.device)
-            else:
-                weights = instruction_mask.to(device=token.device, dtype=token.dtype)
-            mean = (embeds * weights[..., None]).sum(1) / weights.sum(1, keepdim=True).clamp_min(1.0)
+            mean = masked_token_mean(instruction_embeds.to(token.dtype), instruction_mask)
             gamma, beta = self.instruction_film(mean).chunk(2, dim=-1)
             token = token * (1.0 + gamma) + beta
         return token[:, None]
@@ -454,6 +449,15 @@ class EgoCrossAttention(nn.Module):
         keys = self.key_norm(bev_tokens)
         attended, _ = self.attention(self.query_norm(ego_tokens), keys, keys, need_weights=False)
         return ego_tokens + attended
+
+
+def masked_token_mean(tokens: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    """`tokens [B, L, D]`, `mask [B, L]` (1 real, 0 padding; None: all real) -> `[B, D]` mean over the real
+    tokens; zeros for a row without any."""
+    if mask is None:
+        return tokens.mean(1)
+    weights = mask.to(device=tokens.device, dtype=tokens.dtype)[..., None]
+    return (tokens * weights).sum(1) / weights.sum(1).clamp_min(1.0)
 
 
 def token_summary(
@@ -515,13 +519,13 @@ class ReadoutToken(nn.Module):
                 "[B, L, llm_hidden_size] (input_ids with the instruction, or instruction_input_ids)"
             )
         text = self.task_norm(instruction_embeds.to(logits.dtype))  # [B, L, D]
-        if instruction_mask is None:
-            instruction_mask = torch.ones(text.shape[:2], device=text.device)
-        weight = instruction_mask.to(device=text.device, dtype=text.dtype)[..., None]
-        mean = (text * weight).sum(1) / weight.sum(1).clamp(min=1.0)
+        mean = masked_token_mean(text, instruction_mask)
         # the max picks out the words that name the task, which a shared prompt dilutes in the mean
-        peak = text.masked_fill(weight == 0, float("-inf")).amax(1)
-        peak = torch.where(weight.sum(1) > 0, peak, 0.0)  # a row without instruction tokens: zeros, as its mean
+        peak = text.amax(1)
+        if instruction_mask is not None:
+            real = instruction_mask.to(device=text.device).bool()[..., None]  # [B, L, 1]
+            peak = text.masked_fill(~real, float("-inf")).amax(1)
+            peak = torch.where(real.any(1), peak, 0.0)  # a row without instruction tokens: zeros, as its mean
         task_logits = self.task_classifier(torch.cat([mean, peak], dim=-1))
         verdict = (task_logits.softmax(-1) * torch.tanh(logits)).sum(-1, keepdim=True)  # [B, 1]
         return self.embedding(verdict)[:, None], logits, task_logits

@@ -246,7 +246,8 @@ def run_training(
     )  # we push the connector ourselves
     model, tokenizer, datasets = prepare_run(model_args, data_args, connector_args, training_args.seed)
     config = find_connector(model)[0].config
-    if getattr(training_args, "lm_stage_trainable", "connector") == "readout" and not config.use_readout_token:
+    lm_stage_trainable = getattr(training_args, "lm_stage_trainable", "connector")
+    if lm_stage_trainable == "readout" and not config.use_readout_token:
         raise ValueError(
             "lm_stage_trainable='readout' trains only the readout token, and this connector has none: "
             "set use_readout_token: true"
@@ -277,7 +278,6 @@ def run_training(
             # the stage's probe accuracy now, not only in all_results.json when the LM stage ends
             print(json.dumps({"alignment": alignment.summary()}), flush=True)
     connector = find_connector(model)[0]
-    lm_stage_trainable = getattr(training_args, "lm_stage_trainable", "connector")
     if lm_stage_trainable != "connector":
         # Applied on resume too, so a resumed run keeps training the same parameters.
         prefix = _LM_STAGE_PARTS[lm_stage_trainable][0]
