@@ -119,6 +119,12 @@ def test_recorded_commands_reproduce_the_runs(experiment):
         json.loads((out / "runs" / "ego_llm_lidar" / "connector" / "config.json").read_text())["modality"]
         == "lidar"
     )
+    # the smoke runs take the small preset's connector path: max-pooled helpers, the asked task's readout token
+    small = get_preset("small")
+    saved = json.loads((out / "runs" / "bev_injection" / "connector" / "config.json").read_text())
+    for field in ("helper_fusion", "use_readout_token", "readout_asked_task"):
+        assert saved[field] == small.connector[field], field
+    assert small.training["probe_loss_weight"] == get_preset("smoke").training["probe_loss_weight"]
     assert results["seeds"]["training"] == get_preset("smoke").seed
     assert "simulate" in results["commands"] and "encode" in results["commands"]
 

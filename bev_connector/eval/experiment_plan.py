@@ -154,7 +154,7 @@ PRESETS: dict[str, ExperimentPreset] = {
             "learning_rate": 1e-3,
             # the `small` preset's training path: alignment, joint probe loss, weighted verdict
             "alignment_steps": 2,
-            "probe_loss_weight": 1.0,
+            "probe_loss_weight": 5.0,
             "verdict_loss_weight": 10.0,
         },
         connector={
@@ -165,7 +165,9 @@ PRESETS: dict[str, ExperimentPreset] = {
             "qformer_num_attention_heads": 2,
             "qformer_intermediate_size": 64,
             "aggregator_channels": 16,
-            "helper_fusion": "max",  # as the small preset
+            "helper_fusion": "max",  # as the small preset, with its readout token
+            "use_readout_token": True,
+            "readout_asked_task": True,
         },
         encoder_config="recipes/configs/encoder_smoke.yaml",
         # a coarse 32 x 32 grid (4 m cells) keeps every connector forward cheap
@@ -206,7 +208,11 @@ PRESETS: dict[str, ExperimentPreset] = {
         # (results/small/recipe_check/README.md). With the helpers concatenated slot by slot (199 ConvFuser input
         # channels against 34 for the ego alone) the probe then fitted the training towns (LoS 0.95 against 0.65 on
         # validation after 200 steps), so the helpers are max-pooled into one slot and aligned for 400 steps
-        # (validation probe 0.96 / 0.89 / 0.90 against majorities 0.51 / 0.66 / 0.79; docs/experiments.md)
+        # (validation probe 0.96 / 0.89 / 0.90 against majorities 0.51 / 0.66 / 0.79; docs/experiments.md).
+        # The LLM still did not read blockage on the validation towns (0.56 against the majority 0.79) until a
+        # readout token handed it the asked task's probe verdict along one direction, with the probe's loss
+        # weighted 5x so that verdict keeps its threshold over the LM stage: 0.95 / 0.91 / 0.82 on the whole
+        # validation split at seed 0, 0.94 / 0.93 / 0.87 at seed 1 (results/small/blockage_readout/README.md)
         training={
             "max_steps": 160,
             "learning_rate": 1e-3,
@@ -216,10 +222,10 @@ PRESETS: dict[str, ExperimentPreset] = {
             "max_eval_samples": 96,
             "logging_steps": 10,
             "alignment_steps": 400,
-            "probe_loss_weight": 1.0,
+            "probe_loss_weight": 5.0,
             "verdict_loss_weight": 10.0,
         },
-        connector={"helper_fusion": "max"},
+        connector={"helper_fusion": "max", "use_readout_token": True, "readout_asked_task": True},
         encoder_config="recipes/configs/encoder_small.yaml",
         encoder={"num_train_epochs": 1, "frame_stride": 3},
         # the heads' convolutions in bfloat16 where the CPU has it: about half the time (bench_head_step.py)
