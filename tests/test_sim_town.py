@@ -52,26 +52,52 @@ def test_town_materials_are_defined_at_the_carrier():
     assert np.isclose(offset @ right, config.town.rsu_arm_offset_m)
 
 
-def test_radio_scene_moves_vehicles_and_maps_shapes_to_ids():
+def _street_link():
+    """The smoke town's RSU link to a receiver 20 m along its sidewalk, with one van parked clear of the path.
+
+    Returns `(scene, link, rsu, receiver, away, on_path)`: `away` and `on_path` are `[1, 7]` boxes for the van,
+    the second standing on the path, tall enough to cut it.
+    """
     from bev_connector.sim.radio import RadioLink
-    from bev_connector.sim.scene import build_episode_scene, segment_obstructions
+    from bev_connector.sim.scene import build_episode_scene
 
     config = preset_config("smoke")
     town = build_town(config.town, config.rng(0, "town"))
     rsu = town.rsu_position
-    # a receiver 1.5 m above the ground 20 m along the RSU's sidewalk, and one van parked clear of the path
     along = -np.array([town.rsu_approach[1], -town.rsu_approach[0]])
     receiver = np.array([*(rsu[:2] + 20.0 * along), 1.5])
     away = np.array([[rsu[0], rsu[1] + 40.0, 1.2, 5.2, 2.0, 2.4, 0.0]], dtype=np.float32)
     scene = build_episode_scene(town, away, np.array([7]), config.radio.frequency_hz)
     assert set(scene.shape_object_ids.tolist()) >= {-1, 7, *town.static_ids.tolist()}
-    link = RadioLink(scene.scene, config.radio, rsu)
-    assert link.solve(receiver).los
     midpoint = (rsu + receiver) / 2
-    on_path = np.array([[midpoint[0], midpoint[1], 1.2 + 0.0, 5.2, 2.0, 2.4 + 6.0, 0.0]], dtype=np.float32)
-    on_path[0, 2] = on_path[0, 5] / 2  # box standing on the ground, tall enough to cut the path
+    on_path = np.array([[midpoint[0], midpoint[1], 0.0, 5.2, 2.0, 8.4, 0.0]], dtype=np.float32)
+    on_path[0, 2] = on_path[0, 5] / 2  # standing on the ground
+    return scene, RadioLink(scene.scene, config.radio, rsu), rsu, receiver, away, on_path
+
+
+def test_radio_scene_moves_vehicles_and_maps_shapes_to_ids():
+    from bev_connector.sim.scene import segment_obstructions
+
+    scene, link, rsu, receiver, away, on_path = _street_link()
+    assert link.solve(receiver).los
     scene.move_vehicles(on_path)
     blocked = link.solve(receiver)
     assert not blocked.los and segment_obstructions(scene, rsu, receiver)[0] == 7
     scene.move_vehicles(away)
     assert link.solve(receiver).los
+
+
+def test_solves_without_loop_optimisation_give_the_same_links():
+    import drjit as dr
+
+    scene, link, _, receiver, away, on_path = _street_link()
+    before = dr.flag(dr.JitFlag.OptimizeLoops)
+    for boxes in (away, on_path):
+        scene.move_vehicles(boxes)
+        link.optimize_loops = True
+        optimised = link.solve(receiver)
+        link.optimize_loops = False
+        plain = link.solve(receiver)
+        assert plain == optimised  # power, LoS flag, path count and every path's type, power, delay, length
+        assert plain.num_paths >= 2  # reflected or diffracted paths too, not the LoS alone
+    assert dr.flag(dr.JitFlag.OptimizeLoops) == before  # the solve scopes the flag

@@ -112,9 +112,19 @@ class RadioLink:
         config: radio settings.
         tx_position: `[3]` RSU antenna position.
         rain_rate_mm_h: rain rate for the P.838 attenuation (0 when dry).
+        optimize_loops: Dr.Jit's `OptimizeLoops` flag during a solve; off by default (same paths, less tracing);
+            `benchmarks/bench_radio_optimize_loops.py` compares the two.
     """
 
-    def __init__(self, scene, config: RadioConfig, tx_position: np.ndarray, rain_rate_mm_h: float = 0.0):
+    def __init__(
+        self,
+        scene,
+        config: RadioConfig,
+        tx_position: np.ndarray,
+        rain_rate_mm_h: float = 0.0,
+        optimize_loops: bool = False,
+    ):
+        import drjit as dr
         import mitsuba as mi
         from sionna.rt import PathSolver, PlanarArray, Receiver, Transmitter
 
@@ -129,6 +139,8 @@ class RadioLink:
         for name in list(scene.receivers):
             scene.remove(name)
         self._mi = mi
+        self._dr = dr
+        self.optimize_loops = bool(optimize_loops)
         scene.add(Transmitter("rsu", position=mi.Point3f(*map(float, tx_position))))
         scene.add(Receiver("ego", position=mi.Point3f(*map(float, tx_position + np.array([0.0, 0.0, -1.0])))))
         # deterministic=True: the same scene gives the same paths in every run and process.
@@ -139,19 +151,23 @@ class RadioLink:
         cfg = self.config
         mi = self._mi
         self.scene.receivers["ego"].position = mi.Point3f(*map(float, rx_position))
-        paths = self.solver(
-            self.scene,
-            max_depth=cfg.max_depth,
-            samples_per_src=cfg.samples_per_src,
-            max_num_paths_per_src=10 * cfg.samples_per_src,
-            los=True,
-            specular_reflection=cfg.reflection,
-            diffuse_reflection=False,
-            refraction=cfg.refraction,
-            diffraction=cfg.diffraction,
-            edge_diffraction=False,
-            seed=cfg.seed,
-        )
+        # Loop optimisation can make Dr.Jit trace a symbolic loop twice; the shoot-and-bounce loops already run
+        # without it, and the solver's other loops give the same paths without it in about 5 % less CPU time per
+        # solve, whose cost is mostly tracing (docs/simulator.md, "Measured cost").
+        with self._dr.scoped_set_flag(self._dr.JitFlag.OptimizeLoops, self.optimize_loops):
+            paths = self.solver(
+                self.scene,
+                max_depth=cfg.max_depth,
+                samples_per_src=cfg.samples_per_src,
+                max_num_paths_per_src=10 * cfg.samples_per_src,
+                los=True,
+                specular_reflection=cfg.reflection,
+                diffuse_reflection=False,
+                refraction=cfg.refraction,
+                diffraction=cfg.diffraction,
+                edge_diffraction=False,
+                seed=cfg.seed,
+            )
         a_real, a_imag = (np.asarray(x).reshape(-1) for x in paths.a)  # [rx,1,tx,1,P] -> [P]
         valid = np.asarray(paths.valid).reshape(-1).astype(bool)  # [rx,tx,P] -> [P]
         tau = np.asarray(paths.tau).reshape(-1)
