@@ -521,8 +521,9 @@ class ReadoutToken(nn.Module):
         text = self.task_norm(instruction_embeds.to(logits.dtype))  # [B, L, D]
         mean = masked_token_mean(text, instruction_mask)
         # the max picks out the words that name the task, which a shared prompt dilutes in the mean
-        peak = text.amax(1)
-        if instruction_mask is not None:
+        if instruction_mask is None:
+            peak = text.amax(1)
+        else:
             real = instruction_mask.to(device=text.device).bool()[..., None]  # [B, L, 1]
             peak = text.masked_fill(~real, float("-inf")).amax(1)
             peak = torch.where(real.any(1), peak, 0.0)  # a row without instruction tokens: zeros, as its mean

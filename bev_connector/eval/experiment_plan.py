@@ -125,6 +125,10 @@ class ExperimentPreset:
         return "*" in self.generation_systems or system in self.generation_systems
 
 
+# The `small` preset's connector options (the comment at that preset says why), shared with `smoke` so that the
+# tests run the same connector path.
+_SMALL_CONNECTOR_RECIPE = {"helper_fusion": "max", "use_readout_token": True, "readout_asked_task": True}
+
 PRESETS: dict[str, ExperimentPreset] = {
     "smoke": ExperimentPreset(
         name="smoke",
@@ -165,9 +169,7 @@ PRESETS: dict[str, ExperimentPreset] = {
             "qformer_num_attention_heads": 2,
             "qformer_intermediate_size": 64,
             "aggregator_channels": 16,
-            "helper_fusion": "max",  # as the small preset, with its readout token
-            "use_readout_token": True,
-            "readout_asked_task": True,
+            **_SMALL_CONNECTOR_RECIPE,
         },
         encoder_config="recipes/configs/encoder_smoke.yaml",
         # a coarse 32 x 32 grid (4 m cells) keeps every connector forward cheap
@@ -225,7 +227,7 @@ PRESETS: dict[str, ExperimentPreset] = {
             "probe_loss_weight": 5.0,
             "verdict_loss_weight": 10.0,
         },
-        connector={"helper_fusion": "max", "use_readout_token": True, "readout_asked_task": True},
+        connector=dict(_SMALL_CONNECTOR_RECIPE),
         encoder_config="recipes/configs/encoder_small.yaml",
         encoder={"num_train_epochs": 1, "frame_stride": 3},
         # the heads' convolutions in bfloat16 where the CPU has it: about half the time (bench_head_step.py)
