@@ -144,6 +144,24 @@ def test_a_rerun_resumes_without_recomputing(experiment):
     # the stage times measured by the first invocation survive the rerun that recomputed nothing
     assert "train/bev_injection" in results["stage_timings_s"] and "simulate" in results["stage_timings_s"]
     assert again["stage_timings_s"] == results["stage_timings_s"]
+    # its caches were made by this folder's own encoders, so the commands that made them stay recorded
+    assert again["commands"]["pretrain_encoder"] == results["commands"]["pretrain_encoder"]
+
+
+def test_a_cache_made_by_another_runs_encoder_is_recorded_as_reused(experiment, tmp_path):
+    """Given a dataset that holds a cache, a run reads it back and records whose encoder made it, not a command
+    it never ran."""
+    out, results = experiment
+    own = results["commands"]
+    assert own["pretrain_encoder"]["camera+lidar"].startswith("python recipes/pretrain_encoder.py ")
+    other = run_experiments("smoke", tmp_path / "other", dataset_dir=out / "dataset", progress=False,
+                            systems=["lstm"])  # fmt: skip
+    commands = other["commands"]
+    assert commands["caches"]["camera+lidar"]["encoder"] == str(out / "encoders" / "camera+lidar")
+    for stage in ("pretrain_encoder", "encode"):
+        assert commands[stage]["camera+lidar"].startswith("(not run: the cache "), stage
+        assert "was reused" in commands[stage]["camera+lidar"], stage
+    assert not (tmp_path / "other" / "encoders").exists()
 
 
 def test_the_recorded_command_is_the_one_given_to_the_cli(experiment, capsys):

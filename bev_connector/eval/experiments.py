@@ -205,6 +205,11 @@ class ExperimentRunner:
             self.commands["caches"][modality] = {
                 k: info.get(k) for k in ("encoder", "modality", "rows", "shape")
             }
+            if not _same_path(info.get("encoder"), encoder_dir):
+                # another run's encoder made the cache: the commands above were not run, so none is recorded
+                reused = f"(not run: the cache {folder} of encoder {info.get('encoder')} was reused)"
+                self.commands["pretrain_encoder"][modality] = reused
+                self.commands["encode"][modality] = reused
         return caches
 
     # ------------------------------------------------------------------------------------------ 3. runs
@@ -626,6 +631,11 @@ def _preset_dict(preset: ExperimentPreset) -> dict[str, Any]:
     import dataclasses
 
     return json.loads(json.dumps(dataclasses.asdict(preset), default=_json_default))
+
+
+def _same_path(recorded: str | None, path: Path) -> bool:
+    """Whether a path recorded in a cache's metadata names `path` (relative paths are taken from the cwd)."""
+    return recorded is not None and Path(recorded).resolve() == Path(path).resolve()
 
 
 def run_experiments(
