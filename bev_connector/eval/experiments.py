@@ -179,12 +179,6 @@ class ExperimentRunner:
                 self.dataset_dir, encoder_dir, modality, self._repo_file(self.preset.encoder_config),
                 {**self.preset.encoder, **({} if self.progress else {"disable_tqdm": True})}, self.preset.seed,
             )  # fmt: skip
-            self.commands["pretrain_encoder"][modality] = "python recipes/pretrain_encoder.py " + " ".join(
-                map(shlex.quote, argv)
-            )
-            self.commands["encode"][modality] = (
-                f"bev-connector encode {self.dataset_dir} --encoder {encoder_dir} --name {name} --modality {modality}"
-            )
             caches[modality] = name
             if cache_is_complete(folder):
                 check_cache_current(self.dataset_dir, folder)
@@ -205,8 +199,15 @@ class ExperimentRunner:
             self.commands["caches"][modality] = {
                 k: info.get(k) for k in ("encoder", "modality", "rows", "shape")
             }
-            if not _same_path(info.get("encoder"), encoder_dir):
-                # another run's encoder made the cache: the commands above were not run, so none is recorded
+            if _same_path(info.get("encoder"), encoder_dir):
+                self.commands["pretrain_encoder"][modality] = "python recipes/pretrain_encoder.py " + " ".join(
+                    map(shlex.quote, argv)
+                )
+                self.commands["encode"][modality] = (
+                    f"bev-connector encode {self.dataset_dir} --encoder {encoder_dir} --name {name} "
+                    f"--modality {modality}"
+                )
+            else:  # another run's encoder made the cache: this run's commands were not run, so none is recorded
                 reused = f"(not run: the cache {folder} of encoder {info.get('encoder')} was reused)"
                 self.commands["pretrain_encoder"][modality] = reused
                 self.commands["encode"][modality] = reused
