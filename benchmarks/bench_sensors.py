@@ -47,7 +47,7 @@ def bench_weather(name: str, frames: int, camera: CameraConfig, lidar: LidarConf
     agents = traffic.agent_vehicle_index
     poses = agent_poses(traffic.boxes, agents)
     scene = build_episode_scene(town, traffic.boxes[0], traffic.vehicle_ids, 28e9)
-    table = ShapeIdTable(scene.mi_scene)
+    table = ShapeIdTable(scene.mi_scene, scene.triangle_ids, lidar)
     heights = [sensor_height_for(traffic.boxes[0, a, 5], lidar) for a in agents]
     lidar_rng = np.random.default_rng(seed)
     move_s, lidar_s, lidar_cpu, points = 0.0, 0.0, 0.0, 0

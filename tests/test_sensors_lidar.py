@@ -134,6 +134,8 @@ def test_bad_input(scene, table):
     mi = import_mitsuba_radio()
     with pytest.raises(ValueError, match="triangle meshes"):
         ShapeIdTable(mi.load_dict({"type": "scene", "obj_3": {"type": "sphere"}}))
+    with pytest.raises(ValueError, match=r"shape 'obj_7' must be one id or one per triangle \(\[12\]\)"):
+        ShapeIdTable(scene.mi_scene, {"obj_7": np.array([7, 7, 7])})
     with pytest.raises(ValueError, match="another scene"):
         other = sionna_box_scene({1: BOXES[CAR_ID]})
         cast_lidar(other.mi_scene, np.eye(4), table, SMALL)

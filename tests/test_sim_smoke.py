@@ -56,6 +56,40 @@ def test_output_loads_with_declared_layout(smoke):
     assert summary["frames_per_second"] > 0 and summary["rsu_within_bev_range"]
 
 
+def test_lidar_points_lie_on_the_box_of_their_object_id(smoke):
+    """Merged meshes map each triangle to its box: a point's id must name the box (or ground) it lies on."""
+    from bev_connector.sim.episode import pose_matrix
+
+    config, out, _ = smoke
+    frames = load_from_disk(str(out / "frames"))
+    agents = load_from_disk(str(out / "agent_frames"))
+    episode = load_from_disk(str(out / "episodes"))[0]
+    static = dict(zip(episode["static_ids"], np.asarray(episode["static_boxes"]), strict=True))
+    tolerance = 5 * config.lidar.range_noise_m + 1e-3
+    checked = {"ground": 0, "static": 0, "vehicle": 0}
+    for row in agents.select(range(0, len(agents), 5)):
+        frame = frames[row["frame_index"]]
+        vehicles = dict(zip(frame["vehicle_ids"], np.asarray(frame["vehicle_boxes"]), strict=True))
+        points = np.asarray(row["lidar_points"], dtype=np.float64)[:, :3]
+        world = points @ pose_matrix(row["pose_true"])[:3, :3].T + pose_matrix(row["pose_true"])[:3, 3]
+        for xyz, object_id in zip(world, row["lidar_object_ids"], strict=True):
+            if object_id == -1:
+                assert abs(xyz[2]) < tolerance
+                checked["ground"] += 1
+                continue
+            box = static[object_id] if object_id >= 10000 else vehicles[object_id]
+            yaw = float(box[6])
+            offset = xyz - box[:3]
+            local = [
+                np.cos(yaw) * offset[0] + np.sin(yaw) * offset[1],
+                -np.sin(yaw) * offset[0] + np.cos(yaw) * offset[1],
+                offset[2],
+            ]
+            assert np.all(np.abs(local) <= box[3:6] / 2 + tolerance), (object_id, xyz, box)
+            checked["static" if object_id >= 10000 else "vehicle"] += 1
+    assert min(checked.values()) > 0, checked
+
+
 def test_los_labels_agree_with_segment_box_test(smoke):
     _, out, _ = smoke
     frames = load_from_disk(str(out / "frames"))

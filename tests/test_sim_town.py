@@ -68,7 +68,8 @@ def _street_link():
     receiver = np.array([*(rsu[:2] + 20.0 * along), 1.5])
     away = np.array([[rsu[0], rsu[1] + 40.0, 1.2, 5.2, 2.0, 2.4, 0.0]], dtype=np.float32)
     scene = build_episode_scene(town, away, np.array([7]), config.radio.frequency_hz)
-    assert set(scene.shape_object_ids.tolist()) >= {-1, 7, *town.static_ids.tolist()}
+    object_ids = np.concatenate(list(scene.triangle_ids.values()))
+    assert set(object_ids.tolist()) == {-1, 7, *town.static_ids.tolist()}
     midpoint = (rsu + receiver) / 2
     on_path = np.array([[midpoint[0], midpoint[1], 0.0, 5.2, 2.0, 8.4, 0.0]], dtype=np.float32)
     on_path[0, 2] = on_path[0, 5] / 2  # standing on the ground

@@ -160,7 +160,7 @@ def simulate_episode(
             town, traffic.boxes[0], traffic.vehicle_ids, config.radio.frequency_hz
         )
         link = RadioLink(radio_scene.scene, config.radio, town.rsu_position, weather.rain_rate_mm_h)
-        id_table = ShapeIdTable(radio_scene.mi_scene, radio_scene.object_id_of_name, config.lidar)
+        id_table = ShapeIdTable(radio_scene.mi_scene, radio_scene.triangle_ids, config.lidar)
 
     agents = traffic.agent_vehicle_index
     num_agents = len(agents)

@@ -6,11 +6,12 @@ a table of triangle normals rather than from Mitsuba's full surface interaction 
 It runs in whatever Mitsuba variant the scene was built in (Sionna's `llvm_ad_mono_polarized`): no variant switch.
 
 Object ids (docs/data_format.md): a vehicle id `0 <= id < 10000`, a static object id `>= 10000`, `-1` for the
-ground. A hit shape is mapped to our id through a `ShapeIdTable` built once per scene: the Dr.Jit registry index
-of each shape (what `reinterpret_array(UInt32, hit.shape)` returns for a hit) -> object id. Shape names are turned
-into ids by `parse_object_id` (`obj_<id>`, `static-<id>`, `vehicle-<id>`; ground names -> -1) or by a mapping
-given by the caller. Rebuild the table if shapes are added or removed (moving vertices keeps it valid: the
-vehicles' triangle normals are re-read before every sweep).
+ground. A hit is mapped to our id through a `ShapeIdTable` built once per scene: the Dr.Jit registry index
+of each shape (what `reinterpret_array(UInt32, hit.shape)` returns for a hit) and the hit triangle -> object id.
+Shape names are turned into ids by `parse_object_id` (`obj_<id>`, `static-<id>`, `vehicle-<id>`; ground names ->
+-1) or by a mapping given by the caller, which gives one id per triangle for a shape merged from many objects.
+Rebuild the table if shapes are added or removed (moving vertices keeps it valid: the vehicles' triangle normals
+are re-read before every sweep).
 
 Sensor geometry: the LiDAR sits `mount_height_m` above the agent origin (centre of the footprint, on the ground);
 the sensor frame is the agent frame shifted up, so points are returned in the AGENT frame (x forward, y left,
@@ -122,18 +123,23 @@ def parse_object_id(name: str) -> int:
 
 
 class ShapeIdTable:
-    """Maps the shape pointer of a Mitsuba hit to our object id and a LiDAR reflectivity; build once per scene.
+    """Maps a Mitsuba hit (shape pointer, triangle) to our object id and a LiDAR reflectivity; build once per scene.
+
+    A shape stands for one object, or for many when boxes were merged into one mesh (`scene.build_episode_scene`
+    merges the buildings of a material, and all vehicles): such a shape's mapping gives one id per triangle.
 
     Args:
         mi_scene: the Mitsuba scene (e.g. `sionna_scene.mi_scene`).
-        object_id_of: shape name (Mitsuba id with Sionna's `mesh-` prefix removed) -> object id, as a mapping
-            (names missing from it fall back to `parse_object_id`) or a function; default `parse_object_id`.
+        object_id_of: shape name (Mitsuba id with Sionna's `mesh-` prefix removed) -> object id, or `[F]` ids of
+            the shape's F triangles, as a mapping (names missing from it fall back to `parse_object_id`) or a
+            function; default `parse_object_id`.
+        config: the LiDAR whose reflectivities the table holds; default `LidarConfig()`.
     """
 
     def __init__(
         self,
         mi_scene: object,
-        object_id_of: Mapping[str, int] | Callable[[str], int] | None = None,
+        object_id_of: Mapping[str, int | np.ndarray] | Callable[[str], int | np.ndarray] | None = None,
         config: LidarConfig | None = None,
     ) -> None:
         import drjit as dr
@@ -141,7 +147,7 @@ class ShapeIdTable:
 
         config = config or LidarConfig()
         if object_id_of is None:
-            lookup: Callable[[str], int] = parse_object_id
+            lookup: Callable[[str], int | np.ndarray] = parse_object_id
         elif isinstance(object_id_of, Mapping):
             mapping = dict(object_id_of)
             lookup = lambda name: mapping[name] if name in mapping else parse_object_id(name)  # noqa: E731
@@ -149,45 +155,53 @@ class ShapeIdTable:
             lookup = object_id_of
         self.scene = mi_scene
         self.names: list[str] = []
-        pointers, ids = [], []
-        for shape in mi_scene.shapes():
-            name = shape.id()
-            name = name[5:] if name.startswith("mesh-") else name
-            self.names.append(name)
-            pointers.append(int(dr.reinterpret_array(mi.UInt32, mi.ShapePtr(shape))[0]))
-            ids.append(int(lookup(name)))
+        shapes = list(mi_scene.shapes())
+        pointers = [int(dr.reinterpret_array(mi.UInt32, mi.ShapePtr(shape))[0]) for shape in shapes]
         size = max(pointers, default=0) + 1
-        # Index 0 is the null pointer (no hit); it is never looked up because misses are removed first.
-        self.object_ids = np.full(size, GROUND_ID, dtype=np.int32)
-        self.object_ids[pointers] = ids
-        ids_array = np.asarray(ids, dtype=np.int64)
-        reflectivity = np.where(
-            ids_array == GROUND_ID,
-            config.reflectivity_ground,
-            np.where(ids_array >= STATIC_ID_START, config.reflectivity_static, config.reflectivity_vehicle),
-        )
-        self.reflectivity = np.full(size, config.reflectivity_ground, dtype=np.float32)
-        self.reflectivity[pointers] = reflectivity
-
-        # Face normals of every triangle, concatenated; row of (shape, triangle) = offset[shape] + triangle.
-        # Static shapes are read once, vehicles (0 <= id < STATIC_ID_START) again before every sweep.
+        # Row of (shape, triangle) in the per-triangle tables = offset[shape] + triangle. Index 0 is the null
+        # pointer (no hit); it is never looked up because misses are removed first.
         self._face_offset = np.zeros(size, dtype=np.int64)
-        self._faces: list[np.ndarray] = []
-        self._dynamic: list[tuple[object, int, np.ndarray]] = []  # (mesh, offset, faces)
+        self._known = np.zeros(size, dtype=bool)
+        faces_of: list[np.ndarray] = []
+        ids_of: list[np.ndarray] = []
+        # (mesh, offset, faces) of the shapes holding vehicles
+        self._dynamic: list[tuple[object, int, np.ndarray]] = []
         self._dynamic_rows: np.ndarray | None = None  # rows of the vehicles' triangles in the normal table
         self._dynamic_faces = np.zeros((0, 3), dtype=np.int64)
         offset = 0
-        for shape, pointer, object_id in zip(mi_scene.shapes(), pointers, ids, strict=True):
+        for shape, pointer in zip(shapes, pointers, strict=True):
+            name = shape.id()
+            name = name[5:] if name.startswith("mesh-") else name
+            self.names.append(name)
             if not shape.is_mesh():
                 raise ValueError(f"ShapeIdTable needs triangle meshes; scene shape {shape.id()!r} is not one")
             faces = np.asarray(shape.faces_buffer(), dtype=np.int64).reshape(-1, 3)
+            ids = np.asarray(lookup(name), dtype=np.int64)
+            if ids.ndim == 0:
+                ids = np.full(len(faces), int(ids), dtype=np.int64)
+            elif ids.shape != (len(faces),):
+                raise ValueError(
+                    f"object ids of shape {name!r} must be one id or one per triangle ([{len(faces)}]), "
+                    f"got shape {list(ids.shape)}"
+                )
             self._face_offset[pointer] = offset
-            self._faces.append(faces)
-            if 0 <= object_id < STATIC_ID_START:
+            self._known[pointer] = True
+            faces_of.append(faces)
+            ids_of.append(ids)
+            if np.any((ids >= 0) & (ids < STATIC_ID_START)):
                 self._dynamic.append((shape, offset, faces))
             offset += len(faces)
+        self._triangle_ids = np.concatenate(ids_of).astype(np.int32) if ids_of else np.zeros(0, np.int32)
+        self._triangle_reflectivity = np.where(
+            self._triangle_ids == GROUND_ID,
+            config.reflectivity_ground,
+            np.where(
+                self._triangle_ids >= STATIC_ID_START, config.reflectivity_static, config.reflectivity_vehicle
+            ),
+        ).astype(np.float32)
+        # Face normals of every triangle; static shapes are read once, vehicles again before every sweep.
         self._normals = np.zeros((offset, 3), dtype=np.float64)
-        for shape, pointer, faces in zip(mi_scene.shapes(), pointers, self._faces, strict=True):
+        for shape, pointer, faces in zip(shapes, pointers, faces_of, strict=True):
             start = self._face_offset[pointer]
             self._normals[start : start + len(faces)] = _face_normals(shape, faces)
 
@@ -214,11 +228,13 @@ class ShapeIdTable:
         """World-frame unit normals `[N, 3]` of the hit triangles (`pointers`, `primitives` `[N]`)."""
         return self._normals[self._face_offset[pointers] + primitives]
 
-    def lookup(self, pointers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """`(object_ids int32 [N], reflectivity float32 [N])` for shape pointers `[N]` of valid hits."""
-        if pointers.size and pointers.max() >= len(self.object_ids):
+    def lookup(self, pointers: np.ndarray, primitives: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`(object_ids int32 [N], reflectivity float32 [N])` of valid hits: shape pointers and triangles `[N]`."""
+        pointers = np.asarray(pointers, dtype=np.int64)
+        if pointers.size and (pointers.max() >= len(self._known) or not self._known[pointers].all()):
             raise ValueError("a hit shape is not in the ShapeIdTable: shapes were added; rebuild the table")
-        return self.object_ids[pointers], self.reflectivity[pointers]
+        rows = self._face_offset[pointers] + np.asarray(primitives, dtype=np.int64)
+        return self._triangle_ids[rows], self._triangle_reflectivity[rows]
 
 
 @functools.lru_cache(maxsize=8)
@@ -298,7 +314,7 @@ def cast_lidar(
 
     keep = valid & (distance >= config.min_range_m) & (distance <= config.max_range_m)
     index = np.flatnonzero(keep)
-    object_ids, reflectivity = shape_object_ids.lookup(pointers[index])
+    object_ids, reflectivity = shape_object_ids.lookup(pointers[index], primitives[index])
     if self_object_id is not None:
         not_self = object_ids != self_object_id
         index, object_ids, reflectivity = index[not_self], object_ids[not_self], reflectivity[not_self]

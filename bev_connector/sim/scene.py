@@ -1,15 +1,17 @@
 """One Sionna RT scene per episode, built once from boxes; vehicles are moved per frame without reloading.
 
-The scene is a Mitsuba XML document whose shapes are PLY box meshes (`meshes.box_mesh`) written to a temporary
-folder, loaded with `merge_shapes=False` (otherwise all vehicles of one material become one object) and Mitsuba's
-`optimize=False`. Per frame, `move_vehicles` writes the new corners into `scene.mi_scene_params[...
-".vertex_positions"]`, calls `update()` and `scene.scene_geometry_updated()` (~1 ms; setting `.position` per object
-would rebuild the acceleration structure each time).
+The scene is a Mitsuba XML document of a few PLY triangle meshes (`meshes.box_mesh`) written to a temporary folder
+and loaded with `merge_shapes=False`: the ground, one mesh per material holding all static boxes of that material
+(`statics-<material>`: buildings, the RSU pole) and one mesh holding all vehicles (`vehicles`, metal), 12
+triangles per box in the order of the boxes. So few shapes matter: every PathSolver call traces Sionna's
+shoot-and-bounce loops over each shape of the scene, and one shape per object (about 75 on `small`) made a solve
+1.8x slower for the same paths (docs/simulator.md, "Measured cost"). Per frame, `move_vehicles` writes all new
+corners into `scene.mi_scene_params["vehicles.vertex_positions"]`, calls `update()` and
+`scene.scene_geometry_updated()` (setting `.position` per object would rebuild the acceleration structure).
 
-Shape ids: `ground`, `static-<id>` (buildings, pole; id >= 10000), `vehicle-<id>` (id < 10000).
-`shape_object_ids` is a lookup table from a hit shape to the dataset's object id: index it with
-`dr.reinterpret_array(mi.UInt32, si.shape)` of a `SurfaceInteraction3f` (the shape's Dr.Jit registry index);
-the ground gives `-1`, a miss (index 0) gives `NO_HIT` (-2). `EpisodeScene.object_ids(si)` does this.
+A hit is mapped to the dataset's object id (vehicle id < 10000, static id >= 10000, -1 for the ground) by its
+shape and triangle: `EpisodeScene.object_ids(si)` for a `SurfaceInteraction3f`, `EpisodeScene.triangle_ids` per
+shape name for `lidar.ShapeIdTable`.
 """
 
 from __future__ import annotations
@@ -21,10 +23,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from .llvm import ensure_llvm
-from .meshes import box_mesh, write_ply
+from .meshes import BOX_FACES, boxes_array_mesh, write_ply
 from .town import GROUND_MATERIAL, Town
 
 VEHICLE_MATERIAL = "metal"
+VEHICLES_SHAPE = "vehicles"
 NO_HIT = -2
 RADIO_VARIANT = "llvm_ad_mono_polarized"
 
@@ -45,23 +48,28 @@ def _xml(materials: set[str], shapes: list[tuple[str, str, str]]) -> str:
     return "\n".join(lines)
 
 
+def _merged_boxes(boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One mesh of `boxes [M, 7]`: `(vertices [8M, 3] float32, faces [12M, 3])`, box k's triangles 12k..12k+11."""
+    vertices, faces = boxes_array_mesh(boxes)
+    offsets = 8 * np.arange(len(boxes))[:, None, None]
+    return vertices.reshape(-1, 3), (faces[None] + offsets).reshape(-1, 3)
+
+
 @dataclass
 class EpisodeScene:
     """The radio scene of one episode and the bookkeeping to move its vehicles.
 
     Attributes:
         scene: the `sionna.rt.Scene`.
-        vehicle_ids: `[M]` ids of the vehicle shapes, in the order `move_vehicles` expects boxes.
-        object_id_of_name: Mitsuba shape id -> object id (for `lidar.ShapeIdTable`).
-        shape_object_ids: `[R]` int32 lookup table: registry index of a Mitsuba shape -> object id (vehicle id,
-            static id, -1 for the ground, `NO_HIT` for index 0 = no shape and for indices that are not ours).
+        vehicle_ids: `[M]` vehicle ids, in the order `move_vehicles` expects boxes.
+        triangle_ids: shape name -> `[F]` int32 object id of each of its triangles (for `lidar.ShapeIdTable`).
     """
 
     scene: object
     vehicle_ids: np.ndarray
-    shape_object_ids: np.ndarray
-    object_id_of_name: dict[str, int]
-    _vertex_keys: list[str]
+    triangle_ids: dict[str, np.ndarray]
+    _row_offset: np.ndarray  # [R] registry index of a shape -> first row of its triangles in _row_ids
+    _row_ids: np.ndarray  # [1 + sum F] object id per (shape, triangle); row 0 is NO_HIT
 
     @property
     def mi_scene(self):
@@ -69,13 +77,15 @@ class EpisodeScene:
         return self.scene.mi_scene
 
     def object_ids(self, surface_interaction) -> np.ndarray:
-        """`[N]` int32 object ids of the shapes hit by a `mi.SurfaceInteraction3f` (`NO_HIT` where missed)."""
+        """`[N]` int32 object ids of the hits of a `mi.SurfaceInteraction3f` (`NO_HIT` where missed)."""
         import drjit as dr
         import mitsuba as mi
 
         index = np.asarray(dr.reinterpret_array(mi.UInt32, surface_interaction.shape), dtype=np.int64)
-        index = np.where(index < len(self.shape_object_ids), index, 0)
-        return self.shape_object_ids[index]
+        triangle = np.asarray(surface_interaction.prim_index, dtype=np.int64)
+        index = np.where(index < len(self._row_offset), index, 0)
+        first = self._row_offset[index]
+        return self._row_ids[np.where(first > 0, first + triangle, 0)]
 
     def move_vehicles(self, boxes: np.ndarray) -> None:
         """Place every vehicle at `boxes [M, 7]` (`cx, cy, cz, l, w, h, yaw`, rows in `vehicle_ids` order)."""
@@ -84,10 +94,11 @@ class EpisodeScene:
         boxes = np.asarray(boxes, dtype=np.float64)
         if boxes.shape != (len(self.vehicle_ids), 7):
             raise ValueError(f"boxes must be [{len(self.vehicle_ids)}, 7], got {list(boxes.shape)}")
+        if not len(boxes):
+            return
         params = self.scene.mi_scene_params
-        for key, box in zip(self._vertex_keys, boxes, strict=True):
-            vertices, _ = box_mesh(box[:3], box[3:6], float(box[6]))
-            params[key] = mi.Float(vertices.reshape(-1).astype(np.float32))
+        vertices, _ = _merged_boxes(boxes)
+        params[f"{VEHICLES_SHAPE}.vertex_positions"] = mi.Float(vertices.reshape(-1))
         params.update()
         self.scene.scene_geometry_updated()
 
@@ -118,53 +129,66 @@ def build_episode_scene(
         mi.set_variant(RADIO_VARIANT)
     from sionna.rt import load_scene
 
+    vehicle_boxes = np.asarray(vehicle_boxes, dtype=np.float64).reshape(-1, 7)
+    vehicle_ids = np.asarray(vehicle_ids, dtype=np.int32).reshape(-1)
+    if len(vehicle_boxes) != len(vehicle_ids):
+        raise ValueError(
+            f"vehicle_boxes [{len(vehicle_boxes)}, 7] and vehicle_ids [{len(vehicle_ids)}] differ"
+        )
+    faces_per_box = len(BOX_FACES)
     with tempfile.TemporaryDirectory(dir=workdir) as folder:
         shapes: list[tuple[str, str, str]] = []
-        object_ids: list[int] = []
+        triangle_ids: dict[str, np.ndarray] = {}
+
+        def add(name: str, material: str, vertices: np.ndarray, faces: np.ndarray, ids: np.ndarray) -> None:
+            write_ply(os.path.join(folder, name + ".ply"), vertices, faces)
+            shapes.append((name, name + ".ply", material))
+            triangle_ids[name] = np.asarray(ids, dtype=np.int32)
+
         extent = town.ground_extent_m
         ground_v = np.array(
             [[-extent, -extent, 0], [extent, -extent, 0], [extent, extent, 0], [-extent, extent, 0]]
         )
-        write_ply(os.path.join(folder, "ground.ply"), ground_v, np.array([[0, 1, 2], [0, 2, 3]]))
-        shapes.append(("ground", "ground.ply", GROUND_MATERIAL))
-        object_ids.append(-1)
-        for box, sid, material in zip(town.static_boxes, town.static_ids, town.static_materials, strict=True):
-            name = f"static-{int(sid)}"
-            write_ply(os.path.join(folder, name + ".ply"), *box_mesh(box[:3], box[3:6], float(box[6])))
-            shapes.append((name, name + ".ply", material))
-            object_ids.append(int(sid))
-        for box, vid in zip(vehicle_boxes, vehicle_ids, strict=True):
-            name = f"vehicle-{int(vid)}"
-            write_ply(os.path.join(folder, name + ".ply"), *box_mesh(box[:3], box[3:6], float(box[6])))
-            shapes.append((name, name + ".ply", VEHICLE_MATERIAL))
-            object_ids.append(int(vid))
+        add("ground", GROUND_MATERIAL, ground_v, np.array([[0, 1, 2], [0, 2, 3]]), np.full(2, -1))
+        materials = np.asarray(town.static_materials)
+        for material in sorted(set(town.static_materials)):
+            rows = np.flatnonzero(materials == material)
+            add(
+                f"statics-{material}",
+                material,
+                *_merged_boxes(town.static_boxes[rows]),
+                np.repeat(town.static_ids[rows], faces_per_box),
+            )
+        if len(vehicle_boxes):
+            add(
+                VEHICLES_SHAPE,
+                VEHICLE_MATERIAL,
+                *_merged_boxes(vehicle_boxes),
+                np.repeat(vehicle_ids, faces_per_box),
+            )
         xml_path = os.path.join(folder, "scene.xml")
-        materials = {material for _, _, material in shapes}
         with open(xml_path, "w") as handle:
-            handle.write(_xml(materials, shapes))
+            handle.write(_xml({material for _, _, material in shapes}, shapes))
         scene = load_scene(xml_path, merge_shapes=False)
     scene.frequency = float(frequency_hz)
 
-    id_of_name = {name: oid for (name, _, _), oid in zip(shapes, object_ids, strict=True)}
     import drjit as dr
 
     mi_shapes = scene.mi_scene.shapes()
     registry = [int(dr.reinterpret_array(mi.UInt32, mi.ShapePtr(shape))[0]) for shape in mi_shapes]
-    shape_object_ids = np.full(max(registry) + 1, NO_HIT, dtype=np.int32)
+    row_offset = np.zeros(max(registry) + 1, dtype=np.int64)
+    row_ids = [np.array([NO_HIT], dtype=np.int32)]
+    rows = 1
     for index, shape in zip(registry, mi_shapes, strict=True):
-        shape_object_ids[index] = id_of_name[shape.id()]
-    params = scene.mi_scene_params
-    vertex_keys = []
-    for vid in vehicle_ids:
-        key = f"vehicle-{int(vid)}.vertex_positions"
-        if key not in params:
-            raise RuntimeError(
-                f"the radio scene has no parameter {key}: was it loaded with merge_shapes=False?"
-            )
-        vertex_keys.append(key)
-    return EpisodeScene(
-        scene, np.asarray(vehicle_ids, dtype=np.int32), shape_object_ids, id_of_name, vertex_keys
-    )
+        row_offset[index] = rows
+        row_ids.append(triangle_ids[shape.id()])
+        rows += len(row_ids[-1])
+    if len(vehicle_boxes) and f"{VEHICLES_SHAPE}.vertex_positions" not in scene.mi_scene_params:
+        raise RuntimeError(
+            f"the radio scene has no parameter {VEHICLES_SHAPE}.vertex_positions: was it loaded with "
+            "merge_shapes=False?"
+        )
+    return EpisodeScene(scene, vehicle_ids, triangle_ids, row_offset, np.concatenate(row_ids))
 
 
 def segment_obstructions(
