@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .lidar import ShapeIdTable
 from .llvm import ensure_llvm
 from .meshes import BOX_FACES, boxes_array_mesh, write_ply
 from .town import GROUND_MATERIAL, Town
@@ -68,8 +69,7 @@ class EpisodeScene:
     scene: object
     vehicle_ids: np.ndarray
     triangle_ids: dict[str, np.ndarray]
-    _row_offset: np.ndarray  # [R] registry index of a shape -> first row of its triangles in _row_ids
-    _row_ids: np.ndarray  # [1 + sum F] object id per (shape, triangle); row 0 is NO_HIT
+    _id_table: ShapeIdTable
 
     @property
     def mi_scene(self):
@@ -81,11 +81,12 @@ class EpisodeScene:
         import drjit as dr
         import mitsuba as mi
 
-        index = np.asarray(dr.reinterpret_array(mi.UInt32, surface_interaction.shape), dtype=np.int64)
-        triangle = np.asarray(surface_interaction.prim_index, dtype=np.int64)
-        index = np.where(index < len(self._row_offset), index, 0)
-        first = self._row_offset[index]
-        return self._row_ids[np.where(first > 0, first + triangle, 0)]
+        pointers = np.asarray(dr.reinterpret_array(mi.UInt32, surface_interaction.shape), dtype=np.int64)
+        triangles = np.asarray(surface_interaction.prim_index, dtype=np.int64)
+        ids = np.full(len(pointers), NO_HIT, dtype=np.int32)
+        hit = pointers != 0  # the null pointer: a miss
+        ids[hit] = self._id_table.lookup(pointers[hit], triangles[hit])[0]
+        return ids
 
     def move_vehicles(self, boxes: np.ndarray) -> None:
         """Place every vehicle at `boxes [M, 7]` (`cx, cy, cz, l, w, h, yaw`, rows in `vehicle_ids` order)."""
@@ -172,23 +173,12 @@ def build_episode_scene(
         scene = load_scene(xml_path, merge_shapes=False)
     scene.frequency = float(frequency_hz)
 
-    import drjit as dr
-
-    mi_shapes = scene.mi_scene.shapes()
-    registry = [int(dr.reinterpret_array(mi.UInt32, mi.ShapePtr(shape))[0]) for shape in mi_shapes]
-    row_offset = np.zeros(max(registry) + 1, dtype=np.int64)
-    row_ids = [np.array([NO_HIT], dtype=np.int32)]
-    rows = 1
-    for index, shape in zip(registry, mi_shapes, strict=True):
-        row_offset[index] = rows
-        row_ids.append(triangle_ids[shape.id()])
-        rows += len(row_ids[-1])
     if len(vehicle_boxes) and f"{VEHICLES_SHAPE}.vertex_positions" not in scene.mi_scene_params:
         raise RuntimeError(
             f"the radio scene has no parameter {VEHICLES_SHAPE}.vertex_positions: was it loaded with "
             "merge_shapes=False?"
         )
-    return EpisodeScene(scene, vehicle_ids, triangle_ids, row_offset, np.concatenate(row_ids))
+    return EpisodeScene(scene, vehicle_ids, triangle_ids, ShapeIdTable(scene.mi_scene, triangle_ids))
 
 
 def segment_obstructions(
