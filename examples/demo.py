@@ -2,12 +2,15 @@
 
 Simulates the `small` preset with the embedded co-simulator, pre-trains and freezes the BEV encoder, caches its
 features, trains the BEV-injection connector and the ego-only (Img+LiDAR) baseline on the frozen
-SmolLM2-135M-Instruct, trains the non-LLM heads, evaluates everything on the held-out test episodes and prints
+SmolLM2-135M-Instruct, evaluates both on the held-out test episodes (Fig. 3's helper sweep included) and prints
 the comparison table. Every stage caches its output under `--out`, so an interrupted demo resumes.
 
     python examples/demo.py [--out outputs/demo] [--systems ...]
 
-The full set of experiments (every ablation, the helper sweep and the weather shift) is
+The non-LLM heads (about 4.5 min more on two cores) are
+`--systems bev_injection,ego_llm_img_lidar,lstm,gru,transformer`, or a later
+`bev-connector experiments --preset small --out outputs/demo --systems lstm,gru,transformer`. The full set of
+experiments (every ablation, the helper sweep and the weather shift) is
 `bev-connector experiments --preset small --out DIR`; a rerun into the demo's folder adds the missing systems.
 """
 
@@ -20,12 +23,17 @@ from pathlib import Path
 
 from bev_connector.cli import main as cli_main
 
-DEMO_SYSTEMS = "bev_injection,ego_llm_img_lidar,lstm,gru,transformer"
+# the comparison the demo tells: BEV injection against the ego-only LLM on the same frozen backbone
+DEMO_SYSTEMS = "bev_injection,ego_llm_img_lidar"
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", default="outputs/demo", help="output folder; a rerun resumes (default: %(default)s)")
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--out", default="outputs/demo", help="output folder; a rerun resumes (default: %(default)s)"
+    )
     parser.add_argument("--systems", default=DEMO_SYSTEMS, help="systems to run (default: %(default)s)")
     args = parser.parse_args(argv)
 
