@@ -19,6 +19,7 @@ from huggingface_hub import EvalResult, HfApi, ModelCard, ModelCardData
 from .backbone_loading import EMBEDDED_SMOLLM2, SMOLLM2_HUB_ID, TINY_PREFIX
 from .configuration_bev_connector import BevConnectorConfig
 from .hub_cards import MODEL_CARD_TEMPLATE, read_card_template
+from .redaction import redact_text
 
 LIBRARY_NAME = "bev-connector"
 DEFAULT_TAGS = ("bev-connector", "v2i", "v2x", "bird's-eye-view", "mmwave", "link-prediction", "multimodal")
@@ -169,7 +170,8 @@ def write_model_card(folder: str | os.PathLike[str], config: BevConnectorConfig,
     card_kwargs.setdefault("repo_id_or_path", str(folder))
     card = render_model_card(config, **card_kwargs)
     path = Path(folder) / "README.md"
-    card.save(path)
+    # the card is pushed to the Hub: no token may reach it, whichever argument carried one
+    path.write_text(redact_text(str(card)), encoding="utf-8")
     return path
 
 

@@ -13,7 +13,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import shlex
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,6 +29,7 @@ from .data.dataset import TASKS, BevInstructionDataset, connector_fields_from_ca
 from .heap import keep_freed_memory
 from .hub import push_connector_to_hub, write_model_card
 from .recipe_args import DataArguments, ModelArguments, parse_recipe_args
+from .redaction import command_line
 from .training import ConnectorTrainer, build_compute_metrics, find_connector
 
 RESULTS_FILE = "all_results.json"
@@ -353,7 +353,7 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of `recipes/train.py`: parse `--config` + flags, train, print the final metrics as JSON."""
     keep_freed_memory()
     argv = list(sys.argv[1:] if argv is None else argv)
-    command = " ".join(["python recipes/train.py", *map(shlex.quote, argv)])
+    command = command_line("python recipes/train.py", argv)  # secrets redacted: it is quoted in the card
     result = run_training(*parse_recipe_args(argv), command=command)
     if int(os.environ.get("RANK", "0")) == 0:  # one summary, not one per process
         print(json.dumps({"output_dir": result.output_dir, "metrics": result.metrics}, indent=2))

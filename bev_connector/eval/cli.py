@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import shlex
 from typing import Any
 
 import yaml
+
+from ..redaction import command_line
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -91,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
     preset = preset_from_args(args)
     # the arguments `bev_connector.cli.main` was given: `examples/demo.py` calls it with its own
     argv = getattr(args, "argv", None)
-    command = "bev-connector " + " ".join(map(shlex.quote, argv)) if argv else None
+    command = command_line("bev-connector", argv) if argv else None
     systems = [name.strip() for name in args.systems.split(",") if name.strip()] if args.systems else None
     results = run_experiments(
         preset, args.out, args.dataset, progress=not args.no_progress, command=command, systems=systems

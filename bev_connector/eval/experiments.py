@@ -25,7 +25,6 @@ from __future__ import annotations
 import json
 import math
 import platform
-import shlex
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -35,6 +34,7 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
+from ..redaction import command_line
 from .experiment_plan import HEAD_KINDS, ExperimentPreset, RunSpec, get_preset, plan_runs
 from .metrics import (
     TASKS,
@@ -200,9 +200,7 @@ class ExperimentRunner:
                 k: info.get(k) for k in ("encoder", "modality", "rows", "shape")
             }
             if _same_path(info.get("encoder"), encoder_dir):
-                self.commands["pretrain_encoder"][modality] = "python recipes/pretrain_encoder.py " + " ".join(
-                    map(shlex.quote, argv)
-                )
+                self.commands["pretrain_encoder"][modality] = command_line("python recipes/pretrain_encoder.py", argv)
                 self.commands["encode"][modality] = (
                     f"bev-connector encode {self.dataset_dir} --encoder {encoder_dir} --name {name} "
                     f"--modality {modality}"
@@ -267,7 +265,7 @@ class ExperimentRunner:
         self.commands.setdefault("train", {})
         for run in tqdm(self.runs, desc="train connectors", disable=not self.progress):
             argv = self.recipe_argv(run, caches[run.cache])
-            self.commands["train"][run.name] = "python recipes/train.py " + " ".join(map(shlex.quote, argv))
+            self.commands["train"][run.name] = command_line("python recipes/train.py", argv)
             connector_dir = self.run_dir(run) / "connector"
             if (connector_dir / TRAIN_RESULTS).is_file():
                 self.log(f"runs: {run.name} already trained")
