@@ -31,7 +31,7 @@ test: $(STAMP)
 	$(BIN)/python -m pytest tests
 
 lint: $(STAMP)
-	$(BIN)/ruff check bev_connector recipes examples tests benchmarks
+	$(BIN)/ruff check bev_connector hub_cards recipes examples tests benchmarks
 
 clean-venv:
 	rm -rf $(VENV)

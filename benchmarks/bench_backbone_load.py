@@ -24,8 +24,8 @@ import time  # noqa: E402
 import torch  # noqa: E402
 from transformers.utils import logging as hf_logging  # noqa: E402
 
-from bev_connector.backbone_loading import load_backbone  # noqa: E402
-from bev_connector.dense_copy import CACHE_VARIABLE  # noqa: E402
+from bev_connector.backbones.dense_cache import CACHE_VARIABLE  # noqa: E402
+from bev_connector.backbones.loading import load_backbone  # noqa: E402
 
 
 def timed_load(dtype: str, cache: str) -> tuple[float, torch.nn.Module]:

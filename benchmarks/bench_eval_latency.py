@@ -29,12 +29,12 @@ def main() -> int:
 
     import torch
 
-    from bev_connector.backbone_loading import load_backbone
-    from bev_connector.data.templates import instruction_for
+    from bev_connector.backbones.loading import load_backbone
     from bev_connector.eval.predict import predict
     from bev_connector.eval.scoring import decode_by_likelihood
     from bev_connector.injection import attach
     from bev_connector.prompting import encode_examples
+    from bev_connector.tasks import instruction_for
 
     torch.manual_seed(0)
     start = time.perf_counter()

@@ -19,7 +19,7 @@ import time
 import torch
 from torch.nn import functional as F
 
-from bev_connector.backbone_loading import has_native_bfloat16
+from bev_connector.backbones.loading import has_native_bfloat16
 from bev_connector.eval.baselines import SEQUENCE_HEAD_KINDS, SequenceHead, SequenceHeadConfig
 
 

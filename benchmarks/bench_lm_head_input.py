@@ -24,8 +24,8 @@ os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 
 import torch  # noqa: E402
 
-from bev_connector.backbone_loading import load_backbone  # noqa: E402
-from bev_connector.backbones import make_lm_head_input_contiguous  # noqa: E402
+from bev_connector.backbones.introspection import make_lm_head_input_contiguous  # noqa: E402
+from bev_connector.backbones.loading import load_backbone  # noqa: E402
 
 
 def median_seconds(fn, steps: int) -> float:

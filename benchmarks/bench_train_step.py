@@ -32,11 +32,11 @@ os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 import torch  # noqa: E402
 
 from bev_connector import attach  # noqa: E402
-from bev_connector.backbone_loading import load_backbone  # noqa: E402
+from bev_connector.backbones.loading import load_backbone  # noqa: E402
 from bev_connector.data.collator import METADATA_KEYS, BevDataCollator  # noqa: E402
-from bev_connector.data.templates import answer_for, instruction_for  # noqa: E402
 from bev_connector.injection import logits_span  # noqa: E402
-from bev_connector.prompting import IGNORE_INDEX, encode_examples  # noqa: E402
+from bev_connector.prompting import encode_examples  # noqa: E402
+from bev_connector.tasks import IGNORE_INDEX, answer_for, instruction_for  # noqa: E402
 
 # the demo's connector: the SmolLM2 recipe's sizes and link segment, the small preset's max-pooled helpers
 CONNECTOR = dict(num_frames=3, num_query_tokens=8, ego_token_grid=2, qformer_hidden_size=128,

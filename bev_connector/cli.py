@@ -13,7 +13,7 @@ import importlib
 import sys
 from collections.abc import Sequence
 
-from .heap import keep_freed_memory
+from .malloc_tuning import keep_freed_memory
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -26,7 +26,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "bev_connector.encoder.cli",
         "run the frozen BEV encoder over a dataset and cache its features",
     ),
-    "experiments": ("bev_connector.eval.cli", "reproduce the paper's tables and figures on a preset"),
+    "train": (
+        "bev_connector.training.cli",
+        "train a connector on a frozen backbone (the recipe of recipes/train.py)",
+    ),
+    "experiments": ("bev_connector.experiments.cli", "reproduce the paper's tables and figures on a preset"),
     "ask": ("bev_connector.eval.ask_cli", "answer one instruction for one sample with a trained connector"),
 }
 
@@ -52,6 +56,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     keep_freed_memory()
     argv = list(sys.argv[1:] if argv is None else argv)
     command = _command_name(argv)
+    if command in COMMANDS and argv and argv[0] == command:
+        module = importlib.import_module(COMMANDS[command][0])
+        # its own parser reads everything after the name, --help too
+        if getattr(module, "PASS_THROUGH", False):
+            return int(module.run(argparse.Namespace(command=command, recipe_args=argv[1:], argv=argv)) or 0)
     parser = build_parser(command if command in COMMANDS else None)
     args = parser.parse_args(argv)
     if args.command is None:

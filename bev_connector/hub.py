@@ -2,7 +2,7 @@
 
 A connector checkpoint is a `save_pretrained` folder (connector weights + config naming the backbone) plus a
 `README.md` model card rendered with `huggingface_hub.ModelCard` from the template shipped in the package,
-`bev_connector/hub_cards/model_card.md`. The backbone's weights never go into it. Loading goes through
+`hub_cards/model_card.md`. The backbone's weights never go into it. Loading goes through
 `BevInjectedModel.from_pretrained(path_or_hub_id, backbone)`, which treats a Hub id and a local folder alike.
 """
 
@@ -16,17 +16,17 @@ from typing import Any
 
 from huggingface_hub import EvalResult, HfApi, ModelCard, ModelCardData
 
-from .backbone_loading import EMBEDDED_SMOLLM2, SMOLLM2_HUB_ID, TINY_PREFIX
+from .backbones.loading import EMBEDDED_SMOLLM2, SMOLLM2_HUB_ID, TINY_PREFIX
 from .configuration_bev_connector import BevConnectorConfig
 from .hub_cards import MODEL_CARD_TEMPLATE, read_card_template
 from .redaction import redact_text
+from .tasks import TASK_NAMES
 
 LIBRARY_NAME = "bev-connector"
 DEFAULT_TAGS = ("bev-connector", "v2i", "v2x", "bird's-eye-view", "mmwave", "link-prediction", "multimodal")
 # What a connector repository holds: weights, config(s), card. Nothing of the backbone, no trainer state.
 CONNECTOR_FILE_PATTERNS = ("README.md", "config.json", "*.safetensors", "*.safetensors.index.json")
 TRAINER_FILES = ("trainer_state.json", "training_args.bin", "optimizer.pt", "scheduler.pt", "rng_state.pth")
-TASK_NAMES = {"los": "LoS/NLoS", "availability": "link availability", "blockage": "blockage risk"}
 
 
 def base_model_hub_id(backbone_name_or_path: str | None) -> str | None:
@@ -101,7 +101,7 @@ def render_model_card(
     tags: Sequence[str] = (),
     license: str = "apache-2.0",
 ) -> ModelCard:
-    """Render the connector's model card from the packaged template `bev_connector/hub_cards/model_card.md`.
+    """Render the connector's model card from the packaged template `hub_cards/model_card.md`.
 
     Args:
         config: the trained connector's config; `config.backbone_name_or_path` names the base model.

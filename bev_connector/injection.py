@@ -29,11 +29,12 @@ from transformers import PreTrainedModel, PreTrainedTokenizerBase
 from transformers.modeling_layers import GradientCheckpointingLayer
 from transformers.modeling_outputs import CausalLMOutputWithPast
 
-from . import backbones
+from .backbones import introspection as backbones
 from .configuration_bev_connector import BevConnectorConfig
 from .modeling_bev_connector import BevConnectorOutput, BevInjectionConnector
 from .prompting import PLACEHOLDER_TOKEN, add_placeholder_token
-from .sequence_assembly import IGNORE_INDEX, AssembledInputs, assemble_inputs, select_instruction
+from .sequence_assembly import AssembledInputs, assemble_inputs, select_instruction
+from .tasks import IGNORE_INDEX
 
 ADAPTER_SUBFOLDER = "adapter"  # where a LoRA adapter of the backbone is saved, beside the connector
 # What a saved connector folder holds (the files fetched for a Hub id): never a backbone weight.

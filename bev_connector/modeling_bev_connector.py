@@ -1,4 +1,4 @@
-"""The BEV-injection connector: the only trained part of a BEV-injected LLM (the paper's §III, DESIGN.md §1).
+"""The BEV-injection connector: the only trained part of a BEV-injected LLM (the paper's §III; docs/connector.md).
 
 Pipeline for a batch `bev [B, A, T, C, H, W]` (agent 0 is the ego), `poses [B, A, T, 6]`, `agent_mask [B, A]`:
 

@@ -22,9 +22,10 @@ from collections.abc import Sequence
 import torch
 from transformers import AddedToken, BatchEncoding, PreTrainedTokenizerBase
 
+from .tasks import IGNORE_INDEX
+
 PLACEHOLDER_TOKEN = "<bev>"
 LAYOUTS = ("placeholder", "prefix")
-IGNORE_INDEX = -100  # label value the loss skips
 # What follows the injected tokens in the prefix layout, before the answer.
 PREFIX_ANSWER_PROMPT = "\nAnswer:\n"
 # Used when the tokenizer has no chat template (e.g. GPT-2).

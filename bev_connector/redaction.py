@@ -23,7 +23,9 @@ REDACTED = "<redacted>"
 
 _SECRET_WORDS = frozenset({"secret", "secrets", "password", "passwd", "passphrase", "credential", "credentials",
                            "apikey", "authorization"})  # fmt: skip
-_KEY_WORDS = frozenset({"token", "key"})  # secret as a name's last word, unless a qualifier below says otherwise
+_KEY_WORDS = frozenset(
+    {"token", "key"}
+)  # secret as a name's last word, unless a qualifier below says otherwise
 # Qualifiers that make "<qualifier>_token" / "<qualifier>_key" a text token or a mapping key, not a secret.
 _BENIGN_QUALIFIERS = frozenset({
     "placeholder", "readout", "link", "pad", "bos", "eos", "unk", "sep", "cls", "mask", "special", "image",
@@ -31,7 +33,9 @@ _BENIGN_QUALIFIERS = frozenset({
     "sample", "split", "cache", "start", "end", "answer", "query", "instruction", "bev", "ego",
 })  # fmt: skip
 _HF_TOKEN_SHAPE = re.compile(r"hf_[A-Za-z0-9]{30,}")
-_MIN_SECRET_LENGTH = 6  # shorter environment values ("1", "true") are flags, and replacing them would garble text
+_MIN_SECRET_LENGTH = (
+    6  # shorter environment values ("1", "true") are flags, and replacing them would garble text
+)
 
 
 def is_secret_name(name: str) -> bool:

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-IGNORE_INDEX = -100
+from .tasks import IGNORE_INDEX
 
 
 @dataclass

@@ -1,7 +1,7 @@
 """Reproduce the paper's experiments (Table I, Table II, Fig. 3, Fig. 4) at one preset.
 
-    python examples/reproduce_paper.py --preset small --out results/small
-    python examples/reproduce_paper.py --preset paper --out results/paper --backbone meta-llama/Llama-3.2-11B-Vision
+    python examples/reproduce_paper.py --preset small --out outputs/small
+    python examples/reproduce_paper.py --preset paper --out outputs/paper --backbone meta-llama/Llama-3.2-11B-Vision
 
 The same as `bev-connector experiments ...`: simulate, pre-train and cache the frozen encoders, train every
 connector with the training recipe, train the non-LLM heads, evaluate on the held-out test episodes and write
@@ -20,7 +20,7 @@ os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 
 def main(argv: list[str] | None = None) -> int:
     from bev_connector.eval import cli
-    from bev_connector.heap import keep_freed_memory
+    from bev_connector.malloc_tuning import keep_freed_memory
 
     keep_freed_memory()
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])

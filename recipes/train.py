@@ -5,7 +5,7 @@
         --config recipes/configs/llama32-11b-vision.yaml --dataset_dir data/paper
 
 Every field of the YAML file can be overridden by a flag of the same name (e.g. `--output_dir`, `--max_steps`);
-`python recipes/train.py --help` lists them all. See `bev_connector.training_recipe` for the steps.
+`python recipes/train.py --help` lists them all. See `bev_connector.training.recipe` for the steps.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import sys
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 
-from bev_connector.training_recipe import main  # noqa: E402
+from bev_connector.training.recipe import main  # noqa: E402
 
 if __name__ == "__main__":
     sys.exit(main())

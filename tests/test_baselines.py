@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from bev_connector.backbone_loading import has_native_bfloat16
+from bev_connector.backbones.loading import has_native_bfloat16
 from bev_connector.configuration_bev_connector import BevConnectorConfig
 from bev_connector.eval.baselines import (
     EGO_LLM_BASELINES,

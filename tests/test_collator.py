@@ -5,7 +5,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from bev_connector.data.collator import IGNORE_INDEX, BevDataCollator
+from bev_connector.data.collator import BevDataCollator
+from bev_connector.tasks import IGNORE_INDEX
 
 A, T, C, H, W = 3, 2, 4, 8, 8
 

@@ -16,10 +16,10 @@ import shlex
 import pytest
 
 from bev_connector.data.dataset import load_samples
-from bev_connector.eval.experiment_plan import get_preset, plan_runs
-from bev_connector.eval.experiments import RESULTS_FILE, run_experiments
-from bev_connector.eval.paper_numbers import TABLE1_SYSTEMS, TABLE2_SYSTEMS
-from bev_connector.recipe_args import parse_recipe_args
+from bev_connector.experiments.paper_numbers import TABLE1_SYSTEMS, TABLE2_SYSTEMS
+from bev_connector.experiments.plan import get_preset, plan_runs
+from bev_connector.experiments.runner import RESULTS_FILE, run_experiments
+from bev_connector.training.arguments import parse_recipe_args
 
 
 @pytest.fixture(scope="module")
@@ -201,8 +201,8 @@ def test_ask_answers_one_test_sample_like_the_evaluation(experiment, capsys):
 def test_training_fields_from_the_command_line_reach_every_run(tmp_path):
     import argparse
 
-    from bev_connector.eval.cli import configure, preset_from_args
-    from bev_connector.eval.experiments import ExperimentRunner
+    from bev_connector.experiments.cli import configure, preset_from_args
+    from bev_connector.experiments.runner import ExperimentRunner
 
     parser = argparse.ArgumentParser()
     configure(parser)

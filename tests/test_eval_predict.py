@@ -5,12 +5,12 @@ from __future__ import annotations
 import pytest
 import torch
 
-from bev_connector.data.templates import parse_answer
+from bev_connector.backbones.tiny_models import build_tiny_backbone
 from bev_connector.eval.predict import Prediction, _query_item, predict
 from bev_connector.eval.scoring import generate_texts
 from bev_connector.injection import attach
 from bev_connector.prompting import encode_examples
-from bev_connector.tiny_models import build_tiny_backbone
+from bev_connector.tasks import parse_answer
 
 CONNECTOR = dict(
     bev_channels=8, bev_height=16, bev_width=16, bev_range_m=16.0, num_frames=2, max_agents=3,

@@ -5,9 +5,9 @@ from __future__ import annotations
 import pytest
 
 from bev_connector.configuration_bev_connector import BevConnectorConfig
-from bev_connector.eval.experiment_plan import PRESETS, get_preset, plan_runs
 from bev_connector.eval.metrics import EvalRecord, evaluate_records
-from bev_connector.eval.report import (
+from bev_connector.experiments.plan import PRESETS, get_preset, plan_runs
+from bev_connector.experiments.report import (
     cell,
     format_auc_table,
     format_report,
@@ -124,7 +124,7 @@ def test_every_planned_run_is_a_valid_connector_config():
 
 
 def test_runner_restricted_to_some_systems_builds_only_their_encoders(tmp_path):
-    from bev_connector.eval.experiments import ExperimentRunner
+    from bev_connector.experiments.runner import ExperimentRunner
 
     runner = ExperimentRunner(
         "small", tmp_path, systems=["bev_injection", "ego_llm_lidar", "gru"], progress=False

@@ -6,7 +6,8 @@ import pytest
 import torch
 from injection_helpers import lm_head_input_and_output
 
-from bev_connector.backbones import vocabulary_projection_in_float32
+from bev_connector.backbones.introspection import vocabulary_projection_in_float32
+from bev_connector.backbones.tiny_models import build_tiny_backbone
 from bev_connector.eval.scoring import (
     build_batch,
     candidate_token_ids,
@@ -17,7 +18,6 @@ from bev_connector.eval.scoring import (
 )
 from bev_connector.injection import attach
 from bev_connector.prompting import encode_examples
-from bev_connector.tiny_models import build_tiny_backbone
 
 CONNECTOR = dict(
     bev_channels=8, bev_height=16, bev_width=16, bev_range_m=16.0, num_frames=2, max_agents=3,

@@ -13,7 +13,7 @@ from injection_helpers import (
 )
 
 from bev_connector import BevInjectedModel, attach, encode_examples, format_prompt
-from bev_connector.tiny_models import build_tiny_backbone
+from bev_connector.backbones.tiny_models import build_tiny_backbone
 
 FAMILIES = ("llama", "mllama", "gpt2", "qwen2", "llava")
 LAYOUTS = ("placeholder", "prefix")

@@ -12,7 +12,7 @@ from safetensors import safe_open
 from transformers import AutoModel
 
 from bev_connector import BevInjectedModel, BevInjectionConnector, attach, encode_examples
-from bev_connector.tiny_models import build_tiny_backbone
+from bev_connector.backbones.tiny_models import build_tiny_backbone
 
 
 def trained_model(family: str):

@@ -7,7 +7,7 @@ import torch
 from injection_helpers import checksum
 from transformers import AutoModelForCausalLM, AutoModelForImageTextToText, AutoTokenizer
 
-from bev_connector.tiny_models import TINY_FAMILIES, build_tiny_backbone, build_tiny_tokenizer
+from bev_connector.backbones.tiny_models import TINY_FAMILIES, build_tiny_backbone, build_tiny_tokenizer
 
 AUTO_CLASS = {
     "llama": AutoModelForCausalLM,

@@ -14,7 +14,7 @@ from injection_helpers import (
 from transformers import Trainer, TrainingArguments
 
 from bev_connector import attach, encode_examples
-from bev_connector.tiny_models import build_tiny_backbone
+from bev_connector.backbones.tiny_models import build_tiny_backbone
 
 
 def test_trainer_with_activation_checkpointing_trains_the_connector_only(tmp_path):
@@ -48,7 +48,7 @@ def test_trainer_with_activation_checkpointing_trains_the_connector_only(tmp_pat
 
 
 def test_connector_trainer_scores_validation_verdicts_with_float32_logits(tmp_path):
-    from bev_connector.training import ConnectorTrainer, first_token_class_scores
+    from bev_connector.training.trainer import ConnectorTrainer, first_token_class_scores
 
     backbone, tokenizer = build_tiny_backbone("llama", seed=0)
     torch.manual_seed(0)

@@ -11,7 +11,7 @@ from peft import LoraConfig, PeftModel, get_peft_model
 from safetensors import safe_open
 
 from bev_connector import BevInjectedModel, attach, encode_examples
-from bev_connector.tiny_models import build_tiny_backbone
+from bev_connector.backbones.tiny_models import build_tiny_backbone
 
 
 def lora_config() -> LoraConfig:

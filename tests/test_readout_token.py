@@ -10,17 +10,18 @@ import torch
 from huggingface_hub import ModelCard
 from safetensors.torch import load_file
 from smoke_dataset import CACHE_NAME
-from test_alignment import TINY, _args, _load_example, _Relabelled, smoke  # noqa: F401  (smoke: a fixture)
 from test_connector import B, build, make_inputs, relative_change, run, tiny_config
 from test_link_geometry import _rsu
+from test_probe_training import TINY, _args, _load_example, _Relabelled, smoke  # noqa: F401  (smoke: a fixture)
 from torch import nn
 
 from bev_connector import BevConnectorConfig
-from bev_connector.alignment import LabelProbe, align_connector
 from bev_connector.data.collator import METADATA_KEYS, BevDataCollator
-from bev_connector.data.dataset import TASKS, open_feature_cache
+from bev_connector.data.dataset import open_feature_cache
 from bev_connector.modeling_bev_connector import component_parameter_counts
-from bev_connector.training_recipe import build_datasets, build_model, prepare_run, run_training
+from bev_connector.tasks import TASKS
+from bev_connector.training.probe_training import LabelProbe, align_connector
+from bev_connector.training.recipe import build_datasets, build_model, prepare_run, run_training
 
 
 def test_the_readout_token_embeds_the_connectors_own_logits_after_the_other_tokens():

@@ -16,7 +16,7 @@ from bev_connector.redaction import (
     redact_mapping,
     redact_text,
 )
-from bev_connector.training_recipe import main
+from bev_connector.training.recipe import main
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = str(ROOT / "recipes" / "configs" / "tiny.yaml")
@@ -52,7 +52,9 @@ def test_argv_and_mappings_are_redacted_and_the_rest_is_kept():
     assert redact_mapping({"hub_token": None}) == {"hub_token": None}  # an unset secret stays visibly unset
     text = f"push with {ENV_TOKEN} now"
     assert redact_text(text, {"HF_TOKEN": ENV_TOKEN}) == f"push with {REDACTED} now"
-    assert redact_text("OMP_NUM_THREADS=1", {"HF_TOKEN": "1"}) == "OMP_NUM_THREADS=1"  # too short to be a secret
+    assert (
+        redact_text("OMP_NUM_THREADS=1", {"HF_TOKEN": "1"}) == "OMP_NUM_THREADS=1"
+    )  # too short to be a secret
 
 
 def test_a_token_given_to_the_recipe_reaches_no_written_file(tmp_path, monkeypatch, capfd):
@@ -72,5 +74,7 @@ def test_a_token_given_to_the_recipe_reaches_no_written_file(tmp_path, monkeypat
             assert secret.encode() not in path.read_bytes(), (secret, path)
         assert secret not in printed.out and secret not in printed.err
     card = (out / "README.md").read_text()
-    assert f"--hub_token '{REDACTED}'" in card or f"--hub_token {REDACTED}" in card  # the reproduce line names it
+    assert (
+        f"--hub_token '{REDACTED}'" in card or f"--hub_token {REDACTED}" in card
+    )  # the reproduce line names it
     assert "--max_steps 3" in card

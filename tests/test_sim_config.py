@@ -10,14 +10,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bev_connector.data.templates import (
-    CANDIDATE_ANSWERS,
-    TASKS,
-    answer_for,
-    instruction_for,
-    num_templates,
-    parse_answer,
-)
 from bev_connector.sim.cli import configure, run
 from bev_connector.sim.config import PRESETS, preset_config
 from bev_connector.sim.labels import compute_labels
@@ -27,6 +19,14 @@ from bev_connector.sim.runner import check_output_folder, generate, parse_shard,
 from bev_connector.sim.town import TownConfig, build_town
 from bev_connector.sim.traffic import TrafficConfig, simulate_traffic
 from bev_connector.sim.writer import assign_splits
+from bev_connector.tasks import (
+    CANDIDATE_ANSWERS,
+    TASKS,
+    answer_for,
+    instruction_for,
+    num_templates,
+    parse_answer,
+)
 
 
 def _cli(*argv: str) -> int:

@@ -9,9 +9,9 @@ import pytest
 from datasets import load_from_disk
 from sim_test_configs import segment_hits_box, smoke_test_config
 
-from bev_connector.data.templates import parse_answer
 from bev_connector.sim.radio import free_space_power_dbm
 from bev_connector.sim.runner import generate
+from bev_connector.tasks import parse_answer
 
 
 @pytest.fixture(scope="module")
@@ -58,7 +58,9 @@ def test_output_loads_with_declared_layout(smoke):
 
 def test_lidar_points_lie_on_the_box_of_their_object_id(smoke):
     """Merged meshes map each triangle to its box: a point's id must name the box (or ground) it lies on."""
-    from bev_connector.sim.episode import pose_matrix
+    import torch
+
+    from bev_connector.geometry import pose_to_matrix
 
     config, out, _ = smoke
     frames = load_from_disk(str(out / "frames"))
@@ -71,7 +73,8 @@ def test_lidar_points_lie_on_the_box_of_their_object_id(smoke):
         frame = frames[row["frame_index"]]
         vehicles = dict(zip(frame["vehicle_ids"], np.asarray(frame["vehicle_boxes"]), strict=True))
         points = np.asarray(row["lidar_points"], dtype=np.float64)[:, :3]
-        world = points @ pose_matrix(row["pose_true"])[:3, :3].T + pose_matrix(row["pose_true"])[:3, 3]
+        T_world_agent = pose_to_matrix(torch.tensor(row["pose_true"], dtype=torch.float64)).numpy()
+        world = points @ T_world_agent[:3, :3].T + T_world_agent[:3, 3]
         for xyz, object_id in zip(world, row["lidar_object_ids"], strict=True):
             if object_id == -1:
                 assert abs(xyz[2]) < tolerance

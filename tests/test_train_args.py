@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from bev_connector.recipe_args import parse_recipe_args
+from bev_connector.training.arguments import parse_recipe_args
 
 CONFIGS = Path(__file__).resolve().parents[1] / "recipes" / "configs"
 

@@ -15,14 +15,14 @@ from injection_helpers import (
 from transformers.testing_utils import CaptureLogger
 
 from bev_connector import attach, encode_examples
-from bev_connector.backbone_loading import (
+from bev_connector.backbones.dense_cache import CACHE_VARIABLE, dense_copy, dense_copy_root, load_dense_copy
+from bev_connector.backbones.loading import (
     SMOLLM2_GGUF_FILE,
     has_native_bfloat16,
     load_backbone,
     resolve_dtype,
     smollm2_folder,
 )
-from bev_connector.dense_copy import CACHE_VARIABLE, dense_copy, dense_copy_root, load_dense_copy
 
 
 def test_tiny_names_build_seeded_models_of_the_asked_size():

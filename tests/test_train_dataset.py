@@ -11,7 +11,7 @@ import torch
 from smoke_dataset import CACHE_NAME, smoke_dataset
 
 from bev_connector import BevConnectorConfig
-from bev_connector.backbone_loading import load_backbone
+from bev_connector.backbones.loading import load_backbone
 from bev_connector.data.dataset import (
     TASKS,
     BevInstructionDataset,
@@ -20,10 +20,10 @@ from bev_connector.data.dataset import (
     load_samples,
     open_feature_cache,
 )
-from bev_connector.data.templates import answer_for
 from bev_connector.prompting import PLACEHOLDER_TOKEN, add_placeholder_token
-from bev_connector.recipe_args import parse_recipe_args
-from bev_connector.training_recipe import build_datasets
+from bev_connector.tasks import answer_for
+from bev_connector.training.arguments import parse_recipe_args
+from bev_connector.training.recipe import build_datasets
 
 TINY = str(Path(__file__).resolve().parents[1] / "recipes" / "configs" / "tiny.yaml")
 

@@ -16,7 +16,7 @@ import pytest
 from accelerate.utils import DistributedType
 from smoke_dataset import CACHE_NAME, smoke_dataset
 
-from bev_connector.training import _refuse_silent_fsdp_fallback
+from bev_connector.training.trainer import _refuse_silent_fsdp_fallback
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = str(ROOT / "recipes" / "configs" / "tiny.yaml")

@@ -9,7 +9,7 @@ import torch
 from huggingface_hub import ModelCard
 
 from bev_connector import BevConnectorConfig, BevInjectedModel, attach
-from bev_connector.backbone_loading import SMOLLM2_HUB_ID, load_backbone
+from bev_connector.backbones.loading import SMOLLM2_HUB_ID, load_backbone
 from bev_connector.hub import connector_upload_files, render_model_card, write_model_card
 
 TINY_CONNECTOR = dict(

@@ -9,7 +9,11 @@ import pytest
 import torch
 from transformers import EvalPrediction
 
-from bev_connector.training import build_compute_metrics, first_token_class_scores, verdict_weighted_loss
+from bev_connector.training.trainer import (
+    build_compute_metrics,
+    first_token_class_scores,
+    verdict_weighted_loss,
+)
 
 M = -100
 
@@ -73,7 +77,7 @@ def test_verdict_weighted_loss_at_weight_one_is_the_models_own_loss():
     from injection_helpers import ANSWERS, INSTRUCTIONS, TINY_CONNECTOR, bev_batch
 
     from bev_connector import attach, encode_examples
-    from bev_connector.tiny_models import build_tiny_backbone
+    from bev_connector.backbones.tiny_models import build_tiny_backbone
 
     backbone, tokenizer = build_tiny_backbone("llama")
     torch.manual_seed(0)

@@ -19,11 +19,11 @@ from safetensors.torch import load_file
 from smoke_dataset import CACHE_NAME, smoke_dataset
 
 from bev_connector import attach
-from bev_connector.backbone_loading import load_backbone
+from bev_connector.backbones.loading import load_backbone
 from bev_connector.data.dataset import load_samples
-from bev_connector.recipe_args import parse_recipe_args
-from bev_connector.training import PROBE_STATE_FILE, load_connector_weights
-from bev_connector.training_recipe import run_training
+from bev_connector.training.arguments import parse_recipe_args
+from bev_connector.training.recipe import run_training
+from bev_connector.training.trainer import PROBE_STATE_FILE, load_connector_weights
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = str(ROOT / "recipes" / "configs" / "tiny.yaml")
@@ -235,3 +235,22 @@ def test_the_training_prompt_is_saved_and_evaluation_uses_it(smoke, tmp_path):
     default = BevInstructionDataset(smoke, "train", tokenizer, config, cache=CACHE_NAME)
     other = BevInstructionDataset(smoke, "train", tokenizer, config, cache=CACHE_NAME, system_prompt="Hi.")
     assert default.input_ids == trained_on.input_ids != other.input_ids
+
+
+def test_the_train_subcommand_runs_the_same_recipe(trained, smoke, tmp_path, capsys):
+    """`bev-connector train` takes the recipe's flags (here a packaged config by name) and trains the same model."""
+    from bev_connector.cli import main
+
+    out = tmp_path / "cli_run"
+    argv = ["train", "--config", "tiny", "--dataset_dir", str(smoke), "--cache_name", CACHE_NAME, "--eval_split",
+            "train", "--output_dir", str(out), "--max_steps", "9"]  # fmt: skip
+    assert main(argv) == 0
+    assert f'"output_dir": {json.dumps(str(out))}' in capsys.readouterr().out  # the recipe's closing summary
+    ours = load_file(out / "model.safetensors")
+    reference = load_file(Path(trained.output_dir) / "model.safetensors")
+    assert set(ours) == set(reference)
+    assert all(torch.equal(ours[k], reference[k]) for k in ours)
+    assert "bev-connector train --config tiny" in (out / "README.md").read_text()  # the card's reproduce line
+    with pytest.raises(SystemExit) as stop:
+        main(["train", "--help"])
+    assert stop.value.code == 0 and "--alignment_steps" in capsys.readouterr().out  # the recipe's own help

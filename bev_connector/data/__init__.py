@@ -1,1 +1,1 @@
-"""Dataset loading, task templates and batch collation."""
+"""Dataset loading and batch collation (the task templates live in `bev_connector.tasks`)."""

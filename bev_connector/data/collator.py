@@ -8,7 +8,8 @@ from typing import Any
 
 import torch
 
-IGNORE_INDEX = -100  # label of positions the loss skips (prompt and padding)
+from ..tasks import IGNORE_INDEX
+
 # Returned with `keep_metadata=True` for metrics; `ConnectorTrainer` strips them before the model's forward.
 METADATA_KEYS = ("task_index", "class_label", "sample_id", "task", "weather")
 

@@ -22,9 +22,9 @@ from torch.utils.data import Dataset
 from ..configuration_bev_connector import BevConnectorConfig
 from ..encoder.cache import BevFeatureCache
 from ..encoder.window import gather_window
-from ..prompting import IGNORE_INDEX, LAYOUTS, encode_examples
+from ..prompting import LAYOUTS, encode_examples
 from ..sim.weather import WEATHERS
-from .templates import TASKS, answer_for
+from ..tasks import IGNORE_INDEX, TASKS, answer_for
 
 CACHE_FOLDER = "bev_cache"
 SAMPLE_COLUMNS = (
@@ -318,7 +318,7 @@ class BevInstructionDataset(Dataset):
     def class_first_tokens(self) -> torch.Tensor:
         """`[len(TASKS), 2]` the first answer token of class 0 and class 1 of each task, `-1` where not unique.
 
-        Answers start with the verdict word of their label (`bev_connector.data.templates.answer_for`: "No" /
+        Answers start with the verdict word of their label (`bev_connector.tasks.answer_for`: "No" /
         "Yes"), so scoring the two first tokens at the first answer position is the log-likelihood choice between
         the two verdicts. The tokens come from the templates' canonical answers, checked against the first answer
         token of every kept sample; a task whose classes do not start with one distinct token each gets `-1`.

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from bev_connector import geometry
+from .. import geometry
 
 
 def cell_size_m(bev_range_m: float, grid_size: int) -> float:

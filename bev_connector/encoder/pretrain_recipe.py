@@ -16,13 +16,13 @@ import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import yaml
 from transformers import HfArgumentParser, Trainer, TrainingArguments, set_seed
 
-from ..heap import keep_freed_memory
+from ..malloc_tuning import keep_freed_memory
+from ..recipe_configs import resolve_recipe_config
 from .configuration_bev_encoder import BevEncoderConfig
 from .modeling_bev_encoder import BevEncoderForSemanticMap
 from .pretraining import (
@@ -112,9 +112,7 @@ def parse_pretraining_args(
     known, remaining = pre.parse_known_args(argv)
     values = dict(RECIPE_DEFAULTS)
     if known.config is not None:
-        path = Path(known.config)
-        if not path.is_file():
-            raise ValueError(f"--config {known.config!r}: no such file")
+        path = resolve_recipe_config(known.config)  # a file, or the name of a packaged config
         content = yaml.safe_load(path.read_text()) or {}
         if not isinstance(content, dict):
             raise ValueError(f"--config {known.config!r} must hold a mapping of field: value")

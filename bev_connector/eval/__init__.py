@@ -1,10 +1,10 @@
-"""Metrics, answer scoring, baselines and the paper's experiments.
+"""Metrics, answer scoring, baselines, evaluation and prediction (the experiment runner is `bev_connector.experiments`).
 
 - `metrics`: accuracy, macro-F1, F1, precision, recall, macro-average accuracy, episode-bootstrap intervals.
 - `scoring`: decode answers by candidate log-likelihood or by parsing free generation.
 - `baselines`: ego-only LLM connector configs; LSTM / GRU / Transformer heads trained from scratch.
 - `evaluate`: evaluate a trained connector on a split.
-- `experiments` (+ `experiment_plan`, `stages`, `report`): `bev-connector experiments`.
+- `ego_inputs`: the ego-only baselines' camera/LiDAR inputs.
 - `predict`: answer one instruction for one sample (`bev-connector ask`).
 
 Names are imported on first use, so `import bev_connector.eval` stays light.
@@ -28,8 +28,6 @@ _LAZY = {
     "train_sequence_head": "baselines",
     "EGO_LLM_BASELINES": "baselines",
     "evaluate_connector": "evaluate",
-    "run_experiments": "experiments",
-    "ExperimentRunner": "experiments",
     "predict": "predict",
     "Prediction": "predict",
     "load_sample": "predict",

@@ -51,7 +51,7 @@ class SequenceHeadConfig:
         dropout: dropout in the sequence model and before the classifier.
         compute_dtype: what the head computes in: `"float32"`, `"bfloat16"` (autocast; weights and optimizer
             state stay float32) or `"bfloat16_if_native"` (bfloat16 where the CPU or GPU multiplies it in hardware,
-            `backbone_loading.has_native_bfloat16`, else float32). On a 2-core CPU with AMX a training step of
+            `backbones.loading.has_native_bfloat16`, else float32). On a 2-core CPU with AMX a training step of
             batch 32 takes about half the float32 time (`benchmarks/bench_head_step.py`); the stem's convolutions
             dominate it.
     """
@@ -171,7 +171,7 @@ class SequenceHead(nn.Module):
 
 def _autocast_dtype(compute_dtype: str) -> torch.dtype | None:
     """The autocast dtype of a head's `compute_dtype` (resolved as a backbone dtype is), `None` for float32."""
-    from ..backbone_loading import resolve_dtype
+    from ..backbones.loading import resolve_dtype
 
     dtype = resolve_dtype(compute_dtype)
     return None if dtype == torch.float32 else dtype

@@ -5,7 +5,7 @@ All three tasks are binary (label 1 = LoS / available / will be blocked). A pred
 it is a false negative when the truth is `c` and never a false positive (the model did not claim `c`).
 A figure whose denominator is zero (e.g. the precision of a class never predicted) is NaN, shown as `-`.
 
-Which figure the paper reports per task (DESIGN.md §5, Table I):
+Which figure the paper reports per task (Table I; docs/design.md):
 
 - LoS/NLoS: accuracy and macro-F1 (mean of the F1 of class 1 and of class 0);
 - availability: accuracy and F1 of the positive class ("available");
@@ -32,7 +32,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-TASKS = ("los", "availability", "blockage")
+from ..tasks import TASKS
+
 METRIC_NAMES = ("accuracy", "macro_f1", "f1", "precision", "recall")
 # The figures Table I shows per task, in the paper's order.
 PAPER_TASK_METRICS: dict[str, tuple[str, ...]] = {

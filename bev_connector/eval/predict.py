@@ -106,7 +106,7 @@ def predict(
         system_prompt: system message for chat templates; defaults to the one the connector was trained with
             (`model.config.system_prompt`).
     """
-    from ..data.templates import parse_answer
+    from ..tasks import parse_answer
 
     tokenizer = tokenizer if tokenizer is not None else getattr(model, "tokenizer", None)
     if tokenizer is None:
@@ -214,12 +214,12 @@ def load_connector_model(
 
     Args:
         connector_dir: a connector folder (`save_pretrained` output) or Hub id.
-        backbone: backbone name for `bev_connector.backbone_loading.load_backbone`; defaults to the one the
+        backbone: backbone name for `bev_connector.backbones.loading.load_backbone`; defaults to the one the
             connector's config records (`backbone_name_or_path`, e.g. `"smollm2"` or `"tiny:llama"`).
         backbone_seed: the seed of a tiny random backbone (must be the one the connector was trained with).
         dtype: the backbone's weights' dtype (`load_backbone`'s: `"float32"`, `"bfloat16"`, `"bfloat16_if_native"`, ...).
     """
-    from ..backbone_loading import load_backbone
+    from ..backbones.loading import load_backbone
     from ..injection import BevInjectedModel
 
     config = BevConnectorConfig.from_pretrained(str(connector_dir))

@@ -29,10 +29,9 @@ import torch
 from torch import nn
 from tqdm.auto import tqdm
 
-from ..backbones import takes_logits_to_keep, vocabulary_projection_in_float32
+from ..backbones.introspection import takes_logits_to_keep, vocabulary_projection_in_float32
 from ..data.collator import stack_rsu_positions
-
-IGNORE_INDEX = -100  # label the loss (and the scoring) skips
+from ..tasks import IGNORE_INDEX
 
 
 @dataclass
@@ -210,7 +209,7 @@ def _sample_id_of(items: Sequence[Mapping[str, Any]], index: int) -> str:
 
 
 def _default_candidates() -> Mapping[str, Mapping[int, str]]:
-    from ..data.templates import CANDIDATE_ANSWERS
+    from ..tasks import CANDIDATE_ANSWERS
 
     return CANDIDATE_ANSWERS
 
@@ -229,7 +228,7 @@ def decode_by_likelihood(
         model: a BEV-injected model (`attach(...)`), called as `model(**inputs).logits`.
         tokenizer: the backbone's tokenizer (its `pad_token_id` pads the batch).
         items: dataset items (see the module docstring); each needs `task` and `sample_id`.
-        candidates: `{task: {label: verdict text}}`; defaults to `bev_connector.data.templates.CANDIDATE_ANSWERS`.
+        candidates: `{task: {label: verdict text}}`; defaults to `bev_connector.tasks.CANDIDATE_ANSWERS`.
         batch_size: sequences per forward pass (each item contributes one sequence per candidate).
         progress: show a tqdm bar.
     """
@@ -290,7 +289,7 @@ def decode_by_likelihood(
 
 
 def _default_parser() -> Callable[[str, str], int | None]:
-    from ..data.templates import parse_answer
+    from ..tasks import parse_answer
 
     return parse_answer
 

@@ -10,9 +10,11 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
+from ..tasks import TASKS
+from .card import package_versions, render_dataset_card
 from .config import SimulationConfig
 from .samples import episode_samples
-from .writer import PARTS_DIR, SPLITS, TASKS, assign_splits, completed_episodes, episode_dir_name, features
+from .writer import PARTS_DIR, SPLITS, assign_splits, completed_episodes, episode_dir_name, features
 
 TABLES = ("agent_frames", "frames", "episodes", "samples")
 LABEL_FIELDS = {"los": "label_los", "availability": "label_available", "blockage": "label_blockage"}
@@ -193,11 +195,9 @@ def _assemble(out_dir, config, run_info, keep_parts, parquet) -> dict[str, Any]:
         if run_info.get("wall_s"):
             summary["frames_per_second"] = round(run_info["frames_simulated"] / run_info["wall_s"], 3)
     simulation = {"preset": config.preset, "fingerprint": config.fingerprint(), "config": config.to_dict(),
-                  "versions": versions(), "summary": summary}  # fmt: skip
+                  "versions": package_versions(), "summary": summary}  # fmt: skip
     with open(out / "simulation.json", "w") as handle:
         json.dump(simulation, handle, indent=2)
-    from .card import render_dataset_card
-
     render_dataset_card(config, summary).save(str(out / "README.md"))
     if not keep_parts:
         shutil.rmtree(out / PARTS_DIR, ignore_errors=True)
@@ -231,15 +231,3 @@ def push_dataset_to_hub(out_dir: str | os.PathLike, repo_id: str, private: bool 
     for table in TABLES:
         load_from_disk(str(out / table)).push_to_hub(repo_id, config_name=table, private=private)
     DatasetCard.load(str(out / "README.md")).push_to_hub(repo_id)
-
-
-def versions() -> dict[str, str]:
-    from importlib.metadata import PackageNotFoundError, version
-
-    out = {}
-    for package in ("bev-connector", "sionna-rt", "mitsuba", "drjit", "datasets", "numpy"):
-        try:
-            out[package] = version(package)
-        except PackageNotFoundError:
-            out[package] = "not installed"
-    return out

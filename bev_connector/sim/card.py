@@ -1,5 +1,5 @@
 """Dataset card of a simulated dataset, rendered with huggingface_hub from the template shipped in the
-package, `bev_connector/hub_cards/dataset_card.md`."""
+package, `hub_cards/dataset_card.md`."""
 
 from __future__ import annotations
 
@@ -16,8 +16,6 @@ def _fmt_share(value: float | None) -> str:
 def render_dataset_card(config: SimulationConfig, summary: dict[str, Any]):
     """A `huggingface_hub.DatasetCard` for a dataset with this config and run summary."""
     from huggingface_hub import DatasetCard, DatasetCardData
-
-    from .assemble import versions
 
     size_category = "n<1K" if summary["samples_per_split"]["train"] < 1000 else "1K<n<10K"
     card_data = DatasetCardData(
@@ -39,7 +37,7 @@ def render_dataset_card(config: SimulationConfig, summary: dict[str, Any]):
         return sum(v[key] * v["vehicle_blockage_events"] for v in all_vis) / events
 
     balance = summary["label_balance"]
-    vers = versions()
+    vers = package_versions()
     return DatasetCard.from_template(
         card_data,
         template_str=read_card_template(DATASET_CARD_TEMPLATE),
@@ -75,3 +73,16 @@ def render_dataset_card(config: SimulationConfig, summary: dict[str, Any]):
         tx_gain_dbi=config.radio.tx_gain_dbi,
         rx_gain_dbi=config.radio.rx_gain_dbi,
     )
+
+
+def package_versions() -> dict[str, str]:
+    """Versions of the packages that make the data, as `simulation.json` and the dataset card record them."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for package in ("bev-connector", "sionna-rt", "mitsuba", "drjit", "datasets", "numpy"):
+        try:
+            out[package] = version(package)
+        except PackageNotFoundError:
+            out[package] = "not installed"
+    return out

@@ -15,7 +15,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import torch
 
+from ..geometry import pose_to_matrix
 from .config import SimulationConfig
 from .labels import compute_labels
 from .town import Town, build_town
@@ -65,30 +67,6 @@ class StageClock:
             yield
         finally:
             self.stop(stage)
-
-
-def pose_matrix(pose: np.ndarray) -> np.ndarray:
-    """`T_world_agent [4, 4]` of a pose `(x, y, z, roll, pitch, yaw)` (R = Rz(yaw) Ry(pitch) Rx(roll))."""
-    x, y, z, roll, pitch, yaw = (float(v) for v in pose)
-    cr, sr, cp, sp, cy, sy = (
-        np.cos(roll),
-        np.sin(roll),
-        np.cos(pitch),
-        np.sin(pitch),
-        np.cos(yaw),
-        np.sin(yaw),
-    )
-    rotation = np.array(
-        [
-            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-            [-sp, cp * sr, cp * cr],
-        ]
-    )
-    out = np.eye(4)
-    out[:3, :3] = rotation
-    out[:3, 3] = [x, y, z]
-    return out
 
 
 def _png(image: np.ndarray) -> bytes:
@@ -166,7 +144,8 @@ def simulate_episode(
     num_agents = len(agents)
     poses_true = _true_poses(traffic)
     poses_measured = _noisy_poses(config, episode_index, poses_true)
-    T_world_agents = np.stack([[pose_matrix(p) for p in frame] for frame in poses_true])  # [T, A, 4, 4]
+    # the one definition of frames (float64: these matrices place the LiDAR points in the world)
+    T_world_agents = pose_to_matrix(torch.as_tensor(poses_true, dtype=torch.float64)).numpy()  # [T, A, 4, 4]
     heights = [sensor_height_for(float(traffic.boxes[0, v, 5]), config.lidar) for v in agents]
     share_rng = config.rng(episode_index, "share")
 

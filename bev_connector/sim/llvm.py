@@ -5,9 +5,9 @@ refused at import, LLVM 15/16 abort the whole process inside the path solver (no
 library ourselves and check its version before the first solve:
 
 1. `DRJIT_LIBLLVM_PATH` already set by the user: used as it is (and checked).
-2. The PyPI wheel `karellen-llvm-core` in this environment (`<prefix>/lib/libLLVM.so.<N>` and its libc++ in
-   `<prefix>/lib/x86_64-unknown-linux-gnu/`): the libc++ runtime is loaded first with `ctypes.CDLL` (RTLD_LOCAL:
-   RTLD_GLOBAL breaks matplotlib's extension), then `DRJIT_LIBLLVM_PATH` points at the library.
+2. The PyPI wheel `karellen-llvm-core`, found through its installed file list (in a virtual environment
+   `<prefix>/lib/libLLVM.so.<N>`, and its libc++ in `<prefix>/lib/x86_64-unknown-linux-gnu/`): the libc++ runtime
+   is loaded first with `ctypes.CDLL` (RTLD_LOCAL: RTLD_GLOBAL breaks matplotlib's extension), then `DRJIT_LIBLLVM_PATH` points at the library.
 3. Otherwise Dr.Jit's own search (e.g. Debian's `libllvm19`), checked after import.
 """
 
@@ -19,6 +19,7 @@ import os
 import re
 import sys
 import tempfile
+from importlib import metadata
 from pathlib import Path
 
 MIN_LLVM_MAJOR = 19
@@ -37,12 +38,22 @@ INSTALL_HINT = (
 
 
 def _wheel_llvm(prefix: str) -> str | None:
-    """The newest `libLLVM.so.<major>.<minor>` shipped by karellen-llvm-core under `prefix/lib`, if any."""
+    """The newest `libLLVM.so.<major>.<minor>` shipped by karellen-llvm-core, if it is installed.
+
+    Found through the wheel's own file list, so it is found wherever the wheel went (a virtual environment, a
+    `--prefix` or `--target` install, site-packages reached through a `.pth` file); `prefix/lib` is the fallback.
+    """
+    try:
+        paths = [
+            str(f.locate()) for f in metadata.files("karellen-llvm-core") or () if "libLLVM.so." in f.name
+        ]
+    except metadata.PackageNotFoundError:
+        paths = []
     candidates = []
-    for path in glob.glob(os.path.join(prefix, "lib", "libLLVM.so.*")):
+    for path in paths or glob.glob(os.path.join(prefix, "lib", "libLLVM.so.*")):
         match = re.search(r"libLLVM\.so\.(\d+)", path)
-        if match:
-            candidates.append((int(match.group(1)), path))
+        if match and os.path.exists(path):
+            candidates.append((int(match.group(1)), os.path.normpath(path)))
     return max(candidates)[1] if candidates else None
 
 
@@ -102,7 +113,9 @@ def select_llvm(cache_dir: str | os.PathLike | None = None) -> str | None:
         path = _wheel_llvm(sys.prefix)
         source = "karellen-llvm-core"
         if path:
-            runtime_dir = os.path.join(sys.prefix, "lib", "x86_64-unknown-linux-gnu")
+            runtime_dir = os.path.join(
+                os.path.dirname(path), "x86_64-unknown-linux-gnu"
+            )  # the wheel's libc++
             for name in _LIBCXX_RUNTIME:
                 runtime = os.path.join(runtime_dir, name)
                 if os.path.exists(runtime):

@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 
-from ..data.templates import (
+from ..tasks import (
     TASKS,
     answer_for,
     blockage_reason,

@@ -25,7 +25,6 @@ from typing import Any
 import numpy as np
 
 PARTS_DIR = "episodes_parts"
-TASKS = ("los", "availability", "blockage")
 SPLITS = ("train", "validation", "test")
 
 

@@ -1,4 +1,4 @@
-# The paper's setup (DESIGN.md §5) for GPUs: Llama-3.2-11B-Vision-Instruct frozen (language model and vision
+# The paper's setup (docs/design.md) for GPUs: Llama-3.2-11B-Vision-Instruct frozen (language model and vision
 # encoder), only the connector trained; AdamW, weight decay 0.05, cosine from 1e-4 with linear warm-up over the
 # first 5 % of steps, batch 16, 15 epochs, bf16 and activation checkpointing of the frozen backbone.
 #   accelerate launch --config_file recipes/accelerate/single_device.yaml recipes/train.py \

@@ -2,7 +2,7 @@
 
 Steps: load the frozen backbone by name, attach a new connector sized for the feature cache (or load a trained
 one), build the train / evaluation datasets, optionally align the connector to the labels without the LLM
-(`alignment_steps`, `bev_connector.alignment`), train it with `ConnectorTrainer` (with the probe's loss kept
+(`alignment_steps`, `bev_connector.training.probe_training`), train it with `ConnectorTrainer` (with the probe's loss kept
 beside the LM loss when `probe_loss_weight > 0`; evaluating on the
 validation split during training, keeping the best checkpoint), evaluate at the end (validation, and test when
 asked), save the connector and write its model card; optionally push it to the Hub.
@@ -22,15 +22,16 @@ import torch
 from transformers import TrainingArguments, set_seed
 from transformers.trainer_utils import get_last_checkpoint
 
-from .alignment import AlignmentResult, LabelProbe, align_connector
-from .backbone_loading import load_backbone
-from .data.collator import BevDataCollator
-from .data.dataset import TASKS, BevInstructionDataset, connector_fields_from_cache, open_feature_cache
-from .heap import keep_freed_memory
-from .hub import push_connector_to_hub, write_model_card
-from .recipe_args import DataArguments, ModelArguments, parse_recipe_args
-from .redaction import command_line
-from .training import ConnectorTrainer, build_compute_metrics, find_connector
+from ..backbones.loading import load_backbone
+from ..data.collator import BevDataCollator
+from ..data.dataset import BevInstructionDataset, connector_fields_from_cache, open_feature_cache
+from ..hub import push_connector_to_hub, write_model_card
+from ..malloc_tuning import keep_freed_memory
+from ..redaction import command_line
+from ..tasks import TASKS
+from .arguments import DataArguments, ModelArguments, parse_recipe_args
+from .probe_training import AlignmentResult, LabelProbe, align_connector
+from .trainer import ConnectorTrainer, build_compute_metrics, find_connector
 
 RESULTS_FILE = "all_results.json"
 
@@ -64,7 +65,7 @@ def build_model(
     model_args: ModelArguments, connector_overrides: dict[str, Any], cache: Any
 ) -> tuple[Any, Any]:
     """Load the backbone and attach a new connector (sized for `cache`) or the trained one at `connector_path`."""
-    from .injection import BevInjectedModel, attach
+    from ..injection import BevInjectedModel, attach
 
     backbone, tokenizer = load_backbone(
         model_args.backbone,
@@ -349,12 +350,13 @@ def run_training(
     return result
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Entry point of `recipes/train.py`: parse `--config` + flags, train, print the final metrics as JSON."""
+def main(argv: list[str] | None = None, prog: str = "python recipes/train.py") -> int:
+    """Entry point of `recipes/train.py` and `bev-connector train` (`prog`): parse `--config` + flags, train,
+    print the final metrics as JSON."""
     keep_freed_memory()
     argv = list(sys.argv[1:] if argv is None else argv)
-    command = command_line("python recipes/train.py", argv)  # secrets redacted: it is quoted in the card
-    result = run_training(*parse_recipe_args(argv), command=command)
+    command = command_line(prog, argv)  # secrets redacted: it is quoted in the card
+    result = run_training(*parse_recipe_args(argv, prog=prog), command=command)
     if int(os.environ.get("RANK", "0")) == 0:  # one summary, not one per process
         print(json.dumps({"output_dir": result.output_dir, "metrics": result.metrics}, indent=2))
     return 0

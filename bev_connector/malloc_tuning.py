@@ -3,7 +3,7 @@
 glibc's `malloc` serves every request above its mmap threshold (32 MiB at most) with a fresh `mmap` and unmaps
 it on `free`. A connector step allocates and frees tensors of 10-100 MB dozens of times (one batch of BEV
 windows is 75 MB in float32), so without this every step touched about 1 GB of new pages, and the kernel's page
-faults took a third of the step or more (`benchmarks/bench_heap.py`). With `mmap` switched off and the trim
+faults took a third of the step or more (`benchmarks/bench_malloc_tuning.py`). With `mmap` switched off and the trim
 threshold raised, freed blocks stay in the heap and the next step reuses them. The cost: the process keeps the
 memory it has freed until it exits (alignment steps: peak resident memory 1.70 GB instead of 1.25 GB).
 

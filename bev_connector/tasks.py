@@ -16,6 +16,10 @@ from __future__ import annotations
 import re
 
 TASKS = ("los", "availability", "blockage")
+# how cards and reports name the tasks
+TASK_NAMES = {"los": "LoS/NLoS", "availability": "link availability", "blockage": "blockage risk"}
+# label of the positions the loss (and the scoring) skips: prompt, injected tokens, padding
+IGNORE_INDEX = -100
 
 INSTRUCTION_TEMPLATES: dict[str, tuple[str, ...]] = {
     "los": (

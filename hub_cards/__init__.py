@@ -1,7 +1,7 @@
-"""Model-card and dataset-card templates (Jinja markdown for `huggingface_hub`), shipped inside the package.
+"""Model-card and dataset-card templates (Jinja markdown for `huggingface_hub`), as `bev_connector.hub_cards`.
 
-The templates are package data (`[tool.setuptools.package-data]` in pyproject.toml), read with
-`importlib.resources`, so they are found the same way in a checkout, an editable install and a wheel.
+The folder sits at the top of the repository and pyproject.toml maps it into the package (`package-dir`), so the
+templates are package data read with `importlib.resources`: found the same way in an editable install and a wheel.
 """
 
 from __future__ import annotations

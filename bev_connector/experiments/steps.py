@@ -1,6 +1,6 @@
 """The experiment runner's stage functions that drive other parts of the package (simulator, encoder, heads).
 
-Each function does one stage's work for `bev_connector.eval.experiments.ExperimentRunner`; they call the
+Each function does one stage's work for `bev_connector.experiments.runner.ExperimentRunner`; they call the
 components' Python entry points in-process (no subprocesses), so progress bars and errors surface directly.
 """
 
@@ -11,14 +11,15 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from .baselines import (
+from ..eval.baselines import (
     HeadTrainingArguments,
     SequenceHeadConfig,
     majority_label,
     predict_logits,
     train_sequence_head,
 )
-from .metrics import TASKS, EvalRecord, records_to_dicts
+from ..eval.metrics import EvalRecord, records_to_dicts
+from ..tasks import TASKS
 
 SPLITS = ("train", "validation", "test")
 
@@ -234,7 +235,7 @@ def run_sequence_heads(
         load_samples,
         open_feature_cache,
     )
-    from .ego_inputs import ego_windows
+    from ..eval.ego_inputs import ego_windows
 
     cache = open_feature_cache(dataset_dir, cache_name)
     # the heads see the same window, and the same link geometry, as the connectors
@@ -292,9 +293,9 @@ def recipe_value(preset: Any, key: str) -> Any:
     if preset.recipe_config is not None:
         import yaml
 
-        from .experiments import REPO_ROOT
+        from ..recipe_configs import resolve_recipe_config
 
-        content = yaml.safe_load((REPO_ROOT / preset.recipe_config).read_text()) or {}
+        content = yaml.safe_load(resolve_recipe_config(preset.recipe_config).read_text()) or {}
         if key in content:
             return content[key]
     return getattr(BevConnectorConfig(), key)

@@ -34,11 +34,12 @@ from torch.distributed.checkpoint.state_dict import StateDictOptions, set_model_
 from transformers import EvalPrediction, Trainer
 from transformers.trainer import SCHEDULER_NAME
 
-from .alignment import LabelProbe, task_classifier_loss
-from .backbones import vocabulary_projection_in_float32
-from .data.collator import IGNORE_INDEX, METADATA_KEYS
-from .eval.metrics import roc_auc
-from .modeling_bev_connector import BevInjectionConnector
+from ..backbones.introspection import vocabulary_projection_in_float32
+from ..data.collator import METADATA_KEYS
+from ..eval.metrics import roc_auc
+from ..modeling_bev_connector import BevInjectionConnector
+from ..tasks import IGNORE_INDEX
+from .probe_training import LabelProbe, task_classifier_loss
 
 PROBE_STATE_FILE = "label_probe.pt"  # the joint probe's weights, in training checkpoints only
 PROBE_TASK_KWARG = "probe_task_index"  # forward argument that makes an attached probe run (joint training)
@@ -246,7 +247,7 @@ class ConnectorTrainer(Trainer):
             getattr(training_args, "probe_loss_weight", 0.0)
         )  # >= 0: checked there
         if self.probe_loss_weight > 0 and label_probe is None:
-            raise ValueError("probe_loss_weight > 0 needs a label_probe (bev_connector.alignment.LabelProbe)")
+            raise ValueError("probe_loss_weight > 0 needs a label_probe (bev_connector.training.probe_training.LabelProbe)")
         model = kwargs.get("model", args[0] if args else None)
         self._probe_hooks: list[Any] = []
         if self.probe_loss_weight > 0 and model is not None:

@@ -1,6 +1,6 @@
 """What the experiment runner trains and evaluates: presets and the connector runs behind each table and figure.
 
-A *run* is one connector trained with the training recipe (`bev_connector.training_recipe.run_training`) and
+A *run* is one connector trained with the training recipe (`bev_connector.training.recipe.run_training`) and
 evaluated on the test split. Table I's ego-only LLM baselines, the BEV-injection model, Table II's ablations and
 Fig. 4's noon-trained pair are runs; Fig. 3 re-evaluates the BEV-injection run with helpers masked; the non-LLM
 heads (`bev_connector.eval.baselines`) and the majority-class reference are trained apart.
@@ -11,7 +11,7 @@ Presets:
   tiny encoders and connectors, a handful of optimizer steps. Its numbers mean nothing; it proves the pipeline.
 - `small`: the CPU preset (the demo's scale): SmolLM2-135M-Instruct (embedded GGUF), the simulator's `small`
   preset, a few hundred connector steps per run. Its numbers are a real, small measurement.
-- `paper`: the paper's protocol (DESIGN.md §5): 50 episodes x 200 frames, 15 epochs, batch 16, AdamW with weight
+- `paper`: the paper's protocol (docs/design.md): 50 episodes x 200 frames, 15 epochs, batch 16, AdamW with weight
   decay 0.05, cosine from 1e-4 with 5 % warm-up. Meant for a GPU; the backbone can be switched to
   Llama-3.2-11B-Vision with `--backbone`.
 """
@@ -22,7 +22,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
-from .baselines import EGO_LLM_BASELINES
+from ..eval.baselines import EGO_LLM_BASELINES
 
 MODALITY_OF_CACHE = {"camera+lidar": "camera+lidar", "camera": "camera", "lidar": "lidar"}
 HEAD_KINDS = ("lstm", "gru", "transformer")
@@ -207,14 +207,14 @@ PRESETS: dict[str, ExperimentPreset] = {
         # connector is first aligned to the labels without the LLM (200 steps at about 1 s), the label probe's
         # loss stays on, and the verdict token weighs 10 answer tokens: on the whole validation split LoS 0.88
         # (majority 0.51) and availability 0.81 (0.66), blockage still 0.26 (0.79)
-        # (results/small/recipe_check/README.md). With the helpers concatenated slot by slot (199 ConvFuser input
+        # (results/archive/recipe_flags_check/README.md). With the helpers concatenated slot by slot (199 ConvFuser input
         # channels against 34 for the ego alone) the probe then fitted the training towns (LoS 0.95 against 0.65 on
         # validation after 200 steps), so the helpers are max-pooled into one slot and aligned for 400 steps
         # (validation probe 0.96 / 0.89 / 0.90 against majorities 0.51 / 0.66 / 0.79; docs/experiments.md).
         # The LLM still did not read blockage on the validation towns (0.56 against the majority 0.79) until a
         # readout token handed it the asked task's probe verdict along one direction, with the probe's loss
         # weighted 5x so that verdict keeps its threshold over the LM stage: 0.95 / 0.91 / 0.82 on the whole
-        # validation split at seed 0, 0.94 / 0.93 / 0.87 at seed 1 (results/small/blockage_readout/README.md)
+        # validation split at seed 0, 0.94 / 0.93 / 0.87 at seed 1 (results/archive/blockage_readout_variants/README.md)
         training={
             "max_steps": 160,
             "learning_rate": 1e-3,

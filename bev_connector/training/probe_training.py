@@ -30,9 +30,9 @@ from torch.utils.data import DataLoader, Dataset
 from tqdm.auto import tqdm
 from transformers import get_constant_schedule, get_cosine_schedule_with_warmup
 
-from .configuration_bev_connector import BevConnectorConfig
-from .data.collator import METADATA_KEYS
-from .modeling_bev_connector import BevConnectorOutput, token_summary
+from ..configuration_bev_connector import BevConnectorConfig
+from ..data.collator import METADATA_KEYS
+from ..modeling_bev_connector import BevConnectorOutput, token_summary
 
 ALIGNMENT_SCHEDULES = ("cosine", "constant")
 PROBE_HEADS = ("per_task", "shared")

@@ -21,11 +21,12 @@ from typing import Any
 import yaml
 from transformers import HfArgumentParser, TrainingArguments
 
-from .alignment import PROBE_HEADS
-from .configuration_bev_connector import BevConnectorConfig
+from ..configuration_bev_connector import BevConnectorConfig
+from ..recipe_configs import resolve_recipe_config
+from .probe_training import PROBE_HEADS
 
-# The paper's protocol (DESIGN.md §5): AdamW, weight decay 0.05, cosine from 1e-4 with 5 % linear warm-up,
-# batch 16, 15 epochs; evaluation on validation each epoch, best checkpoint by validation loss.
+# The paper's protocol (docs/design.md, "The paper's protocol"): AdamW, weight decay 0.05, cosine from 1e-4 with
+# 5 % linear warm-up, batch 16, 15 epochs; evaluation on validation each epoch, best checkpoint by validation loss.
 RECIPE_DEFAULTS: dict[str, Any] = {
     "optim": "adamw_torch",
     "learning_rate": 1e-4,
@@ -171,7 +172,7 @@ class ConnectorTrainingArguments(TrainingArguments):
     alignment_steps: int = field(
         default=0,
         metadata={
-            "help": "Stage 1 (bev_connector.alignment): steps of training the connector with a linear label "
+            "help": "Stage 1 (bev_connector.training.probe_training): steps of training the connector with a linear label "
             "probe on its tokens, without running the LLM, before the language-model loss; 0 skips it. "
             "Skipped when resuming from a checkpoint (the checkpoint already holds the aligned connector)."
         },
@@ -184,7 +185,7 @@ class ConnectorTrainingArguments(TrainingArguments):
         metadata={
             "help": "Read-out of the label probe (stage 1 and joint training): 'per_task', one linear read-out "
             "per task, or 'shared', one for every task, so the instruction-aware Q-Former must put the asked "
-            "task's answer along one direction (bev_connector.alignment.LabelProbe).",
+            "task's answer along one direction (bev_connector.training.probe_training.LabelProbe).",
             "choices": list(PROBE_HEADS),
         },
     )
@@ -228,9 +229,7 @@ ARGUMENT_CLASSES = (ModelArguments, DataArguments, ConnectorArguments, Connector
 
 def load_yaml_config(path: str | Path) -> dict[str, Any]:
     """Read a recipe YAML file: a flat mapping of field names to values."""
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"--config {str(path)!r}: no such file")
+    path = resolve_recipe_config(path)  # a file, or the name of a packaged config
     content = yaml.safe_load(path.read_text()) or {}
     if not isinstance(content, dict):
         raise ValueError(
@@ -263,8 +262,10 @@ def _coerce(value: Any, action: argparse.Action) -> Any:
     return value
 
 
-def parse_recipe_args(argv: Sequence[str] | None = None) -> tuple[Any, ...]:
+def parse_recipe_args(argv: Sequence[str] | None = None, prog: str | None = None) -> tuple[Any, ...]:
     """Parse `--config FILE` plus command-line overrides into the four argument dataclasses.
+
+    `prog` names the command in `--help` and usage errors (default: the script's name).
 
     Returns:
         `(model_args, data_args, connector_args, training_args)`.
@@ -277,7 +278,7 @@ def parse_recipe_args(argv: Sequence[str] | None = None) -> tuple[Any, ...]:
         config = load_yaml_config(known.config)
         check_known_fields(config, f"--config {known.config}")
         values.update(config)
-    parser = HfArgumentParser(ARGUMENT_CLASSES)
+    parser = HfArgumentParser(ARGUMENT_CLASSES, prog=prog)
     parser.add_argument(
         "--config", default=None, help="YAML file of field: value (command-line flags override it)."
     )

@@ -5,7 +5,7 @@ tokenizer is a byte-level BPE trained in well under a second on a built-in corpu
 and answer vocabulary. A tiny backbone cannot answer anything; it exercises the exact code paths of the real
 families (Llama, Llama-3.2-Vision / Mllama, GPT-2, Qwen2, Llava) at a size that runs in milliseconds.
 
-    >>> from bev_connector.tiny_models import build_tiny_backbone
+    >>> from bev_connector.backbones.tiny_models import build_tiny_backbone
     >>> model, tokenizer = build_tiny_backbone("llama", seed=0)
 """
 

@@ -22,7 +22,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from .metrics import PAPER_TASK_METRICS, TASKS
+from ..eval.metrics import PAPER_TASK_METRICS
+from ..tasks import TASKS
 from .paper_numbers import FIG4, SYSTEM_TITLES, TABLE1, TABLE1_SYSTEMS, TABLE2, TABLE2_COLUMNS, TABLE2_SYSTEMS
 
 TASK_TITLES = {

@@ -1,4 +1,4 @@
-"""`bev_connector.heap`: freed memory is kept for reuse, the user's own allocator choice is respected.
+"""`bev_connector.malloc_tuning`: freed memory is kept for reuse, the user's own allocator choice is respected.
 
 The page-fault checks run in fresh interpreters, so that the test process keeps glibc's default behaviour.
 """
@@ -14,7 +14,7 @@ import sys
 import pytest
 import torch
 
-from bev_connector.heap import ENVIRONMENT, OPT_OUT_VARIABLE, allocator_chosen_by_user
+from bev_connector.malloc_tuning import ENVIRONMENT, OPT_OUT_VARIABLE, allocator_chosen_by_user
 
 glibc_only = pytest.mark.skipif(
     platform.system() != "Linux" or platform.libc_ver()[0] != "glibc" or torch.cuda.is_available(),
@@ -27,7 +27,7 @@ glibc_only = pytest.mark.skipif(
 # the same size is reused once its neighbours are free too, which a real step's mix of sizes provides.)
 FAULTS_OF_A_REPEATED_ALLOCATION = """
 import json, os, resource
-from bev_connector.heap import keep_freed_memory
+from bev_connector.malloc_tuning import keep_freed_memory
 applied = keep_freed_memory()
 import torch
 for mebibytes in (64, 60, 56, 52):

@@ -1,4 +1,4 @@
-"""Stage-1 alignment (`bev_connector.alignment`) on a real smoke dataset with a tiny backbone: the connector and
+"""Stage-1 alignment (`bev_connector.training.probe_training`) on a real smoke dataset with a tiny backbone: the connector and
 a label probe fit the training labels without the LLM, only the connector changes, and the recipe runs it
 before the LM loss, records it and skips it on resume. Joint training keeps the probe's loss beside the LM loss,
 reports the probe's accuracy, checkpoints the probe and never saves it with the connector."""
@@ -18,12 +18,13 @@ from smoke_dataset import CACHE_NAME, smoke_dataset
 from torch.utils.data import Dataset
 
 from bev_connector import BevConnectorConfig
-from bev_connector.alignment import LabelProbe, align_connector
 from bev_connector.data.collator import METADATA_KEYS, BevDataCollator
-from bev_connector.data.dataset import TASKS, open_feature_cache
-from bev_connector.recipe_args import ConnectorTrainingArguments, parse_recipe_args
-from bev_connector.training import PROBE_STATE_FILE, ConnectorTrainer
-from bev_connector.training_recipe import build_datasets, build_model, prepare_run, run_training
+from bev_connector.data.dataset import open_feature_cache
+from bev_connector.tasks import TASKS
+from bev_connector.training.arguments import ConnectorTrainingArguments, parse_recipe_args
+from bev_connector.training.probe_training import LabelProbe, align_connector
+from bev_connector.training.recipe import build_datasets, build_model, prepare_run, run_training
+from bev_connector.training.trainer import PROBE_STATE_FILE, ConnectorTrainer
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = str(ROOT / "recipes" / "configs" / "tiny.yaml")
@@ -260,7 +261,7 @@ def test_alignment_rejects_an_unknown_schedule(smoke, tmp_path):
 
 
 def test_alignment_probe_example_reports_each_chunk(smoke, tmp_path, capsys):
-    spec = importlib.util.spec_from_file_location("alignment_probe", ROOT / "examples" / "alignment_probe.py")
+    spec = importlib.util.spec_from_file_location("alignment_probe", ROOT / "examples" / "analysis" / "alignment_probe.py")
     example = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(example)
     example.main(["--steps", "2,3", "--schedule", "constant", "--", "--config", TINY, "--dataset_dir", str(smoke),
@@ -275,7 +276,7 @@ def test_alignment_probe_example_reports_each_chunk(smoke, tmp_path, capsys):
 
 
 def test_verdict_readout_example_matches_the_trainers_evaluation(smoke, tmp_path, capsys):
-    spec = importlib.util.spec_from_file_location("verdict_readout", ROOT / "examples" / "verdict_readout.py")
+    spec = importlib.util.spec_from_file_location("verdict_readout", ROOT / "examples" / "analysis" / "verdict_readout.py")
     example = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(example)
     out = tmp_path / "trained"
@@ -294,7 +295,7 @@ def test_verdict_readout_example_matches_the_trainers_evaluation(smoke, tmp_path
 
 
 def _load_example(name: str):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "examples" / f"{name}.py")
+    spec = importlib.util.spec_from_file_location(name, ROOT / "examples" / "analysis" / f"{name}.py")
     example = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(example)
     return example

@@ -1,6 +1,6 @@
 """Which of a trained connector's injected tokens carry each task's label.
 
-    python examples/token_probe.py --connector DIR [--eval-split validation] [--l2 0.01] -- RECIPE FLAGS
+    python examples/analysis/token_probe.py --connector DIR [--eval-split validation] [--l2 0.01] -- RECIPE FLAGS
 
 The recipe flags are those of `recipes/train.py` that pick the backbone and data (`--config`, `--backbone`,
 `--dataset_dir`, `--cache_name`, ...). The connector is run (not the LLM) on the training split and on
@@ -11,7 +11,7 @@ group gives the ROC AUC on the training samples it was fitted on (`fit_auc`) and
 (`auc`), the evaluation accuracy at logit 0 and the evaluation split's majority rate.
 
 A label that a group's probe reads on held-out episodes is in those tokens; if the LLM's verdict
-(`examples/verdict_readout.py`) still misses it, the gap lies in how the LLM reads the tokens, not in the tokens.
+(`examples/analysis/verdict_readout.py`) still misses it, the gap lies in how the LLM reads the tokens, not in the tokens.
 """
 
 from __future__ import annotations
@@ -25,8 +25,9 @@ import torch
 from torch.utils.data import DataLoader
 
 from bev_connector.data.collator import METADATA_KEYS
-from bev_connector.eval.metrics import TASKS, roc_auc
-from bev_connector.training_recipe import prepare_readout
+from bev_connector.eval.metrics import roc_auc
+from bev_connector.tasks import TASKS
+from bev_connector.training.recipe import prepare_readout
 
 
 def token_groups(model, dataset, collator, batch_size: int) -> tuple[dict[str, torch.Tensor], torch.Tensor]:

@@ -1,11 +1,11 @@
 """Stage-1 alignment alone: how well a connector's tokens hold each label, on training and validation data.
 
-    python examples/alignment_probe.py --steps 100,100,200 [--schedule cosine] -- RECIPE FLAGS
+    python examples/analysis/alignment_probe.py --steps 100,100,200 [--schedule cosine] -- RECIPE FLAGS
 
 The recipe flags are those of `recipes/train.py` (`--config`, `--alignment_learning_rate`, `--dataset_dir`,
 `--cache_name`, `--probe_head shared`, any `BevConnectorConfig` field such as `--helper_fusion max` or
 `--use_helpers False`, `--max_eval_samples`, ...).
-The connector and one `LabelProbe` are aligned without the LLM (`bev_connector.alignment.align_connector`) for
+The connector and one `LabelProbe` are aligned without the LLM (`bev_connector.training.probe_training.align_connector`) for
 each chunk of `--steps` in turn; after each chunk one JSON line gives the probe's accuracy per task on the
 validation split and on every fifth training sample. A gap between the two says the connector fits the training
 episodes rather than the labels. No checkpoint is written.
@@ -19,12 +19,17 @@ import time
 
 import torch
 
-from bev_connector.alignment import ALIGNMENT_SCHEDULES, LabelProbe, align_connector, probe_accuracy
 from bev_connector.data.collator import BevDataCollator
-from bev_connector.eval.metrics import TASKS
-from bev_connector.recipe_args import parse_recipe_args
-from bev_connector.training import find_connector
-from bev_connector.training_recipe import prepare_run
+from bev_connector.tasks import TASKS
+from bev_connector.training.arguments import parse_recipe_args
+from bev_connector.training.probe_training import (
+    ALIGNMENT_SCHEDULES,
+    LabelProbe,
+    align_connector,
+    probe_accuracy,
+)
+from bev_connector.training.recipe import prepare_run
+from bev_connector.training.trainer import find_connector
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -1,7 +1,7 @@
-"""Step time with glibc's default `malloc` against `bev_connector.heap.keep_freed_memory()`, in fresh processes.
+"""Step time with glibc's default `malloc` against `bev_connector.malloc_tuning.keep_freed_memory()`, in fresh processes.
 
-    OMP_NUM_THREADS=2 python benchmarks/bench_heap.py --workload connector --rounds 3
-    OMP_NUM_THREADS=2 python benchmarks/bench_heap.py --workload llm --rounds 2
+    OMP_NUM_THREADS=2 python benchmarks/bench_malloc_tuning.py --workload connector --rounds 3
+    OMP_NUM_THREADS=2 python benchmarks/bench_malloc_tuning.py --workload llm --rounds 2
 
 Each round runs the workload once in a child process per setting (the order alternates between rounds, so a
 machine that slows down during the run does not favour one setting), and the summary gives the medians over the
@@ -29,7 +29,7 @@ SETTINGS = ("system", "keep_freed")
 
 
 def run_child(args: argparse.Namespace) -> None:
-    from bev_connector.heap import keep_freed_memory
+    from bev_connector.malloc_tuning import keep_freed_memory
 
     applied = keep_freed_memory()
     import torch
@@ -65,9 +65,9 @@ def connector_workload(torch, batch_size: int):
     from bench_train_step import CONNECTOR
     from connector_speed import inputs_for
 
-    from bev_connector.alignment import LabelProbe
     from bev_connector.configuration_bev_connector import BevConnectorConfig
     from bev_connector.modeling_bev_connector import BevInjectionConnector
+    from bev_connector.training.probe_training import LabelProbe
 
     # the demo's connector (the recipe's sizes, helpers max-pooled, the link drawn on the grid)
     config = BevConnectorConfig(
@@ -96,7 +96,7 @@ def llm_workload(torch, batch_size: int):
     from bench_train_step import CONNECTOR, synthetic_items
 
     from bev_connector import attach
-    from bev_connector.backbone_loading import load_backbone
+    from bev_connector.backbones.loading import load_backbone
     from bev_connector.data.collator import METADATA_KEYS, BevDataCollator
 
     backbone, tokenizer = load_backbone("smollm2", dtype="bfloat16_if_native", attn_implementation="eager")
@@ -130,7 +130,7 @@ def main() -> None:
         run_child(args)
         return
 
-    from bev_connector.heap import ENVIRONMENT, OPT_OUT_VARIABLE
+    from bev_connector.malloc_tuning import ENVIRONMENT, OPT_OUT_VARIABLE
 
     base_env = {k: v for k, v in os.environ.items() if k not in ENVIRONMENT and k != OPT_OUT_VARIABLE}
     base_env.setdefault("HF_HUB_OFFLINE", "1")

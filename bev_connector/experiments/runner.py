@@ -1,7 +1,7 @@
 """The experiment runner: simulate, encode, train every system, evaluate on held-out test episodes, report.
 
-    bev-connector experiments --preset small --out results/small
-    python examples/reproduce_paper.py --preset small --out results/small
+    bev-connector experiments --preset small --out outputs/small
+    python examples/reproduce_paper.py --preset small --out outputs/small
 
 Stages (each caches its output under `OUT/`, so a rerun resumes where the last one stopped):
 
@@ -34,9 +34,7 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
-from ..redaction import command_line
-from .experiment_plan import HEAD_KINDS, ExperimentPreset, RunSpec, get_preset, plan_runs
-from .metrics import (
+from ..eval.metrics import (
     TASKS,
     EvalRecord,
     evaluate_records,
@@ -44,10 +42,12 @@ from .metrics import (
     records_from_dicts,
     records_to_dicts,
 )
+from ..recipe_configs import resolve_recipe_config
+from ..redaction import command_line
+from .plan import HEAD_KINDS, ExperimentPreset, RunSpec, get_preset, plan_runs
 from .report import write_report
 
 RESULTS_FILE = "results.json"
-REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 def _write_json(path: Path, content: Any) -> None:
@@ -134,7 +134,7 @@ class ExperimentRunner:
     # --------------------------------------------------------------------------------------- 1. dataset
     def prepare_dataset(self) -> Path:
         """Simulate the dataset (or check the given one); the simulator itself resumes finished episodes."""
-        from .stages import dataset_is_complete, dataset_matches, simulate_command, simulate_dataset
+        from .steps import dataset_is_complete, dataset_matches, simulate_command, simulate_dataset
 
         preset = self.preset
         overrides = dict(preset.simulate_overrides)
@@ -165,7 +165,7 @@ class ExperimentRunner:
     def prepare_caches(self) -> dict[str, str]:
         """One frozen encoder + feature cache per modality; returns `{modality: cache name}`."""
         from ..encoder.cache import cache_dir, encode_dataset
-        from .stages import cache_is_complete, check_cache_current, pretrain_encoder, pretrain_encoder_argv
+        from .steps import cache_is_complete, check_cache_current, pretrain_encoder, pretrain_encoder_argv
 
         caches = {}
         self.commands.setdefault("pretrain_encoder", {})
@@ -200,7 +200,9 @@ class ExperimentRunner:
                 k: info.get(k) for k in ("encoder", "modality", "rows", "shape")
             }
             if _same_path(info.get("encoder"), encoder_dir):
-                self.commands["pretrain_encoder"][modality] = command_line("python recipes/pretrain_encoder.py", argv)
+                self.commands["pretrain_encoder"][modality] = command_line(
+                    "python recipes/pretrain_encoder.py", argv
+                )
                 self.commands["encode"][modality] = (
                     f"bev-connector encode {self.dataset_dir} --encoder {encoder_dir} --name {name} "
                     f"--modality {modality}"
@@ -241,14 +243,12 @@ class ExperimentRunner:
         return argv
 
     @staticmethod
-    def _repo_file(relative: str | None) -> str | None:
-        """A recipe config of the repository (`recipes/configs/...`): relative to the working directory when it
-        lies below it (so recorded commands hold no machine's paths), otherwise absolute."""
-        if relative is None:
+    def _repo_file(name_or_path: str | None) -> str | None:
+        """A recipe config (`recipes/configs/...`, or the packaged copy outside a checkout): relative to the
+        working directory when it lies below it (so recorded commands hold no machine's paths), else absolute."""
+        if name_or_path is None:
             return None
-        path = REPO_ROOT / relative
-        if not path.is_file():
-            raise ValueError(f"recipe config {relative!r} not found at {path}")
+        path = resolve_recipe_config(name_or_path).resolve()
         try:
             return str(path.relative_to(Path.cwd()))
         except ValueError:
@@ -258,9 +258,9 @@ class ExperimentRunner:
         return self.out / "runs" / run.name
 
     def train_runs(self, caches: dict[str, str]) -> None:
-        from ..recipe_args import parse_recipe_args
-        from ..training_recipe import RESULTS_FILE as TRAIN_RESULTS
-        from ..training_recipe import run_training
+        from ..training.arguments import parse_recipe_args
+        from ..training.recipe import RESULTS_FILE as TRAIN_RESULTS
+        from ..training.recipe import run_training
 
         self.commands.setdefault("train", {})
         for run in tqdm(self.runs, desc="train connectors", disable=not self.progress):
@@ -279,7 +279,7 @@ class ExperimentRunner:
     def backbone(self) -> tuple[Any, Any]:
         """The frozen backbone and tokenizer, loaded once for every evaluation."""
         if self._backbone is None:
-            from ..backbone_loading import load_backbone
+            from ..backbones.loading import load_backbone
 
             self.log(f"evaluation: loading backbone {self.preset.backbone}")
             # the backbone, dtype and kernels the connectors were trained against
@@ -294,7 +294,7 @@ class ExperimentRunner:
 
     def backbone_arguments(self) -> Any:
         """The recipe's `ModelArguments` (its YAML config and the runner's flags), shared by every run."""
-        from ..recipe_args import parse_recipe_args
+        from ..training.arguments import parse_recipe_args
 
         run = self.runs[0] if self.runs else plan_runs(self.preset)[0]
         return parse_recipe_args(self.recipe_argv(run, run.cache))[0]
@@ -312,8 +312,8 @@ class ExperimentRunner:
         return evaluations
 
     def _evaluate_run(self, run: RunSpec, cache_name: str) -> dict[str, Any]:
-        from .evaluate import evaluate_connector
-        from .stages import recipe_value
+        from ..eval.evaluate import evaluate_connector
+        from .steps import recipe_value
 
         backbone, tokenizer = self.backbone()
         decodings = ["likelihood"] + (["generation"] if self.preset.decodes_by_generation(run.name) else [])
@@ -353,7 +353,7 @@ class ExperimentRunner:
     # ----------------------------------------------------------------------------------------- 5. heads
     def train_heads(self, caches: dict[str, str]) -> dict[str, dict[str, Any]]:
         """Non-LLM heads (one per task) on the ego's camera+lidar windows: `{kind: {"records", "training"}}`."""
-        from .stages import run_sequence_heads
+        from .steps import run_sequence_heads
 
         results = {}
         for kind in self.head_kinds:
@@ -378,8 +378,8 @@ class ExperimentRunner:
     def assemble(
         self, evaluations: dict[str, dict[str, Any]], heads: dict[str, dict[str, Any]]
     ) -> dict[str, Any]:
-        """Every figure of the experiment as one JSON-ready dict (see `bev_connector.eval.report`)."""
-        from .stages import dataset_summary, majority_records
+        """Every figure of the experiment as one JSON-ready dict (see `bev_connector.experiments.report`)."""
+        from .steps import dataset_summary, majority_records
 
         preset = self.preset
         evaluate = lambda records: evaluate_records(  # noqa: E731
@@ -450,7 +450,7 @@ class ExperimentRunner:
         return stages
 
     def _setup(self) -> dict[str, Any]:
-        from ..backbone_loading import resolve_dtype
+        from ..backbones.loading import resolve_dtype
 
         preset = self.preset
         args = self.backbone_arguments()
@@ -544,7 +544,7 @@ class ExperimentRunner:
 
     def _check_same_dataset(self) -> None:
         """Every stage under OUT/ must come from one dataset: refuse to resume on a different one."""
-        from .stages import dataset_fingerprint
+        from .steps import dataset_fingerprint
 
         path = self.out / "experiment.json"
         current = {
@@ -562,7 +562,7 @@ class ExperimentRunner:
             _write_json(path, {**current, "preset": self.preset.name})
 
     def _check_splits(self) -> None:
-        from .stages import split_episodes
+        from .steps import split_episodes
 
         episodes = split_episodes(self.dataset_dir)
         for split in ("train", "validation", "test"):

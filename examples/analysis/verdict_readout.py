@@ -1,6 +1,6 @@
 """How a trained connector's LLM reads each task, on validation and on training data.
 
-    python examples/verdict_readout.py --connector DIR [--splits validation,train] [--train-stride 5] \
+    python examples/analysis/verdict_readout.py --connector DIR [--splits validation,train] [--train-stride 5] \
         -- RECIPE FLAGS
 
 The recipe flags are those of `recipes/train.py` that pick the backbone and data (`--config`, `--backbone`,
@@ -27,9 +27,10 @@ from torch.utils.data import DataLoader, Subset
 from transformers import EvalPrediction
 
 from bev_connector.data.collator import METADATA_KEYS
-from bev_connector.eval.metrics import TASKS, roc_auc
-from bev_connector.training import build_compute_metrics, first_token_class_scores
-from bev_connector.training_recipe import build_datasets, prepare_readout
+from bev_connector.eval.metrics import roc_auc
+from bev_connector.tasks import TASKS
+from bev_connector.training.recipe import build_datasets, prepare_readout
+from bev_connector.training.trainer import build_compute_metrics, first_token_class_scores
 
 
 def verdict_scores(

@@ -1,8 +1,9 @@
 """The seed paper's reported figures (percent), printed beside ours in the experiment report.
 
 Source: "Vehicle-to-Infrastructure Collaborative Spatial Perception via Multimodal Large Language Models",
-Table I, Table II, Fig. 4 and its text (DESIGN.md §5). The paper gives Fig. 3 (accuracy against the number of
-helpers) only as a plot, with no numbers in the text, so there is nothing to print beside ours for it.
+Table I, Table II, Fig. 4 and its text (docs/design.md, "The paper's numbers"). The paper gives Fig. 3 (accuracy
+against the number of helpers) only as a plot, with no numbers in the text, so there is nothing to print beside
+ours for it.
 Their data came from CARLA + MATLAB ray tracing on Town10 and their LLM was Llama-3.2-11B-Vision; ours come from
 our own simulator, so only the comparisons carry over, not the values.
 """

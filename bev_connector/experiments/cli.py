@@ -11,7 +11,7 @@ from ..redaction import command_line
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    from .experiment_plan import FIG3_MODES, PRESETS
+    from .plan import FIG3_MODES, PRESETS
 
     parser.add_argument("--preset", choices=sorted(PRESETS), default="small", help="scale of the experiments")
     parser.add_argument("--out", required=True, help="output folder; a rerun into the same folder resumes")
@@ -52,7 +52,7 @@ RUNNER_OWNED_FIELDS = ("config", "output_dir", "dataset_dir", "cache_name", "bac
 
 def training_overrides(items: list[str]) -> dict[str, Any]:
     """`["alignment_steps=400", ...]` -> `{"alignment_steps": 400}`; unknown or runner-owned fields are errors."""
-    from ..recipe_args import check_known_fields
+    from ..training.arguments import check_known_fields
 
     overrides: dict[str, Any] = {}
     for item in items:
@@ -69,7 +69,7 @@ def training_overrides(items: list[str]) -> dict[str, Any]:
 
 def preset_from_args(args: argparse.Namespace) -> Any:
     """The preset named by `--preset`, with the command line's changes."""
-    from .experiment_plan import get_preset
+    from .plan import get_preset
 
     preset = get_preset(args.preset)
     changes: dict[str, Any] = {}
@@ -87,7 +87,7 @@ def preset_from_args(args: argparse.Namespace) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .experiments import run_experiments, summary_line
+    from .runner import run_experiments, summary_line
 
     preset = preset_from_args(args)
     # the arguments `bev_connector.cli.main` was given: `examples/demo.py` calls it with its own
