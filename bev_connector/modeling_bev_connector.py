@@ -445,10 +445,35 @@ class EgoCrossAttention(nn.Module):
         )
 
     def forward(self, ego_tokens: torch.Tensor, bev_tokens: torch.Tensor) -> torch.Tensor:
-        """`[B, g*g, D_q]`, `[B, N_q, D_q]` -> `[B, g*g, D_q]`."""
+        """`[B, g*g, D_q]`, `[B, N_q, D_q]` -> `[B, g*g, D_q]`.
+
+        The attention is written out on `nn.MultiheadAttention`'s own parameters (so saved connectors keep their
+        tensor names) instead of calling its forward: there, the kernels chosen for the in-projection of the
+        transposed, non-contiguous query depend on whether the weights require grad, so a frozen, reloaded
+        connector differed from the trainable one it was saved from by up to ~3e-7. Here every projection is
+        one `addmm` over contiguous `[B*L, D_q]` rows, whatever `requires_grad` is: reloads are bit-exact.
+        """
+        attention = self.attention
+        batch, num_queries, width = ego_tokens.shape
+        heads = attention.num_heads
+        w_q, w_k, w_v = attention.in_proj_weight.chunk(3)
+        b_q, b_k, b_v = attention.in_proj_bias.chunk(3)
+
+        def project(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+            """`[B, L, D_q]` -> `[B, heads, L, D_q / heads]`."""
+            rows = F.linear(x.reshape(-1, width), weight, bias)
+            return rows.view(batch, -1, heads, width // heads).transpose(1, 2)
+
         keys = self.key_norm(bev_tokens)
-        attended, _ = self.attention(self.query_norm(ego_tokens), keys, keys, need_weights=False)
-        return ego_tokens + attended
+        attended = F.scaled_dot_product_attention(
+            project(self.query_norm(ego_tokens), w_q, b_q),
+            project(keys, w_k, b_k),
+            project(keys, w_v, b_v),
+            dropout_p=attention.dropout if self.training else 0.0,
+        )  # [B, heads, g*g, D_q / heads]
+        attended = attended.transpose(1, 2).reshape(batch * num_queries, width)
+        out = F.linear(attended, attention.out_proj.weight, attention.out_proj.bias)
+        return ego_tokens + out.view(batch, num_queries, width)
 
 
 def masked_token_mean(tokens: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
