@@ -2,13 +2,55 @@
 
 from __future__ import annotations
 
+import dataclasses
+import difflib
+import functools
+import inspect
+import os
 from typing import Any
 
-from transformers import PretrainedConfig
+from transformers import GenerationConfig, PretrainedConfig
 
 TEMPORAL_WINDOWS = ("causal", "symmetric")
 HELPER_FUSIONS = ("concat", "max")
 MODALITIES = ("camera+lidar", "camera", "lidar")
+FLOAT_FIELDS = ("bev_range_m", "target_embedding_std", "dropout", "initializer_range")
+OPTIONAL_STRING_FIELDS = ("backbone_name_or_path", "system_prompt")
+# Keys `attach()` and `BevInjectedModel.save_pretrained` record beside the fields: `name -> (types, expected form)`.
+RECORDED_KEYS: dict[str, tuple[tuple[type, ...], str]] = {
+    "placeholder_token": ((str, type(None)), "a string or null"),
+    "placeholder_token_id": ((int, type(None)), "an integer or null"),
+    "lora_adapter_subfolder": ((str, type(None)), "a string or null"),
+}
+
+
+@functools.cache
+def _transformers_config_keys() -> frozenset[str]:
+    """Keys that transformers' own `PretrainedConfig` writes or accepts in a `config.json`."""
+    keys = {field.name for field in dataclasses.fields(PretrainedConfig)}
+    keys |= set(PretrainedConfig().to_dict())
+    # consumed by `PretrainedConfig.__post_init__` / `from_dict` (older transformers also wrote some of them)
+    keys |= {
+        "model_type", "torch_dtype", "name_or_path", "_name_or_path", "_commit_hash", "num_labels",
+        "output_attentions", "attn_implementation", "experts_implementation", "per_layer_config",
+        "_attn_implementation", "_attn_implementation_internal", "_experts_implementation",
+        "_experts_implementation_internal", "_from_auto", "_from_pipeline",
+    }  # fmt: skip
+    keys |= set(GenerationConfig._get_default_generation_params())  # popped, with a warning, by transformers
+    return frozenset(keys)
+
+
+def _type_name(value: object) -> str:
+    return type(value).__name__
+
+
+def _as_float(name: str, value: Any) -> float:
+    """`value` as a float; a `ValueError` naming the field for anything but a real number (a string, a bool)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(
+            f"BevConnectorConfig.{name} must be a number (float), got {value!r} ({_type_name(value)})"
+        )
+    return float(value)
 
 
 class BevConnectorConfig(PretrainedConfig):
@@ -167,10 +209,11 @@ class BevConnectorConfig(PretrainedConfig):
         initializer_range: float = 0.02,
         **kwargs: Any,
     ) -> None:
+        self._check_extra_keys(kwargs)
         self.bev_channels = bev_channels
         self.bev_height = bev_height
         self.bev_width = bev_width
-        self.bev_range_m = float(bev_range_m)
+        self.bev_range_m = _as_float("bev_range_m", bev_range_m)
         self.num_frames = num_frames
         self.temporal_window = temporal_window
         self.max_agents = max_agents
@@ -186,7 +229,7 @@ class BevConnectorConfig(PretrainedConfig):
         self.max_instruction_tokens = max_instruction_tokens
         self.ego_token_grid = ego_token_grid
         self.llm_hidden_size = llm_hidden_size
-        self.target_embedding_std = float(target_embedding_std)
+        self.target_embedding_std = _as_float("target_embedding_std", target_embedding_std)
         self.backbone_name_or_path = backbone_name_or_path
         self.system_prompt = system_prompt
         self.use_temporal_fusion = use_temporal_fusion
@@ -201,10 +244,46 @@ class BevConnectorConfig(PretrainedConfig):
         self.num_readout_tasks = num_readout_tasks
         self.readout_asked_task = readout_asked_task
         self.modality = modality
-        self.dropout = dropout
-        self.initializer_range = initializer_range
+        self.dropout = _as_float("dropout", dropout)
+        self.initializer_range = _as_float("initializer_range", initializer_range)
         super().__init__(**kwargs)
         self.validate()
+
+    @classmethod
+    def field_names(cls) -> tuple[str, ...]:
+        """The connector's own fields (the arguments of `__init__`)."""
+        return tuple(name for name in inspect.signature(cls.__init__).parameters if name not in ("self", "kwargs"))
+
+    @classmethod
+    def _check_extra_keys(cls, kwargs: dict[str, Any]) -> None:
+        """Refuse a key that is neither a field, one of `RECORDED_KEYS`, nor transformers' own config key.
+
+        A misspelt switch would otherwise be stored as an attribute nobody reads, and build another model.
+        """
+        known = set(cls.field_names()) | set(RECORDED_KEYS)
+        unknown = [key for key in kwargs if key not in known and key not in _transformers_config_keys()]
+        if unknown:
+            hints = []
+            for key in unknown:
+                close = difflib.get_close_matches(key, sorted(known), n=1)
+                hints.append(f"{key!r}" + (f" (did you mean {close[0]!r}?)" if close else ""))
+            raise ValueError(f"BevConnectorConfig got unknown field(s): {', '.join(hints)}")
+        for key, (types, form) in RECORDED_KEYS.items():
+            value = kwargs.get(key)
+            if isinstance(value, bool) or not isinstance(value, types):
+                raise ValueError(f"BevConnectorConfig.{key} must be {form}, got {value!r} ({_type_name(value)})")
+
+    @classmethod
+    def from_pretrained(cls, pretrained_model_name_or_path: str | os.PathLike[str], **kwargs: Any):
+        """`PretrainedConfig.from_pretrained`, with a bad `config.json` reported as a `ValueError` naming the
+        file (or the Hub id) and the field."""
+        try:
+            return super().from_pretrained(pretrained_model_name_or_path, **kwargs)
+        except ValueError as error:
+            source = os.fspath(pretrained_model_name_or_path)
+            if os.path.isdir(source):
+                source = os.path.join(source, "config.json")
+            raise ValueError(f"{source}: {error}") from error
 
     @property
     def bev_resolution_m(self) -> float:
@@ -235,7 +314,9 @@ class BevConnectorConfig(PretrainedConfig):
         for name in positive:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
-                raise ValueError(f"BevConnectorConfig.{name} must be a positive integer, got {value!r}")
+                raise ValueError(
+                    f"BevConnectorConfig.{name} must be a positive integer, got {value!r} ({_type_name(value)})"
+                )
         switches = [
             "use_temporal_fusion", "use_multi_agent_warp", "use_helpers", "use_qformer", "use_ego_cross_attention",
             "use_link_geometry", "instruction_aware_link_token", "use_readout_token", "readout_asked_task",
@@ -243,8 +324,17 @@ class BevConnectorConfig(PretrainedConfig):
         for name in switches:
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(
-                    f"BevConnectorConfig.{name} must be True or False, got {getattr(self, name)!r}"
+                    f"BevConnectorConfig.{name} must be True or False (bool), got {getattr(self, name)!r} "
+                    f"({_type_name(getattr(self, name))})"
                 )
+        for name in OPTIONAL_STRING_FIELDS:
+            value = getattr(self, name)
+            if value is not None and not isinstance(value, str):
+                raise ValueError(
+                    f"BevConnectorConfig.{name} must be a string or None, got {value!r} ({_type_name(value)})"
+                )
+        for name in FLOAT_FIELDS:
+            _as_float(name, getattr(self, name))  # also after an assignment to the attribute
         if self.instruction_aware_link_token and not self.use_link_geometry:
             raise ValueError(
                 "BevConnectorConfig.instruction_aware_link_token=True needs use_link_geometry=True (it modulates "
