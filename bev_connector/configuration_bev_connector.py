@@ -252,7 +252,9 @@ class BevConnectorConfig(PretrainedConfig):
     @classmethod
     def field_names(cls) -> tuple[str, ...]:
         """The connector's own fields (the arguments of `__init__`)."""
-        return tuple(name for name in inspect.signature(cls.__init__).parameters if name not in ("self", "kwargs"))
+        return tuple(
+            name for name in inspect.signature(cls.__init__).parameters if name not in ("self", "kwargs")
+        )
 
     @classmethod
     def _check_extra_keys(cls, kwargs: dict[str, Any]) -> None:
@@ -271,7 +273,9 @@ class BevConnectorConfig(PretrainedConfig):
         for key, (types, form) in RECORDED_KEYS.items():
             value = kwargs.get(key)
             if isinstance(value, bool) or not isinstance(value, types):
-                raise ValueError(f"BevConnectorConfig.{key} must be {form}, got {value!r} ({_type_name(value)})")
+                raise ValueError(
+                    f"BevConnectorConfig.{key} must be {form}, got {value!r} ({_type_name(value)})"
+                )
 
     @classmethod
     def from_pretrained(cls, pretrained_model_name_or_path: str | os.PathLike[str], **kwargs: Any):
