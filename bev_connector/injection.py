@@ -31,7 +31,7 @@ from transformers.modeling_outputs import CausalLMOutputWithPast
 
 from .backbones import introspection as backbones
 from .configuration_bev_connector import BevConnectorConfig
-from .modeling_bev_connector import BevConnectorOutput, BevInjectionConnector
+from .modeling_bev_connector import BevConnectorOutput, BevInjectionConnector, check_connector_source
 from .prompting import PLACEHOLDER_TOKEN, add_placeholder_token
 from .sequence_assembly import AssembledInputs, assemble_inputs, select_instruction
 from .tasks import IGNORE_INDEX
@@ -611,9 +611,10 @@ def resolve_connector_folder(
     """A local folder holding a saved connector: `path_or_repo_id` itself if it is a folder, else a snapshot of
     the Hub repo `path_or_repo_id` with the connector's files only (config, safetensors, adapter, card).
 
-    Raises a `ValueError` when it is neither a folder nor a repo that can be fetched (e.g. offline and not cached).
+    Raises a `ValueError` when it is neither a folder nor a repo that can be fetched (e.g. offline and not cached);
+    at once, with no Hub request, for a local-looking path that does not exist (`./x`, `/x`, `~/x`, `a/b/c`).
     """
-    path = os.fspath(path_or_repo_id)
+    path = check_connector_source(path_or_repo_id)
     if os.path.isdir(path):
         return path
     from huggingface_hub import snapshot_download

@@ -17,7 +17,10 @@ Pipeline for a batch `bev [B, A, T, C, H, W]` (agent 0 is the ego), `poses [B, A
 from __future__ import annotations
 
 import math
+import os
+import re
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -41,7 +44,46 @@ __all__ = [
     "BevInjectionConnectorPreTrainedModel",
     "BevInjectionConnector",
     "component_parameter_counts",
+    "check_connector_source",
 ]
+
+# What `huggingface_hub` accepts as a repo id: `name` or `namespace/name`, word characters, `-` and `.`.
+_HUB_ID = re.compile(r"^(?:[\w.-]+/)?[\w.-]+$")
+_NOT_FINITE_SHOWN = 5  # tensors named in a non-finite-weights error
+
+
+def looks_like_local_path(source: str) -> bool:
+    """Whether `source` can only mean a local path: it starts with `./`, `../`, `/` or `~`, or it holds an OS
+    separator and is not a `namespace/name` Hub id (`a/b/c`, `a\\b`, `x/`)."""
+    if source in (".", "..") or source.startswith(("./", "../", "/", "~", ".\\", "..\\")):
+        return True
+    separators = {os.sep, "/"} | ({os.altsep} if os.altsep else set())
+    if not any(sep in source for sep in separators):
+        return False  # a bare name: a Hub id without a namespace
+    return os.sep != "/" and os.sep in source or not _HUB_ID.match(source) or ".." in source or "--" in source
+
+
+def check_connector_source(source: str | os.PathLike[str]) -> str:
+    """`source` as a string, with `~` expanded; a `ValueError` at once when it is a local-looking path (see
+    `looks_like_local_path`) that does not exist, so that no Hub request is made for it."""
+    path = os.fspath(source)
+    expanded = os.path.expanduser(path)
+    if os.path.exists(expanded):
+        return expanded
+    if looks_like_local_path(path):
+        raise ValueError(
+            f"connector folder {path!r} does not exist (a local path, so the Hub was not asked; a Hub id has "
+            "the form 'namespace/name')"
+        )
+    return path
+
+
+def _weights_file(source: str) -> str:
+    """The connector's weights file inside a local folder (or the source itself, for a Hub id), for messages."""
+    for name in ("model.safetensors", "model.safetensors.index.json"):
+        if os.path.isfile(os.path.join(source, name)):
+            return os.path.join(source, name)
+    return source
 
 
 @dataclass
@@ -593,6 +635,67 @@ class BevInjectionConnectorPreTrainedModel(PreTrainedModel):
     base_model_prefix = "bev_connector"
     main_input_name = "bev"
     supports_gradient_checkpointing = False
+
+    @classmethod
+    def from_pretrained(
+        cls, pretrained_model_name_or_path: str | os.PathLike[str], *model_args: Any, **kwargs: Any
+    ):
+        """`PreTrainedModel.from_pretrained`, strict: a connector loads whole and finite, or not at all.
+
+        transformers re-initialises a weight missing from the file, drops an unexpected one, and only warns;
+        for the one trained part of the model that would be a silently different model. Here each of these is
+        a `ValueError` naming the tensors: missing, unexpected or mismatched tensors, NaN or infinite weights, and
+        a weights file that cannot be read (naming the file). A local-looking path that does not exist fails at
+        once, without a Hub request (`check_connector_source`); a bad `config.json` names the file and the field
+        (`BevConnectorConfig`). `output_loading_info=True` still returns `(model, info)`.
+        """
+        source = check_connector_source(pretrained_model_name_or_path)
+        return_info = kwargs.pop("output_loading_info", False)
+        ignore_mismatched_sizes = kwargs.pop("ignore_mismatched_sizes", False)
+        try:
+            # transformers' own switch lets the load finish, so that the mismatches are reported below, by name
+            model, info = super().from_pretrained(
+                source, *model_args, output_loading_info=True, ignore_mismatched_sizes=True, **kwargs
+            )
+        except Exception as error:
+            # safetensors' own errors (a truncated or garbled file) name no file
+            if type(error).__name__ == "SafetensorError" or "safetensors" in type(error).__module__:
+                raise ValueError(
+                    f"{_weights_file(source)}: not a readable safetensors file, truncated or corrupt "
+                    f"({type(error).__name__}: {error})"
+                ) from error
+            raise
+        problems = []
+        for kind in ("missing_keys", "unexpected_keys"):
+            if info.get(kind):
+                problems.append(f"{kind.split('_')[0]} tensors {sorted(info[kind])}")
+        if info.get("mismatched_keys") and not ignore_mismatched_sizes:
+            shapes = [
+                f"{name} (file {list(saved)}, connector {list(expected)})"
+                for name, saved, expected in sorted(info["mismatched_keys"], key=lambda item: item[0])
+            ]
+            problems.append(f"tensors of another shape: {', '.join(shapes)}")
+        if info.get("error_msgs"):
+            problems.append("; ".join(info["error_msgs"]))
+        if problems:
+            raise ValueError(
+                f"{_weights_file(source)} does not match the connector its config.json describes: "
+                f"{'; '.join(problems)} (a damaged file, or saved with other component switches?)"
+            )
+        not_finite = [
+            name
+            for name, tensor in model.state_dict().items()
+            if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all())
+        ]
+        if not_finite:
+            shown = ", ".join(not_finite[:_NOT_FINITE_SHOWN])
+            more = (
+                f" and {len(not_finite) - _NOT_FINITE_SHOWN} more"
+                if len(not_finite) > _NOT_FINITE_SHOWN
+                else ""
+            )
+            raise ValueError(f"{_weights_file(source)} holds NaN or infinite weights in {shown}{more}")
+        return (model, info) if return_info else model
 
     @torch.no_grad()
     def _init_weights(self, module: nn.Module) -> None:
