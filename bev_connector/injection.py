@@ -267,11 +267,21 @@ class BevInjectedModel(nn.Module):
             token_aligned: extra backbone inputs whose dim 1 runs over `input_ids` (Mllama's `cross_attention_mask`).
             rsu_position: `[B, 3]` the RSU antenna's world position (for a connector with `use_link_geometry`).
         """
-        if not isinstance(bev, torch.Tensor) or bev.ndim != 6:
-            raise ValueError(
-                f"bev must be a tensor of shape [B, A, T, C, H, W], got {getattr(bev, 'shape', bev)!r}"
-            )
+        # Checked before anything runs, so a mistake is named here rather than deep inside torch.
+        for name, value in (
+            ("bev", bev), ("poses", poses), ("agent_mask", agent_mask), ("input_ids", input_ids),
+            ("attention_mask", attention_mask), ("labels", labels), ("instruction_input_ids", instruction_input_ids),
+            ("instruction_attention_mask", instruction_attention_mask), ("rsu_position", rsu_position),
+        ):  # fmt: skip
+            if value is not None or name in ("bev", "poses", "agent_mask"):
+                _require_tensor(name, value)
+        if bev.ndim != 6:
+            raise ValueError(f"bev must be a tensor of shape {_INPUT_FORMS['bev']}, got {list(bev.shape)}")
         batch = bev.shape[0]
+        if batch == 0:
+            raise ValueError(
+                f"empty batch: bev {list(bev.shape)} has no sample (B=0); pass at least one sample"
+            )
         device = self.device
         if input_ids is None:
             input_ids = torch.zeros(batch, 0, dtype=torch.long, device=device)
@@ -318,6 +328,13 @@ class BevInjectedModel(nn.Module):
             instruction_attention_mask = instruction_attention_mask.to(device)
         elif instruction_attention_mask is not None:
             raise ValueError("instruction_attention_mask was given without instruction_input_ids")
+        labelled = None if labels is None else _labelled_positions(labels, attention_mask, placeholder_mask)
+        self._check_token_ids(input_ids, instruction_input_ids, labels, labelled)
+        self._check_sequence_length(
+            attention_mask,
+            None if splice else instruction_attention_mask,
+            0 if splice else self.config.num_injected_tokens,
+        )
 
         instruction_embeds, instruction_mask = self._instruction_for_qformer(
             input_ids,
@@ -355,6 +372,61 @@ class BevInjectedModel(nn.Module):
             token_aligned={k: v.to(device) for k, v in (token_aligned or {}).items()},
         )
         return assembled, connector_output
+
+    def _check_token_ids(
+        self,
+        input_ids: torch.LongTensor,
+        instruction_input_ids: torch.LongTensor | None,
+        labels: torch.LongTensor | None,
+        labelled: torch.BoolTensor | None,
+    ) -> None:
+        """Raise a `ValueError` naming the argument when a token id cannot be looked up in the backbone's
+        vocabulary (the placeholder id, which is never looked up, excepted) or a label where the loss is taken
+        (`labelled [B, S]`) is not a token id."""
+        rows = backbones.embedding_table_rows(self.backbone)
+        for name, ids in (("input_ids", input_ids), ("instruction_input_ids", instruction_input_ids)):
+            if ids is None or ids.numel() == 0:
+                continue
+            if ids.is_floating_point() or ids.dtype == torch.bool:
+                raise ValueError(f"{name} must hold integer token ids, got dtype {ids.dtype}")
+            looked_up = ids if self.placeholder_token_id is None else ids[ids != self.placeholder_token_id]
+            if looked_up.numel() and (int(looked_up.min()) < 0 or int(looked_up.max()) >= rows):
+                raise ValueError(
+                    f"{name} holds token ids outside the backbone's vocabulary [0, {rows}): min "
+                    f"{int(looked_up.min())}, max {int(looked_up.max())} (a tokenizer of another model?)"
+                )
+        if labels is not None and labelled is not None:
+            head = (
+                self.backbone.get_output_embeddings()
+                if hasattr(self.backbone, "get_output_embeddings")
+                else None
+            )
+            vocab = int(getattr(head, "out_features", 0) or rows)
+            targets = labels[labelled]
+            if targets.numel() and (int(targets.min()) < 0 or int(targets.max()) >= vocab):
+                raise ValueError(
+                    f"labels must be token ids in [0, {vocab}) or {IGNORE_INDEX} (no loss), got min "
+                    f"{int(targets.min())}, max {int(targets.max())}"
+                )
+
+    def _check_sequence_length(
+        self, attention_mask: torch.Tensor, prefix_mask: torch.Tensor | None, num_inserted: int
+    ) -> None:
+        """Raise a `ValueError` when the assembled sequence would need more positions than the backbone has
+        (GPT-2 then fails deep in torch; a RoPE model such as Llama would run, silently, beyond its training)."""
+        limit = getattr(backbones.text_config_of(self.backbone), "max_position_embeddings", None)
+        if not isinstance(limit, int):
+            return
+        # position ids count attended tokens only (sequence_assembly.with_positions)
+        text = attention_mask.long().sum(dim=1)
+        prefix = prefix_mask.long().sum(dim=1) if prefix_mask is not None else torch.zeros_like(text)
+        needed = int((text + prefix).max()) + num_inserted if text.numel() else num_inserted
+        if needed > limit:
+            raise ValueError(
+                f"the assembled sequence needs {needed} positions (input_ids {int(text.max())}, instruction "
+                f"prefix {int(prefix.max())}, injected tokens {num_inserted}), more than the backbone's "
+                f"max_position_embeddings={limit}: shorten the prompt"
+            )
 
     # ------------------------------------------------------------------------------------------ forward
     def forward(
@@ -633,6 +705,50 @@ def resolve_connector_folder(
             f"{path!r} is neither a folder written by BevInjectedModel.save_pretrained nor a Hub repo that could be "
             f"fetched ({type(error).__name__}: {error})"
         ) from error
+
+
+_INPUT_FORMS = {
+    "bev": "[B, A, T, C, H, W] (float)",
+    "poses": "[B, A, T, 6] (float)",
+    "agent_mask": "[B, A] (bool)",
+    "input_ids": "[B, S] (long)",
+    "attention_mask": "[B, S] (0/1)",
+    "labels": "[B, S] (long, -100 where no loss is taken)",
+    "instruction_input_ids": "[B, L] (long)",
+    "instruction_attention_mask": "[B, L] (0/1)",
+    "rsu_position": "[B, 3] (float)",
+}
+
+
+def _require_tensor(name: str, value: object) -> None:
+    """A `ValueError` naming the argument and its expected form when `value` is not a `torch.Tensor`."""
+    if not isinstance(value, torch.Tensor):
+        hint = (
+            " (convert it with torch.as_tensor)"
+            if isinstance(value, (list, tuple)) or hasattr(value, "__array__")
+            else ""
+        )
+        raise ValueError(
+            f"{name} must be a torch.Tensor of shape {_INPUT_FORMS[name]}, got {type(value).__name__}{hint}"
+        )
+
+
+def _labelled_positions(
+    labels: torch.Tensor, attention_mask: torch.Tensor, placeholder_mask: torch.Tensor | None
+) -> torch.BoolTensor:
+    """`[B, S]` bool: where the loss is taken (a label, attended, not a placeholder). A `ValueError` with the
+    count when there is no such position: the loss over zero tokens is NaN (0 / 0), and training on it would go
+    on without a word."""
+    labelled = (labels != IGNORE_INDEX) & attention_mask.bool()
+    if placeholder_mask is not None:
+        labelled &= ~placeholder_mask
+    if not bool(labelled.any()):
+        raise ValueError(
+            f"labels label no token: all {labels.numel()} positions of labels {list(labels.shape)} are "
+            f"{IGNORE_INDEX}, padding or placeholders, so the loss would be NaN; label the answer tokens, or "
+            "pass labels=None"
+        )
+    return labelled
 
 
 def _check_hidden_size(

@@ -765,6 +765,10 @@ class BevInjectionConnector(BevInjectionConnectorPreTrainedModel):
         if not isinstance(bev, torch.Tensor) or bev.ndim != 6:
             raise ValueError(f"bev must be a tensor of shape {expected}, got {_shape(bev)}")
         b, a, t, c, h, w = bev.shape
+        if b == 0:
+            raise ValueError(
+                f"empty batch: bev {list(bev.shape)} has no sample (B=0); pass at least one sample"
+            )
         if not 1 <= a <= cfg.max_agents:
             raise ValueError(
                 f"bev has {a} agents (dim 1); expected 1..max_agents={cfg.max_agents}: {expected}"
