@@ -251,15 +251,46 @@ def check_known_fields(config: dict[str, Any], source: str) -> None:
 
 
 def _coerce(value: Any, action: argparse.Action) -> Any:
-    """YAML reads `1e-4` as a string: convert string values with the flag's own type."""
+    """YAML reads `1e-4` as a string: convert string values with the flag's own type.
+
+    A value the type refuses (`num_query_tokens: four`) is a `ValueError` naming the field and the expected type,
+    as is a YAML number of the wrong kind (`num_query_tokens: 4.5`, `bev_range_m: true`).
+    """
     convert = action.type
     if convert is None or not callable(convert):
         return value
-    if isinstance(value, str):
-        return convert(value)
+
+    def one(item: Any) -> Any:
+        if item is None:
+            return item
+        if isinstance(item, str):
+            try:
+                return convert(item)
+            except (TypeError, ValueError, argparse.ArgumentTypeError) as error:
+                raise _field_type_error(action, item) from error
+        if convert in (int, float) and (
+            isinstance(item, bool)
+            or not isinstance(item, (int, float))
+            or convert is int
+            and isinstance(item, float)
+            and not item.is_integer()
+        ):
+            raise _field_type_error(action, item)
+        return int(item) if convert is int else item
+
     if isinstance(value, list):
-        return [convert(v) if isinstance(v, str) else v for v in value]
-    return value
+        return [one(v) for v in value]
+    return one(value)
+
+
+def _field_type_error(action: argparse.Action, value: Any) -> ValueError:
+    """`ValueError` naming a `--config` field, the type it takes and the value it got."""
+    expected = getattr(action.type, "__name__", str(action.type))
+    if expected == "string_to_bool":
+        expected = "bool (true/false)"
+    return ValueError(
+        f"--config field {action.dest!r} must be {expected}, got {value!r} ({type(value).__name__})"
+    )
 
 
 def parse_recipe_args(argv: Sequence[str] | None = None, prog: str | None = None) -> tuple[Any, ...]:
