@@ -98,8 +98,9 @@ def test_interrupted_run_is_never_complete_and_resumes(dataset, encoder_dir, cac
     encode_agent_frames(agent_frames, encoder, uninterrupted, batch_size=4, flush_every=1, progress=False)
     np.testing.assert_array_equal(resumed.features, BevFeatureCache(uninterrupted).features)
     np.testing.assert_allclose(resumed.features, cache.features, rtol=1e-2, atol=1e-3)
-    with pytest.raises(FileExistsError):
-        encode_agent_frames(agent_frames, encoder, out, progress=False)
+    assert encode_agent_frames(agent_frames, encoder, out, progress=False) == out  # same fingerprint: kept
+    with pytest.raises(FileExistsError, match="fingerprint"):  # another one is refused
+        encode_agent_frames(agent_frames, encoder, out, modality="lidar", progress=False)
 
 
 def test_gather_window_clamps_to_the_episode_and_masks(dataset, cache):

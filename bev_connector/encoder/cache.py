@@ -8,19 +8,23 @@ DIR/bev_cache/NAME/
   index.json     {"<episode>/<frame>/<agent>": row}
   meta.npz       episode_id, frame_index, agent_index, pose (measured), shared of every row
   config.json    the encoder's BevEncoderConfig
-  cache.json     what was encoded with what: rows, modality, encoder folder, dataset fingerprint, shape
+  cache.json     what was encoded with what: rows, modality, encoder folder, dataset fingerprint, shape,
+                 the encoder weights' digest and the cache's `fingerprint` (a digest of all of these)
 ```
 
 The cache is written into `NAME.partial/` and renamed to `NAME/` only when complete, so a folder named `NAME`
 is always whole. An interrupted run resumes from `NAME.partial/progress.json` when called again with the same
-encoder and dataset.
+encoder and dataset. Encoding again into a complete cache of the same fingerprint does nothing; one of another
+fingerprint is refused unless `overwrite`.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
+import zipfile
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -28,12 +32,44 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from ..atomic_write import atomic_write_json, atomic_write_text, read_json
 from .configuration_bev_encoder import BevEncoderConfig
 from .inputs import columns_for, encoder_inputs_from_rows, load_split_table
 from .modeling_bev_encoder import BevEncoder, load_frozen_encoder
 from .window import FramesMeta
 
 CACHE_FORMAT_VERSION = 1
+
+
+# cache.json fields that say what was encoded; the cache's fingerprint is a digest of these
+IDENTITY_FIELDS = (
+    "format_version", "rows", "dataset_fingerprint", "encoder_config", "encoder_weights_sha256", "modality", "shape",
+)  # fmt: skip
+
+
+def cache_fingerprint(info: dict) -> str:
+    """16 hex digits identifying what a cache holds: a digest of its `IDENTITY_FIELDS` (absent ones count as None)."""
+    identity = {key: info.get(key) for key in IDENTITY_FIELDS}
+    text = json.dumps(identity, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def weights_digest(module: torch.nn.Module) -> str:
+    """SHA-256 of a module's tensors (names, dtypes, shapes, bytes): two encoders of one config differ here."""
+    digest = hashlib.sha256()
+    for name, tensor in sorted(module.state_dict().items()):
+        data = tensor.detach().cpu().contiguous().reshape(-1)  # 1-D: 0-d tensors cannot be viewed as bytes
+        digest.update(f"{name}:{data.dtype}:{tuple(data.shape)}".encode())
+        digest.update(data.view(torch.uint8).numpy().tobytes() if data.numel() else b"")
+    return digest.hexdigest()
+
+
+def read_cache_info(path: str | Path) -> dict:
+    """A cache folder's `cache.json`; a damaged one raises a `ValueError` naming it."""
+    info = read_json(Path(path) / "cache.json", "the feature cache's record")
+    if not isinstance(info, dict):
+        raise ValueError(f"{Path(path) / 'cache.json'} must hold a JSON object, got {type(info).__name__}")
+    return info
 
 
 def cache_dir(dataset_dir: str | Path, name: str) -> Path:
@@ -60,18 +96,19 @@ def encode_agent_frames(
             (e.g. `"lidar"` for a camera+lidar encoder) runs it with the other branch switched off.
         batch_size: agent frames per encoder call.
         encoder_source: where the encoder came from, recorded in `cache.json`.
-        overwrite: replace an existing complete cache.
+        overwrite: replace an existing complete cache of another fingerprint (one of the same fingerprint is
+            kept as it is: encoding again would write the same features).
         flush_every: batches between flushes of the memmap and of the resume point.
 
     Returns:
         `out_dir`.
+
+    Raises:
+        FileExistsError: `out_dir` holds a complete cache of another fingerprint (another encoder, modality or
+            dataset) and `overwrite` is False; the message names the folder and both fingerprints.
     """
     out_dir = Path(out_dir)
     modality = modality or encoder.config.modality
-    if out_dir.exists() and not overwrite:
-        raise FileExistsError(
-            f"{out_dir} already holds a cache; pass overwrite=True (--overwrite) to replace it"
-        )
     encoder.eval()
     partial = out_dir.with_name(out_dir.name + ".partial")
     config = encoder.config
@@ -81,9 +118,27 @@ def encode_agent_frames(
         "rows": len(agent_frames),
         "dataset_fingerprint": getattr(agent_frames, "_fingerprint", None),
         "encoder_config": config.to_diff_dict(),
+        "encoder_weights_sha256": weights_digest(encoder),
         "modality": modality,
         "shape": list(shape),
     }
+    fingerprint = cache_fingerprint(json.loads(json.dumps(identity)))
+    if out_dir.exists():
+        existing = None
+        if (out_dir / "cache.json").is_file():
+            try:
+                existing = cache_fingerprint(read_cache_info(out_dir))
+            except ValueError:
+                if not overwrite:  # a damaged record: say so, unless it is to be replaced anyway
+                    raise
+        if existing == fingerprint and (out_dir / "features.npy").is_file():
+            return out_dir  # the same features are there already
+        if not overwrite:
+            found = f"a feature cache of fingerprint {existing}" if existing else "a folder that is no complete cache"
+            raise FileExistsError(
+                f"{out_dir} holds {found}, and this encoding has fingerprint {fingerprint} (another encoder, "
+                "modality or dataset); use another --name, or --overwrite (overwrite=True) to replace it"
+            )
     features, start = _open_partial(partial, identity, shape)
     columns = columns_for(modality)
     table = agent_frames.select_columns(columns).with_format("numpy")  # ~10x faster than Python lists
@@ -107,12 +162,11 @@ def encode_agent_frames(
     features.flush()
     del features
     keys = agent_frames.select_columns(["key"])["key"]
-    (partial / "index.json").write_text(json.dumps({str(k): i for i, k in enumerate(keys)}))
+    atomic_write_text(partial / "index.json", json.dumps({str(k): i for i, k in enumerate(keys)}))
     np.savez(partial / "meta.npz", **FramesMeta.from_agent_frames(agent_frames).as_columns())
     config.to_json_file(str(partial / "config.json"))
-    (partial / "cache.json").write_text(
-        json.dumps({**identity, "encoder": encoder_source, "dtype": "float16"}, indent=2)
-    )
+    record = {**identity, "fingerprint": fingerprint, "encoder": encoder_source, "dtype": "float16"}
+    atomic_write_json(partial / "cache.json", record, indent=2)
     (partial / "progress.json").unlink(missing_ok=True)
     if out_dir.exists():  # overwrite: swap in the new cache, then drop the old one
         old = out_dir.with_name(out_dir.name + ".old")
@@ -129,27 +183,29 @@ def _open_partial(partial: Path, identity: dict, shape: tuple[int, ...]) -> tupl
     """The partial features memmap and the first row still to encode (0 unless a matching run was interrupted)."""
     progress_file = partial / "progress.json"
     if progress_file.exists():
-        progress = json.loads(progress_file.read_text())
+        try:
+            progress = read_json(progress_file, "the unfinished cache's resume point")
+        except ValueError:
+            progress = {}  # a damaged resume point: start the partial cache again
         if (
-            progress.get("identity") == json.loads(json.dumps(identity))
+            isinstance(progress, dict)
+            and progress.get("identity") == json.loads(json.dumps(identity))
             and (partial / "features.npy").exists()
         ):
             return np.lib.format.open_memmap(partial / "features.npy", mode="r+"), int(progress["rows_done"])
     shutil.rmtree(partial, ignore_errors=True)
     partial.mkdir(parents=True)
     features = np.lib.format.open_memmap(partial / "features.npy", mode="w+", dtype=np.float16, shape=shape)
-    progress_file.write_text(json.dumps({"identity": identity, "rows_done": 0}))
+    atomic_write_json(progress_file, {"identity": identity, "rows_done": 0})
     return features, 0
 
 
 def _save_progress(partial: Path, features: np.memmap, rows_done: int) -> None:
     features.flush()
     progress_file = partial / "progress.json"
-    progress = json.loads(progress_file.read_text())
+    progress = read_json(progress_file, "the unfinished cache's resume point")
     progress["rows_done"] = rows_done
-    tmp = progress_file.with_suffix(".tmp")
-    tmp.write_text(json.dumps(progress))
-    os.replace(tmp, progress_file)
+    atomic_write_json(progress_file, progress)
 
 
 def encode_dataset(
@@ -194,12 +250,18 @@ class BevFeatureCache:
                 f" ({partial} is an unfinished one: run the encode command again)" if partial.exists() else ""
             )
             raise ValueError(f"{self.path} is not a complete BEV feature cache{hint}")
-        self.info = json.loads((self.path / "cache.json").read_text())
-        self.features = np.load(self.path / "features.npy", mmap_mode="r")
-        self.index: dict[str, int] = json.loads((self.path / "index.json").read_text())
+        self.info = read_cache_info(self.path)
+        self.index: dict[str, int] = read_json(self.path / "index.json", "the feature cache's row index")
         self.config = BevEncoderConfig.from_json_file(str(self.path / "config.json"))
-        with np.load(self.path / "meta.npz") as meta:
-            self.frames_meta = FramesMeta.from_columns({k: meta[k] for k in meta.files})
+        try:
+            self.features = np.load(self.path / "features.npy", mmap_mode="r")
+            with np.load(self.path / "meta.npz") as meta:
+                self.frames_meta = FramesMeta.from_columns({k: meta[k] for k in meta.files})
+        except (ValueError, OSError, zipfile.BadZipFile, EOFError) as error:
+            raise ValueError(
+                f"the feature cache {self.path} is damaged ({type(error).__name__}: {error}): encode it again "
+                "with --overwrite"
+            ) from None
 
     @classmethod
     def open(cls, dataset_dir: str | Path, name: str) -> BevFeatureCache:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from .configuration_bev_encoder import ENCODER_MODALITIES
 
@@ -26,7 +27,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--batch-size", type=int, default=16, help="agent frames per encoder call (default 16)"
     )
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
-    parser.add_argument("--overwrite", action="store_true", help="replace an existing complete cache")
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace a complete cache of another encoder, modality or dataset (refused without it; one of the "
+        "same fingerprint is kept as it is)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -35,10 +41,30 @@ def run(args: argparse.Namespace) -> int:
 
     if args.batch_size < 1:
         raise ValueError(f"--batch-size must be >= 1, got {args.batch_size}")
+    if not Path(args.dataset_dir).is_dir():
+        raise FileNotFoundError(f"dataset folder {args.dataset_dir} does not exist")
+    if not Path(args.encoder).is_dir():
+        raise FileNotFoundError(f"--encoder {args.encoder}: no such folder (a saved BevEncoder)")
+    from .configuration_bev_encoder import BevEncoderConfig
+
+    # encode_dataset's default name, to tell a cache that was already complete from a new one
+    name = args.name or args.modality or BevEncoderConfig.from_pretrained(args.encoder).modality
+    before = _record_identity(Path(args.dataset_dir), name)
     path = encode_dataset(
         args.dataset_dir, args.encoder, args.name, modality=args.modality, batch_size=args.batch_size,
         device=args.device, overwrite=args.overwrite,
     )  # fmt: skip
     cache = BevFeatureCache(path)
-    print(f"wrote {len(cache)} agent frames of {cache.feature_shape} float16 features to {path}")
+    unchanged = before is not None and before == _record_identity(Path(args.dataset_dir), path.name)
+    verb = "already complete:" if unchanged else "wrote"
+    print(f"{verb} {len(cache)} agent frames of {cache.feature_shape} float16 features in {path}")
     return 0
+
+
+def _record_identity(dataset_dir: Path, name: str) -> tuple[int, int] | None:
+    """(inode, mtime) of a cache's cache.json: unchanged after encoding when the cache was already complete."""
+    try:
+        stat = (dataset_dir / "bev_cache" / name / "cache.json").stat()
+    except OSError:
+        return None
+    return stat.st_ino, stat.st_mtime_ns

@@ -10,6 +10,7 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
+from ..atomic_write import atomic_write_json, atomic_write_text
 from ..tasks import TASKS
 from .card import package_versions, render_dataset_card
 from .config import SimulationConfig
@@ -196,9 +197,9 @@ def _assemble(out_dir, config, run_info, keep_parts, parquet) -> dict[str, Any]:
             summary["frames_per_second"] = round(run_info["frames_simulated"] / run_info["wall_s"], 3)
     simulation = {"preset": config.preset, "fingerprint": config.fingerprint(), "config": config.to_dict(),
                   "versions": package_versions(), "summary": summary}  # fmt: skip
-    with open(out / "simulation.json", "w") as handle:
-        json.dump(simulation, handle, indent=2)
-    render_dataset_card(config, summary).save(str(out / "README.md"))
+    # atomic: simulation.json marks the folder finished, so it must never be seen half-written
+    atomic_write_text(out / "README.md", str(render_dataset_card(config, summary)))
+    atomic_write_json(out / "simulation.json", simulation, indent=2)
     if not keep_parts:
         shutil.rmtree(out / PARTS_DIR, ignore_errors=True)
     return summary

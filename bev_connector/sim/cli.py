@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 
 from .config import PRESETS
 
@@ -17,7 +16,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, default=None, help="override the frames per episode")
     parser.add_argument("--workers", type=int, default=1, help="parallel processes (default 1)")
     parser.add_argument("--shard", default="0/1", help="'i/n': simulate the i-th of n ranges of episodes")
-    parser.add_argument("--overwrite", action="store_true", help="discard episodes of another configuration")
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace a finished dataset or discard episodes of another configuration (refused without it)",
+    )
     parser.add_argument("--keep-parts", action="store_true", help="keep the per-episode parts after assembly")
     parser.add_argument("--no-assemble", action="store_true", help="only simulate this shard's episodes")
     parser.add_argument("--parquet", action="store_true", help="also export parquet files")
@@ -44,6 +47,7 @@ def _print_summary(summary: dict) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..cli import CommandError
     from .config import preset_config
     from .llvm import LLVMUnavailableError
     from .runner import generate, parse_shard
@@ -68,9 +72,9 @@ def run(args: argparse.Namespace) -> int:
             keep_parts=args.keep_parts,
             parquet=args.parquet,
         )
-    except (ValueError, LLVMUnavailableError) as error:
-        print(f"bev-connector simulate: error: {error}", file=sys.stderr)
-        return 2
+    except LLVMUnavailableError as error:
+        # a missing prerequisite, not a bug: one line (bev_connector.cli reports ValueErrors the same way)
+        raise CommandError(str(error)) from error
     if result["status"] == "partial":
         print(
             f"simulated episodes {result['episodes_run']}; the dataset is assembled once every episode exists"

@@ -12,7 +12,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import tempfile
 import time
@@ -20,6 +19,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
+from ..atomic_write import atomic_write_json, read_json
 from .config import SimulationConfig
 from .writer import PARTS_DIR, completed_episodes, remove_partial_episodes
 
@@ -61,7 +61,7 @@ def _check_manifest(out: Path, config: SimulationConfig, overwrite: bool) -> Non
     manifest = parts / MANIFEST
     fingerprint = config.fingerprint()
     if manifest.is_file():
-        existing = json.loads(manifest.read_text())
+        existing = read_json(manifest, "the fingerprint of the episodes being simulated")
         if existing["fingerprint"] != fingerprint:
             if not overwrite:
                 raise ValueError(
@@ -73,7 +73,7 @@ def _check_manifest(out: Path, config: SimulationConfig, overwrite: bool) -> Non
             shutil.rmtree(parts)
             parts.mkdir()
     if not manifest.is_file():
-        manifest.write_text(json.dumps({"fingerprint": fingerprint, "config": config.to_dict()}, indent=2))
+        atomic_write_json(manifest, {"fingerprint": fingerprint, "config": config.to_dict()}, indent=2)
 
 
 def _worker_init(threads: int) -> None:
@@ -95,12 +95,32 @@ def _run_one(config: SimulationConfig, episode_index: int, out_dir: str) -> dict
     return {"episode": episode_index, "frames": config.num_frames, "timings_s": timings, "cpu_s": cpu_s}
 
 
-def is_assembled(out_dir: str | os.PathLike, config: SimulationConfig) -> bool:
-    """The folder holds a complete dataset of exactly this config."""
+def finished_fingerprint(out_dir: str | os.PathLike) -> str | None:
+    """The fingerprint of the finished dataset in `out_dir` (its `simulation.json`), None when there is none."""
     path = Path(out_dir) / "simulation.json"
     if not path.is_file():
-        return False
-    return json.loads(path.read_text()).get("fingerprint") == config.fingerprint()
+        return None
+    record = read_json(path, "the dataset's simulation record")
+    return str(record.get("fingerprint")) if isinstance(record, dict) else None
+
+
+def is_assembled(out_dir: str | os.PathLike, config: SimulationConfig) -> bool:
+    """The folder holds a complete dataset of exactly this config."""
+    return finished_fingerprint(out_dir) == config.fingerprint()
+
+
+def check_no_other_dataset(out_dir: str | os.PathLike, config: SimulationConfig, overwrite: bool) -> None:
+    """Refuse a folder that holds a finished dataset of another config, unless `overwrite`.
+
+    The parts folder (and its fingerprint) is gone once a dataset is assembled, so `simulation.json` is what
+    tells a finished dataset's config.
+    """
+    existing = finished_fingerprint(out_dir)
+    if existing is not None and existing != config.fingerprint() and not overwrite:
+        raise ValueError(
+            f"{out_dir} holds a finished dataset of another configuration (fingerprint {existing}, this one "
+            f"{config.fingerprint()}); use another output folder, or --overwrite (overwrite=True) to replace it"
+        )
 
 
 def generate(
@@ -139,8 +159,9 @@ def generate(
     shard_episodes(config.num_episodes, shard)  # validates
     out = check_output_folder(out_dir)
     if is_assembled(out, config) and not overwrite:
-        summary = json.loads((out / "simulation.json").read_text())["summary"]
+        summary = read_json(out / "simulation.json", "the dataset's simulation record")["summary"]
         return {"status": "already complete", "summary": summary, "episodes_run": []}
+    check_no_other_dataset(out, config, overwrite)
     _check_manifest(out, config, overwrite)
     ensure_llvm()  # a clear error here, before any worker starts
     remove_partial_episodes(out)
