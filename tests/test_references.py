@@ -1,0 +1,143 @@
+"""The references (majority, shortcut rules, geometric oracle) on a real smoke dataset and on hand-made scenes."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from smoke_dataset import smoke_dataset
+
+from bev_connector.eval import references
+from bev_connector.eval.metrics import metrics_by_task
+from bev_connector.eval.references import (
+    REFERENCES,
+    EpisodeGeometry,
+    just_cleared,
+    load_geometry,
+    oracle_cut,
+    segment_hits_boxes,
+)
+from bev_connector.tasks import TASKS
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return smoke_dataset(str(tmp_path_factory.getbasetemp()))
+
+
+@pytest.fixture(scope="module")
+def episode(dataset) -> EpisodeGeometry:
+    (geometry,) = load_geometry(dataset, [0], with_lidar=True).values()
+    return geometry
+
+
+def test_every_reference_answers_every_question_with_a_verdict(dataset):
+    samples = references.sample_rows(dataset, "train")
+    for name, (_, function) in REFERENCES.items():
+        records = function(dataset, "train")
+        assert [r.sample_id for r in records] == samples["sample_id"], name
+        assert all(r.prediction in (0, 1) for r in records), name
+        assert [r.label for r in records] == samples["label"], name
+        # the smoke dataset stores no strata yet: records carry None, as old records do
+        assert all(r.stratum is None and r.scene_family is None for r in records)
+
+
+def test_majorities_answer_the_most_frequent_label_of_their_split(dataset):
+    samples = references.sample_rows(dataset, "train")
+    for record in references.majority_records(dataset, "train", source="train"):
+        labels = [lab for t, lab in zip(samples["task"], samples["label"], strict=True) if t == record.task]
+        assert record.prediction == int(sum(labels) > len(labels) - sum(labels))
+    with pytest.raises(ValueError, match="source"):
+        references.majority_records(dataset, "train", source="future")
+
+
+def test_just_cleared_reads_only_the_two_frames_before_the_key_frame():
+    los = np.array([1, 0, 1, 1, 1, 0, 0, 1])
+    assert [just_cleared(los, t) for t in range(len(los))] == [0, 0, 1, 1, 0, 0, 1, 1]
+    rng = np.random.default_rng(0)
+    for t in range(len(los)):
+        # whatever the key frame and the future hold, the answer is the same: no future leak
+        future = rng.integers(0, 2, size=len(los) - t)
+        assert just_cleared(np.concatenate([los[:t], future]), t) == just_cleared(los, t)
+
+
+def test_shortcuts_follow_their_rules_on_the_real_labels(dataset, episode):
+    for record in references.shortcut_records(dataset, "train"):
+        t = int(record.sample_id.split("/")[1])
+        expected = {
+            "los": episode.label_los[t - 1] if t else 1,
+            "availability": episode.label_los[t],
+            "blockage": int((episode.label_los[max(0, t - 2) : t] == 0).any()),
+        }[record.task]
+        assert record.prediction == expected
+
+
+def test_oracle_los_matches_the_ray_traced_label_on_every_frame(episode):
+    # no forecast at t: the boxes at t decide, and they are what the ray tracer's scene held
+    oracle = [int(not oracle_cut(episode, t, 0)) for t in range(len(episode.label_los))]
+    assert oracle == episode.label_los.tolist()
+    assert 0 < sum(oracle) < len(oracle)  # the smoke episode has both LoS and NLoS frames
+
+
+def test_oracle_forecast_of_a_scene_where_nothing_moves_is_its_present(episode):
+    for t in range(len(episode.label_los)):
+        frozen = dataclasses.replace(
+            episode,
+            vehicle_boxes=[episode.vehicle_boxes[t]] * len(episode.label_los),
+            vehicle_ids=[episode.vehicle_ids[t]] * len(episode.label_los),
+            ego_antenna=np.repeat(episode.ego_antenna[t : t + 1], len(episode.label_los), axis=0),
+        )
+        present = oracle_cut(frozen, t, 0)
+        assert all(oracle_cut(frozen, t, k) == present for k in (1, 2, 3))
+        assert present == (episode.label_los[t] == 0)
+
+
+def _crossing_scene() -> EpisodeGeometry:
+    """The RSU at (0, 0, 5), the ego's antenna fixed at (20, 0, 2) (the link runs along y = 0); an 8 m long, 4 m
+    tall truck (id 7) drives north at 2 m per frame along x = 10, its centre at y = -11.5 + 2 t, so it covers the
+    link (|y_centre| <= 4) at frames 4..7."""
+    frames = 8
+    boxes = [np.array([[20.0, 0.0, 0.75, 4.0, 1.8, 1.5, 0.0],
+                       [10.0, -11.5 + 2.0 * t, 2.0, 8.0, 2.5, 4.0, np.pi / 2]]) for t in range(frames)]  # fmt: skip
+    return EpisodeGeometry(
+        label_los=np.ones(frames, dtype=np.int64),
+        vehicle_boxes=boxes,
+        vehicle_ids=[np.array([0, 7])] * frames,
+        rsu=np.tile([0.0, 0.0, 5.0], (frames, 1)),
+        ego_antenna=np.tile([20.0, 0.0, 2.0], (frames, 1)),
+        static_boxes=np.zeros((0, 7)),
+        static_ids=np.zeros(0, dtype=np.int64),
+        ego_vehicle_id=0,
+        ego_hits=[{} for _ in range(frames)],
+    )
+
+
+def test_oracle_extrapolates_at_constant_velocity_and_the_visible_oracle_knows_only_what_the_ego_hit():
+    scene = _crossing_scene()
+    # the truck's front (y_centre + 4) reaches the link at frame 3.75: cut from frame 4 on, not before
+    assert [oracle_cut(scene, t, 0) for t in range(8)] == [False] * 4 + [True] * 4
+    # at t = 2 (velocity 2 m per frame, from frames 1 -> 2) the forecast reaches the link at t+2 = 4
+    assert [oracle_cut(scene, 2, k) for k in (1, 2, 3)] == [False, True, True]
+    # a truck the ego's LiDAR never hit is unknown to the ego-visible oracle; one it hit is known
+    assert not oracle_cut(scene, 2, 2, known=set())
+    assert oracle_cut(scene, 2, 2, known={7})
+
+
+def test_segment_box_test_on_hand_cases():
+    box = np.array([[0.0, 0.0, 1.0, 2.0, 2.0, 2.0, 0.0]])
+    assert segment_hits_boxes(np.array([-5.0, 0, 1]), np.array([5.0, 0, 1]), box).tolist() == [True]
+    assert segment_hits_boxes(np.array([-5.0, 0, 3]), np.array([5.0, 0, 3]), box).tolist() == [False]
+    assert segment_hits_boxes(np.array([-5.0, 0, 1]), np.array([-2.0, 0, 1]), box).tolist() == [False]
+    # rotated by 45 degrees the box's corner reaches |y| = sqrt(2) > 1.2
+    rotated = box.copy()
+    rotated[0, 6] = np.pi / 4
+    assert segment_hits_boxes(np.array([-5.0, 1.2, 1]), np.array([5.0, 1.2, 1]), rotated).tolist() == [True]
+    assert segment_hits_boxes(np.array([-5.0, 1.2, 1]), np.array([5.0, 1.2, 1]), box).tolist() == [False]
+    assert segment_hits_boxes(np.zeros(3), np.ones(3), np.zeros((0, 7))).shape == (0,)
+
+
+def test_references_feed_the_metrics(dataset):
+    figures = metrics_by_task(references.oracle_records(dataset, "train"))
+    assert set(figures) - {"overall"} <= set(TASKS)
+    assert figures["los"]["accuracy"] == 1.0  # matches the ray tracer, as above
