@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+from pathlib import Path
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -24,18 +25,45 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "the CPU or GPU multiplies it in hardware, e.g. to match a connector trained by the SmolLM2 recipe)",
     )
     parser.add_argument("--cache", default=None, help="feature cache name under DATASET/bev_cache/")
-    parser.add_argument("--num-helpers", type=int, default=None, help="mask all helpers after the first N")
-    parser.add_argument("--max-new-tokens", type=int, default=32)
+    parser.add_argument(
+        "--num-helpers",
+        type=int,
+        default=None,
+        help="share only the first N helpers (0 = the ego alone; at most the connector's max_agents - 1)",
+    )
+    parser.add_argument("--max-new-tokens", type=int, default=32, help="generation budget (>= 1, default 32)")
     parser.add_argument("--repeat", type=int, default=1, help="ask N times and report the latency statistics")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of text")
 
 
-def run(args: argparse.Namespace) -> int:
-    from .predict import load_connector_model, load_sample, predict
+def _check_arguments(args: argparse.Namespace) -> None:
+    """Refuse bad values before the backbone is loaded, naming the flag and what it takes."""
+    from ..tasks import TASKS
 
     if args.repeat < 1:
         raise ValueError(f"--repeat must be >= 1, got {args.repeat}")
+    if args.max_new_tokens < 1:
+        raise ValueError(f"--max-new-tokens must be >= 1, got {args.max_new_tokens}")
+    if args.num_helpers is not None and args.num_helpers < 0:
+        raise ValueError(
+            f"--num-helpers must be from 0 (the ego alone) to the connector's max_agents - 1 (the ego itself "
+            f"cannot be masked), got {args.num_helpers}"
+        )
+    if args.task is not None and args.task not in TASKS:
+        raise ValueError(f"--task must be one of {', '.join(TASKS)}, got {args.task!r}")
+    if not Path(args.dataset).is_dir():
+        raise FileNotFoundError(f"--dataset {args.dataset}: no such folder (a `bev-connector simulate` output)")
+    parts = args.sample_id.split("/")
+    if len(parts) != 4 or not all(parts):
+        raise ValueError(f"--sample-id must look like episode/frame/task/template (e.g. 0/3/los/1), got {args.sample_id!r}")
+
+
+def run(args: argparse.Namespace) -> int:
+    from .predict import check_num_helpers, load_connector_model, load_sample, predict
+
+    _check_arguments(args)
     model, tokenizer = load_connector_model(args.connector, args.backbone, args.backbone_seed, args.dtype)
+    check_num_helpers(args.num_helpers, model.config, flag="--num-helpers")
     sample = load_sample(args.dataset, args.sample_id, model.config, args.cache, args.num_helpers)
     predictions = [
         predict(

@@ -130,6 +130,24 @@ def predict(
     return Prediction(text=text, label=label, latency_s=latency, task=task, instruction=instruction)
 
 
+def check_num_helpers(num_helpers: int | None, config: BevConnectorConfig, flag: str = "num_helpers") -> None:
+    """Refuse a helper count outside `0 .. max_agents - 1` (agent 0 is the ego and always shared).
+
+    Args:
+        num_helpers: helpers to keep (None: all of them).
+        config: the connector's config (its `max_agents`).
+        flag: the argument's name in the message (`--num-helpers` for the command line).
+    """
+    if num_helpers is None:
+        return
+    most = int(config.max_agents) - 1
+    if isinstance(num_helpers, bool) or not isinstance(num_helpers, int) or not 0 <= num_helpers <= most:
+        raise ValueError(
+            f"{flag} must be an integer from 0 (the ego alone) to {most} (this connector's max_agents="
+            f"{config.max_agents} minus the ego), got {num_helpers!r}"
+        )
+
+
 def load_sample(
     dataset_dir: str | os.PathLike[str],
     sample_id: str,
@@ -145,7 +163,7 @@ def load_sample(
         config: the connector's config (window, agents; its `modality` picks the cache when `cache_name` is unset
             and several caches exist).
         cache_name: the cache under `DIR/bev_cache/`.
-        num_helpers: keep helpers `1..num_helpers` and mask the others.
+        num_helpers: keep helpers `1..num_helpers` and mask the others (0 to `max_agents - 1`).
 
     Returns:
         The sample's columns (`sample_id`, `episode_id`, `frame_index`, `task`, `weather`, `instruction`, `answer`,
@@ -155,6 +173,7 @@ def load_sample(
     from ..data.dataset import check_cache_matches, load_rsu_positions, load_samples, open_feature_cache
     from ..encoder.window import gather_window
 
+    check_num_helpers(num_helpers, config)
     row = None
     for split in ("train", "validation", "test"):
         try:
