@@ -8,8 +8,15 @@ Everything here reads the results dict the experiment runner writes to `results.
                                    "accuracy": {task: v}}]},
  "fig4": {"decoding": str, "systems": {name: {weather: {"macro_accuracy": v, "interval": [lo, hi],
                                                         "num_samples": n}}}},
+ "paired": {"A - B": paired_bootstrap(A, B) + {"a", "b", "decoding", "by_stratum"?}},
  ...}
 ```
+
+Every table carries the references (`kind: "reference"`: majorities, shortcut rules, the geometric oracle; see
+`bev_connector.eval.references`) beside the systems, so a figure can be read against what a constant, a rule on
+the ego's own link history and perfect perception score on the same questions. Per-weather and, when the
+questions carry evidence strata, per-stratum tables follow Table I, then the paired differences of BEV injection
+against the ego-only systems and the connector probes' accuracy beside their LLM's.
 
 Figures are fractions in the results and percent in the tables. A cell reads `ours [low, high] / paper`, where
 `[low, high]` is the 95 % bootstrap interval over test episodes; `-` marks a figure we did not measure.
@@ -24,7 +31,19 @@ from typing import Any
 
 from ..eval.metrics import PAPER_TASK_METRICS
 from ..tasks import TASKS
-from .paper_numbers import FIG4, SYSTEM_TITLES, TABLE1, TABLE1_SYSTEMS, TABLE2, TABLE2_COLUMNS, TABLE2_SYSTEMS
+from .paper_numbers import FIG4, TABLE1, TABLE1_SYSTEMS, TABLE2, TABLE2_COLUMNS, TABLE2_SYSTEMS
+from .paper_numbers import SYSTEM_TITLES as PAPER_SYSTEM_TITLES
+
+# the references' rows, in the order tables print them (see bev_connector.eval.references)
+REFERENCE_TITLES = {
+    "majority": "train majority",
+    "test_majority": "test majority",
+    "shortcuts": "shortcut rules",
+    "oracle": "oracle (true boxes, const. velocity)",
+    "oracle_ego_visible": "oracle, ego-visible objects",
+}
+SYSTEM_TITLES = {**PAPER_SYSTEM_TITLES, **REFERENCE_TITLES}
+STRATUM_ORDER = ("ego-visible", "helper-only", "nobody")
 
 TASK_TITLES = {
     "los": "LoS/NLoS",
@@ -40,6 +59,7 @@ METRIC_TITLES = {
     "recall": "recall",
     "macro_accuracy": "acc",
     "auc": "AUC",
+    "balanced_accuracy": "bal-acc",
 }
 
 
@@ -78,8 +98,8 @@ def _row(values: Sequence[str]) -> str:
 
 def format_table1(results: Mapping[str, Any], decoding: str = "likelihood") -> str:
     """Table I: every baseline and BEV injection, the paper's metric per task, macro-average accuracy."""
-    # every column of the paper's table, measured or not (`- / paper`), and the majority-class reference if run
-    extra = [name for name in ("majority",) if name in results.get("systems", {})]
+    # every column of the paper's table, measured or not (`- / paper`), and the references that were run
+    extra = reference_names(results)
     columns = list(TABLE1_SYSTEMS) + extra
     lines = [
         _row(["task", "metric", *(SYSTEM_TITLES.get(name, name) for name in columns)]),
@@ -94,6 +114,133 @@ def format_table1(results: Mapping[str, Any], decoding: str = "likelihood") -> s
                 cells.append(cell(system_evaluation(results, name, decoding), task, metric, paper))
             lines.append(_row([TASK_TITLES[task], METRIC_TITLES[metric], *cells]))
     return "\n".join(lines)
+
+
+def reference_names(results: Mapping[str, Any]) -> list[str]:
+    """The references in `results`, known ones first in `REFERENCE_TITLES` order."""
+    systems = results.get("systems", {})
+    known = [name for name in REFERENCE_TITLES if name in systems]
+    others = [n for n, e in systems.items() if e.get("kind") == "reference" and n not in REFERENCE_TITLES]
+    return known + others
+
+
+def _ordered_systems(results: Mapping[str, Any]) -> list[str]:
+    """Learned systems in the results' order, then the references."""
+    references = reference_names(results)
+    return [name for name in results.get("systems", {}) if name not in references] + references
+
+
+def _accuracies(metrics: Mapping[str, Any]) -> str:
+    """`los / availability / blockage` accuracies in percent (`-` for a task without questions)."""
+    return " / ".join(_percent(metrics.get(task, {}).get("accuracy")) for task in TASKS)
+
+
+def format_accuracy_table(results: Mapping[str, Any], decoding: str = "likelihood") -> str:
+    """Accuracy (with its interval) and balanced accuracy per task, every system and reference as a row.
+
+    Balanced accuracy is the mean recall of the two classes: 50 for any constant answer, so a system that stays at
+    an unbalanced task's prior (blockage) shows it here, whatever its accuracy.
+    """
+    header = ["system"]
+    for task in TASKS:
+        header += [f"{TASK_TITLES[task]} acc", f"{TASK_TITLES[task]} bal-acc"]
+    header.append("macro-avg acc")
+    lines = [_row(header), _row(["---"] * len(header))]
+    for name in _ordered_systems(results):
+        evaluation = system_evaluation(results, name, decoding)
+        if evaluation is None:
+            continue
+        cells = [SYSTEM_TITLES.get(name, name)]
+        for task in TASKS:
+            cells += [cell(evaluation, task, "accuracy", None), cell(evaluation, task, "balanced_accuracy", None)]
+        cells.append(cell(evaluation, "overall", "macro_accuracy", None))
+        lines.append(_row(cells))
+    return "\n".join(lines)
+
+
+def format_breakdown_table(
+    results: Mapping[str, Any], key: str, decoding: str = "likelihood", order: Sequence[str] = ()
+) -> str | None:
+    """One column per group of `evaluation[key]` (`by_weather`, `by_stratum`, `by_scene_family`), each cell the
+    `LoS / availability / blockage` accuracies of that group; `None` when no system has the breakdown."""
+    groups: dict[str, int] = {}
+    for name in _ordered_systems(results):
+        evaluation = system_evaluation(results, name, decoding)
+        for group, metrics in ((evaluation or {}).get(key) or {}).items():
+            groups[group] = max(groups.get(group, 0), int(metrics.get("overall", {}).get("support", 0)))
+    if not groups:
+        return None
+    columns = [g for g in order if g in groups] + sorted(g for g in groups if g not in order)
+    header = ["system", *(f"{group} (n={groups[group]})" for group in columns)]
+    lines = [_row(header), _row(["---"] * len(header))]
+    for name in _ordered_systems(results):
+        evaluation = system_evaluation(results, name, decoding)
+        if evaluation is None or not evaluation.get(key):
+            continue
+        by_group = evaluation[key]
+        cells = [_accuracies(by_group[group]) if group in by_group else "-" for group in columns]
+        lines.append(_row([SYSTEM_TITLES.get(name, name), *cells]))
+    return "\n".join(lines)
+
+
+def _signed(value: float | None) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "-"
+    return f"{100.0 * value:+.1f}"
+
+
+def format_paired(results: Mapping[str, Any]) -> str | None:
+    """The paired episode-bootstrap differences `A - B` (accuracy points), one line per task and comparison,
+    with the questions on which the two answer differently; `None` when no pair was computed."""
+    paired = results.get("paired") or {}
+    if not paired:
+        return None
+    header = ["A - B", "task", "acc diff [95% CI]", "bal-acc diff [95% CI]", "answers differ", "only A right",
+              "only B right", "questions"]  # fmt: skip
+    lines = [_row(header), _row(["---"] * len(header))]
+
+    def diff(entry: Mapping[str, Any], metric: str) -> str:
+        figure = entry.get(metric)
+        if figure is None:
+            return "-"
+        low, high = figure["interval"]
+        return f"{_signed(figure['difference'])} [{_signed(low)}, {_signed(high)}]"
+
+    draws = set()
+    for comparison in paired.values():
+        title = f"{SYSTEM_TITLES.get(comparison['a'], comparison['a'])} - {SYSTEM_TITLES.get(comparison['b'], comparison['b'])}"
+        draws.add(comparison.get("bootstrap", {}).get("distinct_draws"))
+        sections = [("all", comparison)] + sorted((comparison.get("by_stratum") or {}).items())
+        for section, entry in sections:
+            for task in (*TASKS, "overall"):
+                if task not in entry:
+                    continue
+                figures = entry[task]
+                label = TASK_TITLES[task] if section == "all" else f"{TASK_TITLES[task]} ({section})"
+                lines.append(
+                    _row([title, label, diff(figures, "macro_accuracy" if task == "overall" else "accuracy"),
+                          diff(figures, "balanced_accuracy"), str(figures["disagreements"]),
+                          str(figures["only_a_right"]), str(figures["only_b_right"]), str(figures["questions"])])
+                )  # fmt: skip
+    draws.discard(None)
+    if draws:
+        lines += ["", f"Distinct bootstrap draws of the test episodes: {', '.join(str(d) for d in sorted(draws))}."]
+    return "\n".join(lines)
+
+
+def format_probe_table(results: Mapping[str, Any]) -> str | None:
+    """Each connector's probe accuracy beside its LLM's, per split the training evaluated; `None` without probes."""
+    rows = []
+    for name, entry in results.get("systems", {}).items():
+        for split, figures in (entry.get("probe") or {}).items():
+            cells = [SYSTEM_TITLES.get(name, name), split]
+            for task in TASKS:
+                cells.append(f"{_percent(figures['llm'].get(task))} / {_percent(figures['probe'].get(task))}")
+            rows.append(_row(cells))
+    if not rows:
+        return None
+    header = ["system", "split", *(f"{TASK_TITLES[task]} LLM / probe" for task in TASKS)]
+    return "\n".join([_row(header), _row(["---"] * len(header)), *rows])
 
 
 def format_auc_table(results: Mapping[str, Any], decoding: str = "likelihood") -> str | None:
@@ -129,6 +276,10 @@ def format_table2(results: Mapping[str, Any], decoding: str = "likelihood") -> s
             for column, (task, metric) in enumerate(TABLE2_COLUMNS)
         ]
         lines.append(_row([title or SYSTEM_TITLES[name], *cells]))
+    for name in reference_names(results):
+        evaluation = system_evaluation(results, name, decoding)
+        cells = [cell(evaluation, task, metric, None) for task, metric in TABLE2_COLUMNS]
+        lines.append(_row([SYSTEM_TITLES.get(name, name), *cells]))
     return "\n".join(lines)
 
 
@@ -284,6 +435,31 @@ def format_report(results: Mapping[str, Any]) -> str:
             format_table1(results, decoding),
             "",
         ]
+        lines += [
+            f"### Accuracy and balanced accuracy, references as rows ({decoding} decoding)",
+            "",
+            "Balanced accuracy is the mean recall of the two classes: 50 for any constant answer. The references: "
+            "train / test majority; shortcut rules (LoS = LoS at t-1, available = LoS at t, blockage = NLoS at "
+            "t-1 or t-2); an oracle that moves every true box on at constant velocity and calls the link cut when "
+            "the RSU-ego segment crosses a box (availability = its LoS), and the same oracle knowing only the "
+            "objects the ego's LiDAR hit in its window.",
+            "",
+            format_accuracy_table(results, decoding),
+            "",
+        ]
+        for key, title, order in (
+            ("by_stratum", "By evidence stratum", STRATUM_ORDER),
+            ("by_weather", "By weather", ("noon", "night", "rain")),
+            ("by_scene_family", "By scene family", ()),
+        ):
+            table = format_breakdown_table(results, key, decoding, order)
+            if table is not None:
+                lines += [
+                    f"### {title}: LoS / availability / blockage accuracy ({decoding} decoding)",
+                    "",
+                    table,
+                    "",
+                ]
         # only likelihood decoding scores the LLMs' verdicts; the heads' one evaluation would repeat under the others
         auc_table = format_auc_table(results, decoding) if decoding == "likelihood" else None
         if auc_table is not None:
@@ -300,6 +476,29 @@ def format_report(results: Mapping[str, Any]) -> str:
             f"## Table II: ablations ({decoding} decoding)",
             "",
             format_table2(results, decoding),
+            "",
+        ]
+    paired = format_paired(results)
+    if paired is not None:
+        lines += [
+            "## Paired differences (likelihood decoding)",
+            "",
+            "Accuracy points of A minus B on the same test questions, with a 95 % interval from a paired bootstrap "
+            "over test episodes (one episode draw per replicate, both systems scored on it). `answers differ` "
+            "counts the questions on which the two give different verdicts: a gap rests on those alone.",
+            "",
+            paired,
+            "",
+        ]
+    probe = format_probe_table(results)
+    if probe is not None:
+        lines += [
+            "## Connector probe beside its LLM",
+            "",
+            "Accuracy of the LLM's verdict and of the linear probe on the connector's tokens, from the training "
+            "run's evaluations (the validation split; a test pass only where the recipe was given one).",
+            "",
+            probe,
             "",
         ]
     fig3 = results.get("fig3") or {}

@@ -34,13 +34,16 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
+from ..atomic_write import atomic_write_json
 from ..eval.metrics import (
     TASKS,
     EvalRecord,
     evaluate_records,
     metrics_by_task,
+    paired_bootstrap,
     records_from_dicts,
     records_to_dicts,
+    with_sample_fields,
 )
 from ..recipe_configs import resolve_recipe_config
 from ..redaction import command_line
@@ -48,14 +51,14 @@ from .plan import HEAD_KINDS, ExperimentPreset, RunSpec, get_preset, plan_runs
 from .report import write_report
 
 RESULTS_FILE = "results.json"
+# (A, B) pairs whose paired difference A - B every report shows, when both systems ran
+PAIRED_COMPARISONS = (("bev_injection", "ego_llm_img_lidar"), ("bev_injection", "lstm"))
 
 
 def _write_json(path: Path, content: Any) -> None:
-    """Write atomically: a reader (or a resumed run) never sees half a file."""
+    """Write atomically (temporary file, fsync, rename): a reader (or a resumed run) never sees half a file."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(content, indent=2, default=_json_default))
-    tmp.replace(path)
+    atomic_write_json(path, content, indent=2, default=_json_default)
 
 
 def _json_default(value: Any) -> Any:
@@ -379,11 +382,15 @@ class ExperimentRunner:
         self, evaluations: dict[str, dict[str, Any]], heads: dict[str, dict[str, Any]]
     ) -> dict[str, Any]:
         """Every figure of the experiment as one JSON-ready dict (see `bev_connector.experiments.report`)."""
-        from .steps import dataset_summary, majority_records
+        from ..eval.references import sample_fields
+        from ..training.recipe import RESULTS_FILE as TRAIN_RESULTS
+        from .steps import dataset_summary, probe_accuracies, reference_systems
 
         preset = self.preset
+        # the questions' evidence strata and scene families, where the dataset stores them (else records keep None)
+        fields = sample_fields(self.dataset_dir, "test")
         evaluate = lambda records: evaluate_records(  # noqa: E731
-            records, num_resamples=preset.bootstrap_resamples, seed=preset.seed
+            with_sample_fields(records, fields), num_resamples=preset.bootstrap_resamples, seed=preset.seed
         )
         systems: dict[str, Any] = {}
         for run in self.runs:
@@ -396,6 +403,9 @@ class ExperimentRunner:
                 "data": run.data,
                 "evaluations": {d: evaluate(result[d]) for d in ("likelihood", "generation") if d in result},
             }
+            probe = probe_accuracies(self.run_dir(run) / "connector" / TRAIN_RESULTS)
+            if probe is not None:
+                systems[run.name]["probe"] = probe
         for kind, head in heads.items():
             systems[kind] = {
                 "kind": "head",
@@ -404,17 +414,21 @@ class ExperimentRunner:
                 "training": head["training"],
                 "evaluations": {"head": evaluate(head["records"])},
             }
-        systems["majority"] = {
-            "kind": "reference",
-            "purpose": "the training split's most frequent label per task",
-            "evaluations": {"reference": evaluate(majority_records(self.dataset_dir))},
-        }
+        references, notes = reference_systems(self.dataset_dir, "test")
+        self.notes += [note for note in notes if note not in self.notes]
+        for name, reference in references.items():
+            systems[name] = {
+                "kind": "reference",
+                "purpose": reference["purpose"],
+                "evaluations": {"reference": evaluate(reference["records"])},
+            }
         dataset = dataset_summary(self.dataset_dir)
         return {
             "preset": preset.name,
             "decodings": ["likelihood", "generation"],
             "setup": self._setup(),
             "systems": systems,
+            "paired": self._paired(evaluations, heads, fields),
             "fig3": self._fig3(evaluations),
             "fig4": self._fig4(evaluations),
             "dataset": dataset,
@@ -432,6 +446,41 @@ class ExperimentRunner:
             "preset_config": _preset_dict(preset),
             "environment": {"python": platform.python_version(), "platform": platform.platform()},
         }
+
+    def _paired(
+        self,
+        evaluations: dict[str, dict[str, Any]],
+        heads: dict[str, dict[str, Any]],
+        fields: dict[str, dict[str, str | None]],
+    ) -> dict[str, Any]:
+        """Paired episode-bootstrap differences of BEV injection against the ego-only LLM and the ego-only LSTM
+        head, on the same test questions (likelihood decoding): `{"A - B": paired_bootstrap(A, B)}`, plus one per
+        stratum when the questions carry strata."""
+        records = {name: result["likelihood"] for name, result in evaluations.items() if "likelihood" in result}
+        records.update({kind: head["records"] for kind, head in heads.items()})
+        paired: dict[str, Any] = {}
+        for a, b in PAIRED_COMPARISONS:
+            if a not in records or b not in records:
+                continue
+            first, second = (with_sample_fields(records[name], fields) for name in (a, b))
+            bootstrap = lambda x, y: paired_bootstrap(  # noqa: E731
+                x, y, num_resamples=self.preset.bootstrap_resamples, seed=self.preset.seed
+            )
+            try:
+                entry = {"a": a, "b": b, "decoding": "likelihood", **bootstrap(first, second)}
+            except ValueError as error:  # not the same questions (e.g. a run restricted to other samples)
+                self.notes.append(f"no paired difference {a} - {b}: {error}")
+                continue
+            strata = sorted({r.stratum for r in first if r.stratum is not None})
+            if strata:
+                entry["by_stratum"] = {
+                    stratum: bootstrap(
+                        [r for r in first if r.stratum == stratum], [r for r in second if r.stratum == stratum]
+                    )
+                    for stratum in strata
+                }
+            paired[f"{a} - {b}"] = entry
+        return paired
 
     def _stage_timings(self) -> dict[str, float]:
         """Every stage's time, as measured by the invocation that ran it: a resumed run keeps the earlier

@@ -14,7 +14,6 @@ from typing import Any
 from ..eval.baselines import (
     HeadTrainingArguments,
     SequenceHeadConfig,
-    majority_label,
     predict_logits,
     train_sequence_head,
 )
@@ -146,23 +145,74 @@ def dataset_summary(dataset_dir: str | Path) -> dict[str, Any]:
 
 def majority_records(dataset_dir: str | Path, split: str = "test") -> list[EvalRecord]:
     """The reference every learned system must beat: the training split's most frequent label per task."""
+    from ..eval.references import majority_records as references_majority
+
     samples = _samples(dataset_dir)
     if "train" not in samples or split not in samples:
         raise ValueError(f"{dataset_dir} needs a train and a {split} split for the majority-class reference")
-    train = samples["train"].select_columns(["task", "label"])[:]
-    majority = {
-        task: majority_label(
-            [label for t, label in zip(train["task"], train["label"], strict=True) if t == task]
-        )
-        for task in TASKS
-    }
-    rows = samples[split].select_columns(["sample_id", "episode_id", "task", "weather", "label"])[:]
-    return [
-        EvalRecord(sample_id, int(episode), task, weather, int(label), majority[task])
-        for sample_id, episode, task, weather, label in zip(
-            rows["sample_id"], rows["episode_id"], rows["task"], rows["weather"], rows["label"], strict=True
-        )
-    ]
+    return references_majority(dataset_dir, split, source="train")
+
+
+# the runner's names of the references (`majority` is the train majority, the name older results use)
+REFERENCE_SYSTEMS = {
+    "majority": "train_majority",
+    "test_majority": "test_majority",
+    "shortcuts": "shortcuts",
+    "oracle": "oracle",
+    "oracle_ego_visible": "oracle_ego_visible",
+}
+
+
+def reference_systems(dataset_dir: str | Path, split: str = "test") -> tuple[dict[str, Any], list[str]]:
+    """Every reference of `bev_connector.eval.references` on `split`: `({name: {"purpose", "records"}}, notes)`.
+
+    A reference the dataset cannot give (e.g. a table written before a column existed) is left out with a note,
+    so the references never stop a finished experiment from being reported.
+    """
+    from ..eval.references import REFERENCES
+
+    systems: dict[str, Any] = {}
+    notes: list[str] = []
+    for name, key in REFERENCE_SYSTEMS.items():
+        purpose, function = REFERENCES[key]
+        try:
+            records = function(dataset_dir, split)
+        except (KeyError, ValueError) as error:  # a missing column or split
+            notes.append(f"reference {name} not computed: {type(error).__name__}: {error}")
+            continue
+        systems[name] = {"purpose": purpose, "records": records}
+    return systems, notes
+
+
+def probe_accuracies(training_results: str | Path) -> dict[str, Any] | None:
+    """The connector's probe beside its LLM, from a training run's `all_results.json`.
+
+    Returns:
+        `{split: {"llm": {task: accuracy}, "probe": {task: accuracy}}}` for each split the training evaluated
+        (the validation split; the test split only if the recipe was given one), or `None` when the file is
+        missing or the run has no probe (`probe_accuracy_<task>` absent).
+    """
+    path = Path(training_results)
+    if not path.is_file():
+        return None
+    metrics = json.loads(path.read_text()).get("metrics", {})
+    result = {}
+    for split, figures in metrics.items():
+        if not isinstance(figures, dict):
+            continue
+        # the recipe writes keys without the Trainer's `eval_` prefix; accept both
+        def pick(name: str, figures: dict = figures) -> dict[str, float]:
+            return {
+                task: float(figures[key])
+                for task in TASKS
+                for key in (f"{name}_{task}", f"eval_{name}_{task}")
+                if key in figures
+            }
+
+        probe = pick("probe_accuracy")
+        if probe:
+            result[split] = {"llm": pick("accuracy"), "probe": probe}
+    return result or None
 
 
 # ------------------------------------------------------------------------------------------------ encoder
