@@ -152,3 +152,105 @@ def test_auc_table_lists_the_scored_systems_only():
     results["decodings"] = ["likelihood", "generation"]  # generation has no scores: the table is not repeated
     assert format_report(results).count("### Ranking: ROC AUC") == 1
     assert "### Ranking" not in format_report(_results())
+
+
+def _with_references(results):
+    """`_results()` plus a majority and an oracle reference, strata on two systems and a paired entry."""
+    import dataclasses
+
+    from bev_connector.eval.metrics import paired_bootstrap
+
+    def stratified(records):
+        return [dataclasses.replace(r, stratum=("ego-visible", "helper-only")[r.episode_id % 2]) for r in records]
+
+    bev, ego = stratified(_records(6)), stratified(_records(3))
+    results["systems"]["bev_injection"]["evaluations"]["likelihood"] = evaluate_records(bev, num_resamples=30)
+    results["systems"]["ego_llm_img_lidar"]["evaluations"]["likelihood"] = evaluate_records(ego, num_resamples=30)
+    results["systems"]["bev_injection"]["probe"] = {
+        "validation": {"llm": {"los": 0.5, "availability": 0.6, "blockage": 0.7},
+                       "probe": {"los": 0.8, "availability": 0.9, "blockage": 0.95}}
+    }  # fmt: skip
+    for name, every in (("majority", 2), ("oracle", 1000)):
+        results["systems"][name] = {
+            "kind": "reference",
+            "evaluations": {"reference": evaluate_records(_records(every), num_resamples=30)},
+        }
+    results["paired"] = {
+        "bev_injection - ego_llm_img_lidar": {
+            "a": "bev_injection", "b": "ego_llm_img_lidar", **paired_bootstrap(bev, ego, num_resamples=30),
+        }
+    }  # fmt: skip
+    return results
+
+
+def test_every_table_carries_the_references_and_the_strata():
+    from bev_connector.experiments.report import format_accuracy_table, format_breakdown_table
+
+    results = _with_references(_results())
+    assert "train majority" in format_table1(results).splitlines()[0]
+    assert "| oracle (true boxes, const. velocity) |" in format_table2(results)
+    accuracy = format_accuracy_table(results).splitlines()
+    assert "bal-acc" in accuracy[0]
+    # learned systems first, references last; the majority's balanced accuracy is 50 whatever its accuracy
+    assert accuracy[2].startswith("| BEV injection") and accuracy[-1].startswith("| oracle")
+    strata = format_breakdown_table(results, "by_stratum", order=("ego-visible", "helper-only", "nobody"))
+    header = strata.splitlines()[0]
+    assert header.index("ego-visible") < header.index("helper-only") and "nobody" not in header
+    # only the two systems whose records carry strata have a row
+    assert len(strata.splitlines()) == 4
+    assert format_breakdown_table(_results(), "by_stratum") is None
+    weather = format_breakdown_table(results, "by_weather", order=("noon", "night", "rain")).splitlines()
+    assert "noon" in weather[0] and "rain" in weather[0] and len(weather) == 2 + 6
+
+
+def test_report_shows_the_paired_difference_and_the_probe():
+    results = _with_references(_results())
+    report = format_report(results)
+    assert "## Paired differences" in report and "| BEV injection - ego LLM Img+LiDAR | LoS/NLoS |" in report
+    paired = results["paired"]["bev_injection - ego_llm_img_lidar"]
+    difference = paired["los"]["accuracy"]["difference"]
+    assert f"{100 * difference:+.1f} [" in report
+    assert "Distinct bootstrap draws of the test episodes: 35." in report  # 4 episodes
+    assert "| BEV injection | validation | 50.0 / 80.0 | 60.0 / 90.0 | 70.0 / 95.0 |" in report
+    assert "### By evidence stratum" in report
+    plain = format_report(_results())
+    assert "## Paired differences" not in plain and "### By evidence stratum" not in plain
+
+
+def test_runner_pairs_bev_injection_with_the_ego_only_systems_on_the_same_questions(tmp_path):
+    import dataclasses
+
+    from bev_connector.experiments.runner import ExperimentRunner
+
+    runner = ExperimentRunner("smoke", tmp_path, progress=False)
+    evaluations = {"bev_injection": {"likelihood": _records(6)}, "ego_llm_img_lidar": {"likelihood": _records(3)}}
+    heads = {"lstm": {"records": _records(2)}}
+    fields = {r.sample_id: {"stratum": "helper-only" if r.episode_id else "ego-visible"} for r in _records(2)}
+    paired = runner._paired(evaluations, heads, fields)
+    assert set(paired) == {"bev_injection - ego_llm_img_lidar", "bev_injection - lstm"}
+    entry = paired["bev_injection - ego_llm_img_lidar"]
+    assert set(entry["by_stratum"]) == {"ego-visible", "helper-only"}
+    wrong_a = {r.sample_id for r in _records(6) if r.prediction != r.label}
+    wrong_b = {r.sample_id for r in _records(3) if r.prediction != r.label}
+    assert entry["overall"]["disagreements"] == len(wrong_a ^ wrong_b)
+    # a head that answered other questions gets a note, not a crash
+    heads = {"lstm": {"records": [dataclasses.replace(r, sample_id=r.sample_id + "x") for r in _records(2)]}}
+    assert set(runner._paired(evaluations, heads, {})) == {"bev_injection - ego_llm_img_lidar"}
+    assert any("no paired difference bev_injection - lstm" in note for note in runner.notes)
+
+
+def test_probe_accuracies_read_the_training_metrics(tmp_path):
+    import json
+
+    from bev_connector.experiments.steps import probe_accuracies
+
+    path = tmp_path / "all_results.json"
+    assert probe_accuracies(path) is None
+    path.write_text(json.dumps({"metrics": {"validation": {"accuracy_los": 0.5, "accuracy_blockage": 0.75}}}))
+    assert probe_accuracies(path) is None  # no probe in this run
+    path.write_text(json.dumps({"metrics": {"validation": {
+        "accuracy_los": 0.5, "probe_accuracy_los": 0.9, "eval_probe_accuracy_blockage": 0.7,
+        "eval_accuracy_blockage": 0.6}}}))  # fmt: skip
+    assert probe_accuracies(path) == {
+        "validation": {"llm": {"los": 0.5, "blockage": 0.6}, "probe": {"los": 0.9, "blockage": 0.7}}
+    }

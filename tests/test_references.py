@@ -141,3 +141,13 @@ def test_references_feed_the_metrics(dataset):
     figures = metrics_by_task(references.oracle_records(dataset, "train"))
     assert set(figures) - {"overall"} <= set(TASKS)
     assert figures["los"]["accuracy"] == 1.0  # matches the ray tracer, as above
+
+
+def test_the_runner_gets_every_reference_or_a_note(dataset, tmp_path):
+    from bev_connector.experiments.steps import REFERENCE_SYSTEMS, reference_systems
+
+    systems, notes = reference_systems(dataset, "train")
+    assert set(systems) == set(REFERENCE_SYSTEMS) and notes == []
+    assert all(system["purpose"] and system["records"] for system in systems.values())
+    systems, notes = reference_systems(tmp_path, "test")  # not a dataset: notes, no crash
+    assert systems == {} and len(notes) == len(REFERENCE_SYSTEMS)

@@ -397,3 +397,38 @@ REFERENCES: dict[str, tuple[str, Callable[..., list[EvalRecord]]]] = {
 def reference_records(dataset_dir: str | Path, split: str = "test") -> dict[str, list[EvalRecord]]:
     """`{reference name: records}` of every reference in `REFERENCES` on `split`."""
     return {name: function(dataset_dir, split) for name, (_, function) in REFERENCES.items()}
+
+
+def format_reference_table(dataset_dir: str | Path, split: str = "test") -> str:
+    """A markdown table of every reference's accuracy (and balanced accuracy) per task on `split`, in percent."""
+    from .metrics import metrics_by_task
+
+    header = "| reference | " + " | ".join(f"{task} acc (bal-acc)" for task in TASKS) + " | macro-avg acc |"
+    lines = [header, "|" + " --- |" * (len(TASKS) + 2)]
+    for name, records in reference_records(dataset_dir, split).items():
+        figures = metrics_by_task(records)
+        cells = [
+            f"{100 * figures[task]['accuracy']:.1f} ({100 * figures[task]['balanced_accuracy']:.1f}), "
+            f"n={figures[task]['support']}"
+            if task in figures
+            else "-"
+            for task in TASKS
+        ]
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {100 * figures['overall']['macro_accuracy']:.1f} |")
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """`python -m bev_connector.eval.references DATASET [--split test]`: print the references' table."""
+    import argparse
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("dataset", help="a `bev-connector simulate` folder")
+    parser.add_argument("--split", default="test", choices=SPLITS)
+    args = parser.parse_args(argv)
+    print(format_reference_table(args.dataset, args.split))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
