@@ -161,11 +161,12 @@ def _with_references(results):
     from bev_connector.eval.metrics import paired_bootstrap
 
     def stratified(records):
-        return [dataclasses.replace(r, stratum=("ego-visible", "helper-only")[r.episode_id % 2]) for r in records]
+        strata = ("ego-visible", "helper-only")
+        return [dataclasses.replace(r, stratum=strata[r.episode_id % 2]) for r in records]
 
     bev, ego = stratified(_records(6)), stratified(_records(3))
-    results["systems"]["bev_injection"]["evaluations"]["likelihood"] = evaluate_records(bev, num_resamples=30)
-    results["systems"]["ego_llm_img_lidar"]["evaluations"]["likelihood"] = evaluate_records(ego, num_resamples=30)
+    for name, records in (("bev_injection", bev), ("ego_llm_img_lidar", ego)):
+        results["systems"][name]["evaluations"]["likelihood"] = evaluate_records(records, num_resamples=30)
     results["systems"]["bev_injection"]["probe"] = {
         "validation": {"llm": {"los": 0.5, "availability": 0.6, "blockage": 0.7},
                        "probe": {"los": 0.8, "availability": 0.9, "blockage": 0.95}}
@@ -223,7 +224,10 @@ def test_runner_pairs_bev_injection_with_the_ego_only_systems_on_the_same_questi
     from bev_connector.experiments.runner import ExperimentRunner
 
     runner = ExperimentRunner("smoke", tmp_path, progress=False)
-    evaluations = {"bev_injection": {"likelihood": _records(6)}, "ego_llm_img_lidar": {"likelihood": _records(3)}}
+    evaluations = {
+        "bev_injection": {"likelihood": _records(6)},
+        "ego_llm_img_lidar": {"likelihood": _records(3)},
+    }
     heads = {"lstm": {"records": _records(2)}}
     fields = {r.sample_id: {"stratum": "helper-only" if r.episode_id else "ego-visible"} for r in _records(2)}
     paired = runner._paired(evaluations, heads, fields)

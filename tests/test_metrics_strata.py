@@ -17,6 +17,7 @@ from bev_connector.eval.metrics import (
     records_to_dicts,
     with_sample_fields,
 )
+from bev_connector.tasks import TASKS
 
 
 def test_balanced_accuracy_on_a_known_confusion_matrix():
@@ -49,7 +50,7 @@ def test_old_records_load_without_strata_and_new_ones_round_trip():
 
 
 def test_strata_columns_appear_only_when_records_carry_them():
-    records = [_record(i, i % 2, task, 1, 1) for i in range(4) for task in ("los", "availability", "blockage")]
+    records = [_record(i, i % 2, task, 1, 1) for i in range(4) for task in TASKS]
     report = evaluate_records(records, num_resamples=5)
     assert "by_stratum" not in report and "by_scene_family" not in report
     fields = {
@@ -70,11 +71,8 @@ def test_strata_columns_appear_only_when_records_carry_them():
 def _paired_systems() -> tuple[list[EvalRecord], list[EvalRecord]]:
     """4 episodes x 10 blockage questions; A is right everywhere, B wrong on exactly 3 questions of episode 2."""
     a = [_record(i, episode, "blockage", i % 2, i % 2) for episode in range(4) for i in range(10)]
-    b = [
-        dataclasses.replace(r, prediction=1 - r.label) if r.episode_id == 2 and int(r.sample_id.split("/")[1]) < 3
-        else r
-        for r in a
-    ]  # fmt: skip
+    wrong = {f"2/{i}/blockage/0" for i in range(3)}
+    b = [dataclasses.replace(r, prediction=1 - r.label) if r.sample_id in wrong else r for r in a]
     return a, b
 
 

@@ -1,4 +1,4 @@
-"""The references (majority, shortcut rules, geometric oracle) on a real smoke dataset and on hand-made scenes."""
+"""The references (majority, shortcut rules, geometric oracle) on a real smoke dataset and hand-made scenes."""
 
 from __future__ import annotations
 
@@ -98,8 +98,8 @@ def _crossing_scene() -> EpisodeGeometry:
     tall truck (id 7) drives north at 2 m per frame along x = 10, its centre at y = -11.5 + 2 t, so it covers the
     link (|y_centre| <= 4) at frames 4..7."""
     frames = 8
-    boxes = [np.array([[20.0, 0.0, 0.75, 4.0, 1.8, 1.5, 0.0],
-                       [10.0, -11.5 + 2.0 * t, 2.0, 8.0, 2.5, 4.0, np.pi / 2]]) for t in range(frames)]  # fmt: skip
+    ego = [20.0, 0.0, 0.75, 4.0, 1.8, 1.5, 0.0]
+    boxes = [np.array([ego, [10.0, -11.5 + 2.0 * t, 2.0, 8.0, 2.5, 4.0, np.pi / 2]]) for t in range(frames)]
     return EpisodeGeometry(
         label_los=np.ones(frames, dtype=np.int64),
         vehicle_boxes=boxes,

@@ -1,9 +1,9 @@
 """The paper's classification metrics, their bootstrap confidence intervals and a per-weather breakdown.
 
 All three tasks are binary (label 1 = LoS / available / will be blocked). A prediction is `0`, `1` or `None`
-(the answer could not be decoded). `None` always counts as wrong: it lowers accuracy, and for the F1 of class `c`
-it is a false negative when the truth is `c` and never a false positive (the model did not claim `c`).
-A figure whose denominator is zero (e.g. the precision of a class never predicted) is NaN, shown as `-`.
+(the answer could not be decoded). `None` always counts as wrong: it lowers accuracy, and for the F1 of class
+`c` it is a false negative when the truth is `c` and never a false positive (the model did not claim `c`). A
+figure whose denominator is zero (e.g. the precision of a class never predicted) is NaN, shown as `-`.
 
 Which figure the paper reports per task (Table I; docs/design.md):
 
@@ -12,27 +12,27 @@ Which figure the paper reports per task (Table I; docs/design.md):
 - blockage: accuracy, precision and recall of the positive class ("will be blocked");
 - the overall figure: the macro-average of the three accuracies.
 
-Beyond the paper, each task also gets its balanced accuracy (the mean of the recalls of the classes that occur,
-so staying at the majority class scores 0.5 however unbalanced the task) and the ROC AUC of the records' scores
-(`EvalRecord.score`: the verdict margin `log p(Yes) - log p(No)` of likelihood decoding, a head's logit margin),
-which needs no threshold: on a task as unbalanced as blockage it tells a model that ranks the samples right but
-answers on the wrong side of its threshold from one that does not tell the classes apart. It is NaN for records
-without scores (free generation, the majority class).
+Beyond the paper, each task also gets its balanced accuracy (the mean of the recalls of the classes that
+occur, so staying at the majority class scores 0.5 however unbalanced the task) and the ROC AUC of the
+records' scores (`EvalRecord.score`: the verdict margin `log p(Yes) - log p(No)` of likelihood decoding, a
+head's logit margin), which needs no threshold: on a task as unbalanced as blockage it tells a model that
+ranks the samples right but answers on the wrong side of its threshold from one that does not tell the classes
+apart. It is NaN for records without scores (free generation, the majority class).
 
-Confidence intervals come from a percentile bootstrap that resamples **whole episodes** with replacement
-(a cluster bootstrap): the samples of one episode share a town, its traffic and consecutive frames, so they are
+Confidence intervals come from a percentile bootstrap that resamples **whole episodes** with replacement (a
+cluster bootstrap): the samples of one episode share a town, its traffic and consecutive frames, so they are
 strongly correlated, and resampling single samples would give intervals that are too narrow. The same episode
 draw is used for every task, so the interval of the macro-average keeps the correlation between tasks.
 
 Two systems answered on the same questions are compared by a **paired** episode bootstrap
-(`paired_bootstrap`): one episode draw per replicate, the difference metric(A) - metric(B) computed on it, so the
-interval is that of the difference and not the overlap of two marginal intervals. With E test episodes a bootstrap
-has only C(2E - 1, E) distinct draws (3 for E = 2), reported as `distinct_draws`: below a few hundred, read an
-interval as a handful of episode scores, not as a confidence interval.
+(`paired_bootstrap`): one episode draw per replicate, the difference metric(A) - metric(B) computed on it, so
+the interval is that of the difference and not the overlap of two marginal intervals. With E test episodes a
+bootstrap has only C(2E - 1, E) distinct draws (3 for E = 2), reported as `distinct_draws`: below a few
+hundred, read an interval as a handful of episode scores, not as a confidence interval.
 
-Records may carry the question's evidence stratum (`ego-visible`, `helper-only`, `nobody`) and scene family, read
-from the dataset's samples when it stores them (`with_sample_fields`); `evaluate_records` then adds a breakdown
-per stratum and per family beside the one per weather.
+Records may carry the question's evidence stratum (`ego-visible`, `helper-only`, `nobody`) and scene family,
+read from the dataset's samples when it stores them (`with_sample_fields`); `evaluate_records` then adds a
+breakdown per stratum and per family beside the one per weather.
 """
 
 from __future__ import annotations

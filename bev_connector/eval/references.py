@@ -1,8 +1,8 @@
 """References that bound every results table: majority classes, shortcut rules and a geometric oracle.
 
-Each reference answers the questions of one sample split as `EvalRecord`s, so the metrics, breakdowns and paired
-intervals of the learned systems apply to it unchanged. None of them is trained; each reads a few columns of the
-simulated dataset (docs/data_format.md) and runs in seconds on the `small` preset.
+Each reference answers the questions of one sample split as `EvalRecord`s, so the metrics, breakdowns and
+paired intervals of the learned systems apply to it unchanged. None of them is trained; each reads a few
+columns of the simulated dataset (docs/data_format.md) and runs in seconds on the `small` preset.
 
 - **Majority.** `majority_records(source="train")` answers every question of a task with the training split's
   most frequent label (the floor a learned system must beat); `source="test"` uses the evaluated split's own
@@ -10,21 +10,23 @@ simulated dataset (docs/data_format.md) and runs in seconds on the `small` prese
 - **Shortcuts** (`shortcut_records`). Rules a system can satisfy from the ego's own link history, which tell
   whether a task needs any perception at all:
   - LoS: persistence, "LoS at t = LoS at t-1";
-  - availability: "available = LoS" (the LoS at t itself; where this scores high, availability is LoS renamed);
+  - availability: "available = LoS" (the LoS at t itself; where this scores high, availability is LoS
+    renamed);
   - blockage: "just cleared", Yes when the link was blocked (NLoS) at t-1 or t-2: on data where a second
     blocker follows a cleared one at a fixed gap this solves the hidden cases without seeing anything.
-  Only frames up to t are read (the rules never see the future); frames before the episode's start count as LoS.
-- **Oracle** (`oracle_records`). Perfect perception with a constant-velocity forecast: every vehicle's true box
-  (`frames.vehicle_boxes`) is moved on by its last displacement (t-1 -> t) for `k = 1..horizon` frames, the ego's
-  antenna too, and the link is called cut when the segment RSU antenna -> ego antenna crosses a vehicle box or a
-  static box (`episodes.static_boxes`) in 3-D. LoS at t is "not cut at t" (no forecast needed); blockage is "cut
-  at some t+k"; availability is predicted as the oracle's LoS (the oracle knows no power budget, so on data where
-  NLoS frames can stay available through reflections it is not a bound for availability). With
-  `visible_only=True` the oracle knows only the objects the ego's LiDAR hit with at least `min_points` points in
-  the causal window `t-T+1..t` (`agent_frames.lidar_object_ids` of agent 0): the limit of an ego that perceives
-  what it sees perfectly. Only stored geometry is read, never a label; what it cannot know is what the ray tracer
-  adds beyond boxes (diffraction around a corner counts as NLoS in both) and any manoeuvre that breaks constant
-  velocity (braking, turning, a vehicle that enters the scene after t).
+  Only frames up to t are read (the rules never see the future); frames before the episode's start count as
+  LoS.
+- **Oracle** (`oracle_records`). Perfect perception with a constant-velocity forecast: every vehicle's true
+  box (`frames.vehicle_boxes`) is moved on by its last displacement (t-1 -> t) for `k = 1..horizon` frames,
+  the ego's antenna too, and the link is called cut when the segment RSU antenna -> ego antenna crosses a
+  vehicle box or a static box (`episodes.static_boxes`) in 3-D. LoS at t is "not cut at t" (no forecast
+  needed); blockage is "cut at some t+k"; availability is predicted as the oracle's LoS (the oracle knows no
+  power budget, so on data where NLoS frames can stay available through reflections it is not a bound for
+  availability). With `visible_only=True` the oracle knows only the objects the ego's LiDAR hit with at least
+  `min_points` points in the causal window `t-T+1..t` (`agent_frames.lidar_object_ids` of agent 0): the limit
+  of an ego that perceives what it sees perfectly. Only stored geometry is read, never a label; what it cannot
+  know is what the ray tracer adds beyond boxes (diffraction around a corner counts as NLoS in both) and any
+  manoeuvre that breaks constant velocity (braking, turning, a vehicle that enters the scene after t).
 """
 
 from __future__ import annotations
@@ -104,7 +106,7 @@ def task_majorities(rows: Mapping[str, list]) -> dict[str, int]:
     from .baselines import majority_label
 
     return {
-        task: majority_label([label for t, label in zip(rows["task"], rows["label"], strict=True) if t == task])
+        task: majority_label([lab for t, lab in zip(rows["task"], rows["label"], strict=True) if t == task])
         for task in TASKS
     }
 
@@ -320,8 +322,10 @@ def oracle_cut(episode: EpisodeGeometry, t: int, steps: int, known: set[int] | N
     antenna = episode.ego_antenna[t]
     if steps and t >= 1:
         previous = dict(zip(episode.vehicle_ids[t - 1].tolist(), episode.vehicle_boxes[t - 1], strict=True))
-        velocity = np.asarray([box[:3] - previous[i][:3] if i in previous else np.zeros(3)
-                               for i, box in zip(ids.tolist(), boxes, strict=True)]).reshape(-1, 3)  # fmt: skip
+        velocity = np.zeros((len(ids), 3))
+        for row, vehicle in enumerate(ids.tolist()):
+            if vehicle in previous:  # a vehicle absent at t-1 gets no velocity
+                velocity[row] = boxes[row, :3] - previous[vehicle][:3]
         velocity[:, 2] = 0.0  # boxes stay on the ground
         boxes = boxes.copy()
         boxes[:, :3] += steps * velocity
@@ -400,7 +404,7 @@ def reference_records(dataset_dir: str | Path, split: str = "test") -> dict[str,
 
 
 def format_reference_table(dataset_dir: str | Path, split: str = "test") -> str:
-    """A markdown table of every reference's accuracy (and balanced accuracy) per task on `split`, in percent."""
+    """A markdown table of every reference's accuracy (balanced accuracy) per task on `split`, in percent."""
     from .metrics import metrics_by_task
 
     header = "| reference | " + " | ".join(f"{task} acc (bal-acc)" for task in TASKS) + " | macro-avg acc |"
@@ -414,7 +418,8 @@ def format_reference_table(dataset_dir: str | Path, split: str = "test") -> str:
             else "-"
             for task in TASKS
         ]
-        lines.append(f"| {name} | " + " | ".join(cells) + f" | {100 * figures['overall']['macro_accuracy']:.1f} |")
+        macro = 100 * figures["overall"]["macro_accuracy"]
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {macro:.1f} |")
     return "\n".join(lines)
 
 

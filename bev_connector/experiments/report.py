@@ -4,7 +4,8 @@ Everything here reads the results dict the experiment runner writes to `results.
 
 ```
 {"systems": {name: {"kind": "llm" | "head" | "reference", "evaluations": {decoding: evaluate_records(...)}}},
- "fig3": {"mode": str, "points": [{"num_helpers": k, "decoding": str, "macro_accuracy": v, "interval": [lo, hi],
+ "fig3": {"mode": str, "points": [{"num_helpers": k, "decoding": str, "macro_accuracy": v, "interval": [lo,
+ hi],
                                    "accuracy": {task: v}}]},
  "fig4": {"decoding": str, "systems": {name: {weather: {"macro_accuracy": v, "interval": [lo, hi],
                                                         "num_samples": n}}}},
@@ -13,10 +14,10 @@ Everything here reads the results dict the experiment runner writes to `results.
 ```
 
 Every table carries the references (`kind: "reference"`: majorities, shortcut rules, the geometric oracle; see
-`bev_connector.eval.references`) beside the systems, so a figure can be read against what a constant, a rule on
-the ego's own link history and perfect perception score on the same questions. Per-weather and, when the
-questions carry evidence strata, per-stratum tables follow Table I, then the paired differences of BEV injection
-against the ego-only systems and the connector probes' accuracy beside their LLM's.
+`bev_connector.eval.references`) beside the systems, so a figure can be read against what a constant, a rule
+on the ego's own link history and perfect perception score on the same questions. Per-weather and, when the
+questions carry evidence strata, per-stratum tables follow Table I, then the paired differences of BEV
+injection against the ego-only systems and the connector probes' accuracy beside their LLM's.
 
 Figures are fractions in the results and percent in the tables. A cell reads `ours [low, high] / paper`, where
 `[low, high]` is the 95 % bootstrap interval over test episodes; `-` marks a figure we did not measure.
@@ -152,7 +153,7 @@ def format_accuracy_table(results: Mapping[str, Any], decoding: str = "likelihoo
             continue
         cells = [SYSTEM_TITLES.get(name, name)]
         for task in TASKS:
-            cells += [cell(evaluation, task, "accuracy", None), cell(evaluation, task, "balanced_accuracy", None)]
+            cells += [cell(evaluation, task, metric, None) for metric in ("accuracy", "balanced_accuracy")]
         cells.append(cell(evaluation, "overall", "macro_accuracy", None))
         lines.append(_row(cells))
     return "\n".join(lines)
@@ -208,7 +209,8 @@ def format_paired(results: Mapping[str, Any]) -> str | None:
 
     draws = set()
     for comparison in paired.values():
-        title = f"{SYSTEM_TITLES.get(comparison['a'], comparison['a'])} - {SYSTEM_TITLES.get(comparison['b'], comparison['b'])}"
+        a, b = (SYSTEM_TITLES.get(comparison[key], comparison[key]) for key in ("a", "b"))
+        title = f"{a} - {b}"
         draws.add(comparison.get("bootstrap", {}).get("distinct_draws"))
         sections = [("all", comparison)] + sorted((comparison.get("by_stratum") or {}).items())
         for section, entry in sections:
@@ -220,16 +222,18 @@ def format_paired(results: Mapping[str, Any]) -> str | None:
                 lines.append(
                     _row([title, label, diff(figures, "macro_accuracy" if task == "overall" else "accuracy"),
                           diff(figures, "balanced_accuracy"), str(figures["disagreements"]),
-                          str(figures["only_a_right"]), str(figures["only_b_right"]), str(figures["questions"])])
+                          *(str(figures[key]) for key in ("only_a_right", "only_b_right", "questions"))])
                 )  # fmt: skip
     draws.discard(None)
     if draws:
-        lines += ["", f"Distinct bootstrap draws of the test episodes: {', '.join(str(d) for d in sorted(draws))}."]
+        counts = ", ".join(str(count) for count in sorted(draws))
+        lines += ["", f"Distinct bootstrap draws of the test episodes: {counts}."]
     return "\n".join(lines)
 
 
 def format_probe_table(results: Mapping[str, Any]) -> str | None:
-    """Each connector's probe accuracy beside its LLM's, per split the training evaluated; `None` without probes."""
+    """Each connector's probe accuracy beside its LLM's, per split the training evaluated (`None` without
+    probes)."""
     rows = []
     for name, entry in results.get("systems", {}).items():
         for split, figures in (entry.get("probe") or {}).items():
@@ -438,11 +442,11 @@ def format_report(results: Mapping[str, Any]) -> str:
         lines += [
             f"### Accuracy and balanced accuracy, references as rows ({decoding} decoding)",
             "",
-            "Balanced accuracy is the mean recall of the two classes: 50 for any constant answer. The references: "
-            "train / test majority; shortcut rules (LoS = LoS at t-1, available = LoS at t, blockage = NLoS at "
-            "t-1 or t-2); an oracle that moves every true box on at constant velocity and calls the link cut when "
-            "the RSU-ego segment crosses a box (availability = its LoS), and the same oracle knowing only the "
-            "objects the ego's LiDAR hit in its window.",
+            "Balanced accuracy is the mean recall of the two classes: 50 for any constant answer. The "
+            "references: train / test majority; shortcut rules (LoS = LoS at t-1, available = LoS at t, "
+            "blockage = NLoS at t-1 or t-2); an oracle that moves every true box on at constant velocity and "
+            "calls the link cut when the RSU-ego segment crosses a box (availability = its LoS), and the same "
+            "oracle knowing only the objects the ego's LiDAR hit in its window.",
             "",
             format_accuracy_table(results, decoding),
             "",
@@ -483,9 +487,10 @@ def format_report(results: Mapping[str, Any]) -> str:
         lines += [
             "## Paired differences (likelihood decoding)",
             "",
-            "Accuracy points of A minus B on the same test questions, with a 95 % interval from a paired bootstrap "
-            "over test episodes (one episode draw per replicate, both systems scored on it). `answers differ` "
-            "counts the questions on which the two give different verdicts: a gap rests on those alone.",
+            "Accuracy points of A minus B on the same test questions, with a 95 % interval from a paired "
+            "bootstrap over test episodes (one episode draw per replicate, both systems scored on it). "
+            "`answers differ` counts the questions on which the two give different verdicts: a gap rests on "
+            "those alone.",
             "",
             paired,
             "",
@@ -495,8 +500,9 @@ def format_report(results: Mapping[str, Any]) -> str:
         lines += [
             "## Connector probe beside its LLM",
             "",
-            "Accuracy of the LLM's verdict and of the linear probe on the connector's tokens, from the training "
-            "run's evaluations (the validation split; a test pass only where the recipe was given one).",
+            "Accuracy of the LLM's verdict and of the linear probe on the connector's tokens, from the "
+            "training run's evaluations (the validation split; a test pass only where the recipe was given "
+            "one).",
             "",
             probe,
             "",
