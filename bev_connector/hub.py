@@ -16,6 +16,7 @@ from typing import Any
 
 from huggingface_hub import EvalResult, HfApi, ModelCard, ModelCardData
 
+from .atomic_write import atomic_write_text
 from .backbones.loading import EMBEDDED_SMOLLM2, SMOLLM2_HUB_ID, TINY_PREFIX
 from .configuration_bev_connector import BevConnectorConfig
 from .hub_cards import MODEL_CARD_TEMPLATE, read_card_template
@@ -170,8 +171,9 @@ def write_model_card(folder: str | os.PathLike[str], config: BevConnectorConfig,
     card_kwargs.setdefault("repo_id_or_path", str(folder))
     card = render_model_card(config, **card_kwargs)
     path = Path(folder) / "README.md"
-    # the card is pushed to the Hub: no token may reach it, whichever argument carried one
-    path.write_text(redact_text(str(card)), encoding="utf-8")
+    # the card is pushed to the Hub: no token may reach it, whichever argument carried one; atomic, so a kill
+    # never leaves a half card to be pushed
+    atomic_write_text(path, redact_text(str(card)))
     return path
 
 

@@ -5,7 +5,8 @@
     bev-connector encode data/small --encoder runs/encoder_small
 
 Every field of the YAML file can be overridden by a flag of the same name (`--num_train_epochs 1`,
-`--modality lidar`, ...). See `bev_connector.encoder.pretrain_recipe`.
+`--modality lidar`, ...). See `bev_connector.encoder.pretrain_recipe`. `--overwrite` replaces a finished encoder
+of another configuration in `--output_dir`; a user error prints one line and exits 2 (`--debug`: the traceback).
 """
 
 from __future__ import annotations

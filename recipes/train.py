@@ -6,6 +6,8 @@
 
 Every field of the YAML file can be overridden by a flag of the same name (e.g. `--output_dir`, `--max_steps`);
 `python recipes/train.py --help` lists them all. See `bev_connector.training.recipe` for the steps.
+`--overwrite` replaces a finished connector of another configuration in `--output_dir` (refused without it);
+a user error prints `train.py: error: MESSAGE` and exits 2, and a bare `--debug` shows its traceback.
 """
 
 from __future__ import annotations

@@ -4,7 +4,12 @@
 
 Every field of the YAML file can be overridden by a flag of the same name. The output folder is a
 `save_pretrained` folder of the frozen [`BevEncoder`] (load it with `AutoModel` or `bev-connector encode
---encoder`), with `bev_iou.json` (IoU per class, per split and weather) beside it.
+--encoder`), with `bev_iou.json` (IoU per class, per split and weather, and the run's fingerprint) beside it.
+
+`bev_iou.json` marks the folder finished: run again with the same arguments, the recipe does nothing; with
+others it refuses, naming both fingerprints, unless `--overwrite` (see `bev_connector.output_guard`). A user
+error prints `pretrain_encoder.py: error: MESSAGE` and exits 2; `--debug` (or `BEV_CONNECTOR_DEBUG=1`) shows
+its traceback.
 """
 
 from __future__ import annotations
@@ -13,15 +18,19 @@ import argparse
 import dataclasses
 import json
 import math
+import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import yaml
 from transformers import HfArgumentParser, Trainer, TrainingArguments, set_seed
 
+from ..atomic_write import atomic_write_json
 from ..malloc_tuning import keep_freed_memory
+from ..output_guard import check_output_dir, pop_flag, run_fingerprint
 from ..recipe_configs import resolve_recipe_config
 from .configuration_bev_encoder import BevEncoderConfig
 from .modeling_bev_encoder import BevEncoderForSemanticMap
@@ -144,13 +153,18 @@ def parse_pretraining_args(
     return args, training_args
 
 
+RESULTS_FILE = "bev_iou.json"  # written last, after the encoder: marks the output folder finished
+
+
 def run_pretraining(args: EncoderPretrainingArguments, training_args: TrainingArguments) -> dict[str, Any]:
     """Train the encoder + head, evaluate BEV IoU per class and weather, save the frozen encoder.
 
     Returns:
         `{"output_dir", "train_loss", "train_seconds", "train_items", "class_frequencies", "bev_iou":
-        {split: {group: {class: IoU}}}}`; the same goes to `output_dir/bev_iou.json`.
+        {split: {group: {class: IoU}}}, "fingerprint"}`; the same goes to `output_dir/bev_iou.json`.
     """
+    if training_args.output_dir is None:
+        raise ValueError("--output_dir is required (the folder the frozen encoder is saved to)")
     set_seed(training_args.seed)
     config = args.encoder_config()
     train_set = SemanticMapDataset(args.dataset_dir, config, args.train_splits, args.frame_stride)
@@ -180,6 +194,7 @@ def run_pretraining(args: EncoderPretrainingArguments, training_args: TrainingAr
             )
         ),
         "bev_iou": {},
+        "fingerprint": run_fingerprint((args, training_args)),
     }
     model = trainer.model.to("cpu") if training_args.use_cpu else trainer.model
     for split in args.eval_splits:
@@ -190,14 +205,39 @@ def run_pretraining(args: EncoderPretrainingArguments, training_args: TrainingAr
         report["bev_iou"][split] = evaluate_bev_iou(
             model, dataset, batch_size=args.eval_batch_size, progress=not training_args.disable_tqdm
         )
-    save_frozen_encoder(model, training_args.output_dir, report)
+    save_frozen_encoder(model, training_args.output_dir)
+    # written last and atomically: its presence marks the folder finished (bev_connector.output_guard)
+    atomic_write_json(Path(training_args.output_dir) / RESULTS_FILE, report, indent=2)
     report["output_dir"] = str(training_args.output_dir)
     return report
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of `recipes/pretrain_encoder.py`: prints the report as JSON."""
-    keep_freed_memory()
-    report = run_pretraining(*parse_pretraining_args(argv))
+def _pretrain(argv: list[str], overwrite: bool) -> int:
+    args, training_args = parse_pretraining_args(argv)
+    fingerprint = run_fingerprint((args, training_args))
+    if training_args.output_dir is not None:
+        done = check_output_dir(training_args.output_dir, RESULTS_FILE, fingerprint, overwrite, "encoder")
+        if done is not None:
+            print(f"already complete: {training_args.output_dir} (fingerprint {fingerprint})", file=sys.stderr)
+            print(json.dumps({**done, "output_dir": str(training_args.output_dir)}, indent=2))
+            return 0
+        if overwrite:  # the old run's record goes first: a kill during the new run leaves no finished folder
+            (Path(training_args.output_dir) / RESULTS_FILE).unlink(missing_ok=True)
+    report = run_pretraining(args, training_args)
     print(json.dumps(report, indent=2))
     return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of `recipes/pretrain_encoder.py`: prints the report as JSON.
+
+    Besides the recipe's fields it takes `--overwrite` (replace a finished encoder of another configuration) and
+    `--debug` (the traceback of a user error).
+    """
+    from ..cli import debug_requested, run_reporting_errors
+
+    keep_freed_memory()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    overwrite = pop_flag(argv, "--overwrite")
+    debug = pop_flag(argv, "--debug", keep_if_valued=True) or debug_requested()
+    return run_reporting_errors(lambda: _pretrain(argv, overwrite), "pretrain_encoder.py", debug)

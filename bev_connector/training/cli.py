@@ -6,6 +6,7 @@ Every argument after `train` goes to the recipe unchanged, so the two commands t
     bev-connector train --help          # every field of the recipe's YAML, as a flag
 
 `--config` takes a YAML file or the name of a packaged recipe config (`tiny`, `smollm2`, `llama32-11b-vision`).
+`--overwrite` replaces a finished connector of another configuration in `--output_dir` (refused without it).
 """
 
 from __future__ import annotations
@@ -25,4 +26,4 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from .recipe import main
 
-    return main(list(args.recipe_args), prog=PROG)
+    return main(list(args.recipe_args), prog=PROG, debug=bool(getattr(args, "debug", False)))

@@ -20,18 +20,27 @@ from typing import Any
 
 import torch
 from transformers import TrainingArguments, set_seed
-from transformers.trainer_utils import get_last_checkpoint
 
+from ..atomic_write import atomic_write_json
 from ..backbones.loading import load_backbone
 from ..data.collator import BevDataCollator
 from ..data.dataset import BevInstructionDataset, connector_fields_from_cache, open_feature_cache
 from ..hub import push_connector_to_hub, write_model_card
 from ..malloc_tuning import keep_freed_memory
+from ..output_guard import check_output_dir, finished_record, pop_flag, run_fingerprint
 from ..redaction import command_line
 from ..tasks import TASKS
 from .arguments import DataArguments, ModelArguments, parse_recipe_args
 from .probe_training import AlignmentResult, LabelProbe, align_connector
-from .trainer import ConnectorTrainer, build_compute_metrics, find_connector
+from .trainer import (
+    STAGING_DIR,
+    ConnectorTrainer,
+    build_compute_metrics,
+    checkpoint_problem,
+    checkpoint_step,
+    find_connector,
+    last_complete_checkpoint,
+)
 
 RESULTS_FILE = "all_results.json"
 
@@ -112,21 +121,28 @@ def build_datasets(
 
 
 def _resume_checkpoint(training_args: TrainingArguments) -> str | None:
-    """`resume_from_checkpoint`: a folder, or `last` / `true` for the newest checkpoint of output_dir."""
+    """`resume_from_checkpoint`: a folder, or `last` / `true` for the newest *complete* checkpoint of output_dir.
+
+    A checkpoint is complete when every file the Trainer writes is there and whole (`checkpoint_problem`);
+    `ConnectorTrainer` renames a checkpoint into place only then, so an incomplete one comes from elsewhere (a
+    stock Trainer killed mid-write); `last` skips it, with a note on stderr.
+    """
     value = training_args.resume_from_checkpoint
     if value is None or str(value).lower() in ("", "false", "none"):
         return None
     if str(value).lower() in ("last", "true"):
-        last = (
-            get_last_checkpoint(training_args.output_dir) if Path(training_args.output_dir).is_dir() else None
-        )
+        last, skipped = last_complete_checkpoint(training_args.output_dir)
+        for note in skipped:
+            print(f"resume_from_checkpoint={value!r}: skipping the incomplete {note}", file=sys.stderr)
         if last is None:
-            raise ValueError(
-                f"resume_from_checkpoint={value!r}: no checkpoint-* folder in {training_args.output_dir}"
-            )
+            what = f"complete checkpoint-* folder ({'; '.join(skipped)})" if skipped else "checkpoint-* folder"
+            raise ValueError(f"resume_from_checkpoint={value!r}: no {what} in {training_args.output_dir}")
         return last
     if not Path(value).is_dir():
         raise ValueError(f"resume_from_checkpoint={value!r} is not a checkpoint folder")
+    problem = checkpoint_problem(value)
+    if problem is not None:
+        raise ValueError(f"resume_from_checkpoint={value!r} is not a complete checkpoint: {problem}")
     return str(value)
 
 
@@ -232,13 +248,18 @@ def run_training(
     connector_args: Any,
     training_args: TrainingArguments,
     command: str | None = None,
+    fingerprint: str | None = None,
 ) -> TrainingResult:
     """Train a connector as configured (see the module docstring) and return what it produced.
 
     Args:
         model_args, data_args, connector_args, training_args: as parsed by `parse_recipe_args`.
         command: the command line that reproduces this run, quoted in the model card.
+        fingerprint: the run's `bev_connector.output_guard.run_fingerprint` (computed here when None), recorded
+            in `all_results.json`, which marks the output folder finished.
     """
+    if fingerprint is None:
+        fingerprint = run_fingerprint((model_args, data_args, connector_args, training_args))
     if training_args.output_dir is None:
         raise ValueError("output_dir is required (the connector folder to write)")
     push_to_hub, training_args.push_to_hub = (
@@ -319,18 +340,6 @@ def run_training(
     )
     if trainer.is_world_process_zero():
         out = Path(training_args.output_dir)
-        (out / RESULTS_FILE).write_text(
-            json.dumps(
-                {
-                    "metrics": metrics,
-                    "train": result.train_metrics,
-                    "best_checkpoint": result.best_checkpoint,
-                    "num_trainable_parameters": num_trainable,
-                    "alignment": None if alignment is None else alignment.summary(),
-                },
-                indent=2,
-            )  # fmt: skip
-        )
         write_model_card(
             out,
             config,
@@ -342,6 +351,20 @@ def run_training(
             training_summary=_training_summary(training_args, datasets, trainer.state.global_step, alignment),
             train_command=command or "python recipes/train.py --config <config.yaml>",
         )
+        # written last and atomically: its presence marks the folder finished (bev_connector.output_guard)
+        atomic_write_json(
+            out / RESULTS_FILE,
+            {
+                "metrics": metrics,
+                "train": result.train_metrics,
+                "best_checkpoint": result.best_checkpoint,
+                "num_trainable_parameters": num_trainable,
+                "alignment": None if alignment is None else alignment.summary(),
+                "fingerprint": fingerprint,
+                "command": command,
+            },
+            indent=2,
+        )
         if push_to_hub:
             push_connector_to_hub(out, training_args.hub_model_id, private=training_args.hub_private_repo,
                                   token=training_args.hub_token)  # fmt: skip
@@ -350,13 +373,62 @@ def run_training(
     return result
 
 
-def main(argv: list[str] | None = None, prog: str = "python recipes/train.py") -> int:
-    """Entry point of `recipes/train.py` and `bev-connector train` (`prog`): parse `--config` + flags, train,
-    print the final metrics as JSON."""
-    keep_freed_memory()
-    argv = list(sys.argv[1:] if argv is None else argv)
+def _clear_finished_run(output_dir: Path) -> None:
+    """What `--overwrite` removes before training again: the old run's results and checkpoints (so that
+    neither `last` nor checkpoint rotation mixes them with the new run's). The connector files are rewritten."""
+    import shutil
+
+    (output_dir / RESULTS_FILE).unlink(missing_ok=True)
+    shutil.rmtree(output_dir / STAGING_DIR, ignore_errors=True)
+    for folder in output_dir.iterdir():
+        if checkpoint_step(folder) is not None and folder.is_dir():
+            shutil.rmtree(folder)
+
+
+def _train(argv: list[str], prog: str, overwrite: bool) -> int:
     command = command_line(prog, argv)  # secrets redacted: it is quoted in the card
-    result = run_training(*parse_recipe_args(argv, prog=prog), command=command)
-    if int(os.environ.get("RANK", "0")) == 0:  # one summary, not one per process
+    parsed = parse_recipe_args(argv, prog=prog)
+    training_args = parsed[3]
+    fingerprint = run_fingerprint(parsed)
+    is_main = int(os.environ.get("RANK", "0")) == 0
+    resume = training_args.resume_from_checkpoint not in (None, "", False) and str(
+        training_args.resume_from_checkpoint
+    ).lower() not in ("false", "none")
+    if training_args.output_dir is not None and not resume:
+        # (a resume continues this folder's run, whatever its finished connector was)
+        done = check_output_dir(training_args.output_dir, RESULTS_FILE, fingerprint, overwrite, "connector")
+        if done is not None:
+            if is_main:
+                print(f"already complete: {training_args.output_dir} (fingerprint {fingerprint})", file=sys.stderr)
+                print(json.dumps({"output_dir": training_args.output_dir, "metrics": done.get("metrics")}, indent=2))
+            return 0
+        if overwrite and is_main and finished_record(training_args.output_dir, RESULTS_FILE) is not None:
+            _clear_finished_run(Path(training_args.output_dir))
+    result = run_training(*parsed, command=command, fingerprint=fingerprint)
+    if is_main:  # one summary, not one per process
         print(json.dumps({"output_dir": result.output_dir, "metrics": result.metrics}, indent=2))
     return 0
+
+
+def error_prog(prog: str) -> str:
+    """The name an error line starts with: `train.py` for `python recipes/train.py`, `bev-connector` for
+    `bev-connector train`."""
+    return "bev-connector" if prog.startswith("bev-connector") else Path(prog.split()[-1]).name
+
+
+def main(argv: list[str] | None = None, prog: str = "python recipes/train.py", debug: bool = False) -> int:
+    """Entry point of `recipes/train.py` and `bev-connector train` (`prog`): parse `--config` + flags, train,
+    print the final metrics as JSON.
+
+    Besides the recipe's fields it takes `--overwrite` (replace a finished connector of another configuration in
+    `output_dir`; see `bev_connector.output_guard`) and `--debug` (the traceback of a user error; also
+    `BEV_CONNECTOR_DEBUG=1`). A user error prints `train.py: error: MESSAGE` and returns 2.
+    """
+    from ..cli import debug_requested, run_reporting_errors
+
+    keep_freed_memory()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    overwrite = pop_flag(argv, "--overwrite")
+    # a bare --debug; `--debug underflow_overflow` is TrainingArguments.debug and stays
+    debug = pop_flag(argv, "--debug", keep_if_valued=True) or debug or debug_requested()
+    return run_reporting_errors(lambda: _train(argv, prog, overwrite), error_prog(prog), debug)

@@ -17,13 +17,23 @@ With a `LabelProbe` (`label_probe=`, weight `probe_loss_weight > 0`), training i
 cross-entropy on the connector's tokens is added to the language-model loss, so the tokens keep carrying the labels
 while the LM loss teaches the LLM to read them. Evaluation then also reports the probe's own accuracy per task,
 which tells a connector whose tokens hold the label apart from an LLM that reads it.
+
+Checkpoints are complete before they are visible: each one is written into `OUTPUT_DIR/.checkpoint-staging/
+checkpoint-N` and renamed to `OUTPUT_DIR/checkpoint-N` only once every file is there, so a kill during the write
+leaves the previous checkpoints as they were. `last_complete_checkpoint` is the matching reader for `last`: it
+skips any `checkpoint-N` that is not complete (e.g. one written in place by another trainer and cut short).
 """
 
 from __future__ import annotations
 
 import inspect
+import json
 import os
+import re
+import shutil
+import zipfile
 from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -32,7 +42,8 @@ from accelerate.utils import DistributedType
 from torch import nn
 from torch.distributed.checkpoint.state_dict import StateDictOptions, set_model_state_dict
 from transformers import EvalPrediction, Trainer
-from transformers.trainer import SCHEDULER_NAME
+from transformers.trainer import SCHEDULER_NAME, TRAINER_STATE_NAME
+from transformers.trainer_utils import PREFIX_CHECKPOINT_DIR, rotate_checkpoints
 
 from ..backbones.introspection import vocabulary_projection_in_float32
 from ..data.collator import METADATA_KEYS
@@ -42,6 +53,70 @@ from ..tasks import IGNORE_INDEX
 from .probe_training import LabelProbe, task_classifier_loss
 
 PROBE_STATE_FILE = "label_probe.pt"  # the joint probe's weights, in training checkpoints only
+STAGING_DIR = ".checkpoint-staging"  # under output_dir: checkpoints are written here, then renamed into place
+_CHECKPOINT_NAME = re.compile(rf"^{PREFIX_CHECKPOINT_DIR}-(\d+)$")
+
+
+def checkpoint_problem(folder: str | os.PathLike[str]) -> str | None:
+    """Why `folder` is not a complete connector checkpoint, or None when it is.
+
+    Complete: `config.json` and `trainer_state.json` parse, `model.safetensors` has a whole header, and every
+    `.pt` / `.pth` file (optimizer, scheduler, RNG states, probe) is a whole torch archive. The Trainer writes
+    `trainer_state.json` last, so a checkpoint cut short while written in place lacks it.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        return "no such folder"
+    for name in ("config.json", TRAINER_STATE_NAME):
+        try:
+            json.loads((folder / name).read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            return f"{name} is missing"
+        except (OSError, ValueError):
+            return f"{name} is truncated or damaged"
+    weights = folder / "model.safetensors"
+    if not weights.is_file():
+        return "model.safetensors is missing"
+    try:
+        from safetensors import safe_open
+
+        with safe_open(str(weights), framework="pt") as handle:
+            handle.keys()
+    except Exception as error:  # safetensors raises its own error type for a truncated header
+        return f"model.safetensors is damaged ({type(error).__name__})"
+    for path in sorted([*folder.glob("*.pt"), *folder.glob("*.pth")]):
+        if not zipfile.is_zipfile(path):  # a torch.save archive cut short has no central directory
+            return f"{path.name} is truncated or damaged"
+    return None
+
+
+def checkpoint_step(folder: str | os.PathLike[str]) -> int | None:
+    """N of a `checkpoint-N` folder name (None for other names)."""
+    match = _CHECKPOINT_NAME.match(Path(folder).name)
+    return int(match.group(1)) if match else None
+
+
+def last_complete_checkpoint(output_dir: str | os.PathLike[str]) -> tuple[str | None, list[str]]:
+    """The newest complete `checkpoint-N` of `output_dir`, and a note for each newer one that was skipped.
+
+    Returns:
+        `(path or None, ["checkpoint-12: trainer_state.json is missing", ...])`.
+    """
+    root = Path(output_dir)
+    if not root.is_dir():
+        return None, []
+    folders = sorted(
+        (p for p in root.iterdir() if checkpoint_step(p) is not None and p.is_dir()),
+        key=lambda p: checkpoint_step(p),
+        reverse=True,
+    )
+    skipped = []
+    for folder in folders:
+        problem = checkpoint_problem(folder)
+        if problem is None:
+            return str(folder), skipped
+        skipped.append(f"{folder.name}: {problem}")
+    return None, skipped
 PROBE_TASK_KWARG = "probe_task_index"  # forward argument that makes an attached probe run (joint training)
 
 
@@ -72,6 +147,22 @@ def _attach_label_probe(model: nn.Module, probe: LabelProbe) -> list[Any]:
         model.register_forward_pre_hook(take_task_index, with_kwargs=True),
         model.register_forward_hook(add_probe_logits, with_kwargs=True),
     ]
+
+
+def _move_into_place(staged: str, final: str) -> None:
+    """Rename the complete `staged` folder to `final`; an older `final` (the same step, saved again after a
+    resume from an earlier checkpoint) is moved aside first and deleted after."""
+    from ..atomic_write import fsync_dir
+
+    old = None
+    if os.path.exists(final):
+        old = staged + ".old"
+        shutil.rmtree(old, ignore_errors=True)
+        os.replace(final, old)
+    os.replace(staged, final)
+    fsync_dir(os.path.dirname(final))
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
 
 
 def find_connector(model: nn.Module) -> tuple[BevInjectionConnector, str]:
@@ -347,6 +438,54 @@ class ConnectorTrainer(Trainer):
             probe_logit = outputs["probe_logits"]
             scores = torch.cat([scores, probe_logit.to(scores).unsqueeze(1)], dim=1)  # [B, 3]
         return loss, scores, torch.stack([meta["task_index"], meta["class_label"]], dim=-1)
+
+    # ---- complete-before-visible checkpoints ------------------------------------------------------------
+    def _get_output_dir(self, trial: Any) -> str:
+        run_dir = super()._get_output_dir(trial)
+        # while a checkpoint is written, the Trainer's `run_dir/checkpoint-N` lands in the staging folder
+        return os.path.join(run_dir, STAGING_DIR) if getattr(self, "_staging_checkpoint", False) else run_dir
+
+    def _save_checkpoint(self, model: nn.Module, trial: Any) -> None:
+        """The Trainer's checkpoint, written into `STAGING_DIR/checkpoint-N`, then renamed into `output_dir`.
+
+        A kill at any point leaves every visible `checkpoint-*` complete (`checkpoint_problem`). With
+        `push_to_hub` the stock in-place save runs (the Hub upload reads the folder it was written to); `last`
+        still resolves to the newest complete checkpoint then.
+        """
+        if self.args.push_to_hub:
+            super()._save_checkpoint(model, trial)
+            return
+        run_dir = super()._get_output_dir(trial)
+        staging_root = os.path.join(run_dir, STAGING_DIR)
+        name = f"{PREFIX_CHECKPOINT_DIR}-{self.state.global_step}"
+        staged, final = os.path.join(staging_root, name), os.path.join(run_dir, name)
+        if self.args.should_save:
+            shutil.rmtree(staging_root, ignore_errors=True)  # what a killed run left half-written
+        self.accelerator.wait_for_everyone()  # every process writes its RNG state into the fresh folder
+        self._staging_checkpoint = True
+        try:
+            super()._save_checkpoint(model, trial)  # its rotation sees only the staged folder: a no-op
+        finally:
+            self._staging_checkpoint = False
+        self.accelerator.wait_for_everyone()
+        best = self.state.best_model_checkpoint
+        best_was_staged = best is not None and os.path.abspath(os.path.dirname(best)) == os.path.abspath(
+            staging_root
+        )
+        if best_was_staged:
+            # the Trainer recorded the staged path (on every process); record where the checkpoint will be
+            self.state.best_model_checkpoint = os.path.join(run_dir, os.path.basename(best))
+        if self.args.should_save:
+            if best_was_staged:
+                self.state.save_to_json(os.path.join(staged, TRAINER_STATE_NAME))
+            _move_into_place(staged, final)
+            with_limit = self.args.save_total_limit
+            rotate_checkpoints(run_dir, with_limit, self.state.best_model_checkpoint, use_mtime=True)
+            try:
+                os.rmdir(staging_root)
+            except OSError:
+                pass
+        self.accelerator.wait_for_everyone()  # no process reads checkpoint-N before it is in place
 
     # ---- connector-only checkpoints ---------------------------------------------------------------------
     def _save(
