@@ -16,6 +16,7 @@ import os
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -216,11 +217,12 @@ def _open_cache(
 ) -> Any:
     if cache_name is not None:
         return open_feature_cache(dataset_dir, cache_name)
-    try:
-        return open_feature_cache(dataset_dir, None)
-    except ValueError:
+    root = Path(dataset_dir) / "bev_cache"
+    complete = [p for p in root.glob("*") if (p / "cache.json").is_file()] if root.is_dir() else []
+    if len(complete) > 1:
         # several caches: the one named after the connector's modality (encode_dataset's default name)
         return open_feature_cache(dataset_dir, config.modality)
+    return open_feature_cache(dataset_dir, None)  # its errors (none, or a damaged one) are the user's to see
 
 
 def load_connector_model(
