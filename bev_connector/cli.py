@@ -7,8 +7,9 @@ command runs, so `--help` stays fast and the simulator's heavy imports are not p
 
 Errors: a user mistake (a bad value, a missing or damaged file, a folder that holds another artefact) prints one
 line, `bev-connector: error: <message>`, and exits 2. Which exceptions count as user mistakes is `USER_ERRORS`:
-`ValueError` (bad values, damaged JSON), `OSError` (missing files, permissions, a full disk) and `CommandError`
-(what a sub-command reports for a missing prerequisite). Anything else (`TypeError`, `IndexError`, a torch
+`ValueError` (bad values, damaged JSON), `OSError` (missing files, permissions, a full disk), `CommandError`
+(what a sub-command reports for a missing prerequisite) and a `KeyError` raised with a sentence (a bare dict
+lookup's carries just the key and is a bug). Anything else (`TypeError`, `IndexError`, a torch
 `RuntimeError`, ...) is a bug and keeps its traceback. `--debug` (before or after the command name) or
 `BEV_CONNECTOR_DEBUG=1` shows the traceback of user mistakes too.
 """

@@ -9,7 +9,7 @@ fingerprint in its results file when it finishes; that file is what marks an out
 - `recipes/pretrain_encoder.py`: `OUTPUT_DIR/bev_iou.json` (the frozen encoder beside it).
 
 Run again into a finished folder, a recipe does nothing when the fingerprints match, and refuses (naming the folder
-and both fingerprints) when they differ, unless `--overwrite` is given. A finished folder written before
+and both fingerprints) when they differ; `--overwrite` runs it again in either case. A finished folder written before
 fingerprints were recorded counts as another config.
 """
 
@@ -70,8 +70,8 @@ def check_output_dir(
     """Refuse a folder that holds a finished `what` of another fingerprint, unless `overwrite`.
 
     Returns:
-        The recorded results when the folder holds a finished run of this very fingerprint (nothing to do),
-        else None (go ahead).
+        The recorded results when the folder holds a finished run of this very fingerprint and not `overwrite`
+        (nothing to do), else None (go ahead).
 
     Raises:
         FileExistsError: a finished run of another (or an unrecorded) fingerprint, and not `overwrite`.
@@ -79,11 +79,11 @@ def check_output_dir(
     record = finished_record(output_dir, results_file)
     if record is None:
         return None
+    if overwrite:
+        return None
     recorded = record.get("fingerprint")
     if recorded == fingerprint:
         return record
-    if overwrite:
-        return None
     found = f"fingerprint {recorded}" if recorded else "no recorded fingerprint"
     raise FileExistsError(
         f"{output_dir} holds a finished {what} of another configuration ({found}, this one {fingerprint}; "

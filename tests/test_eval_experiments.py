@@ -194,8 +194,8 @@ def test_ask_answers_one_test_sample_like_the_evaluation(experiment, capsys):
     assert answer["backbone_dtype"] == "float32"
     assert main([*argv, "--dtype", "bfloat16"]) == 0
     assert json.loads(capsys.readouterr().out)["backbone_dtype"] == "bfloat16"
-    with pytest.raises(ValueError, match="sample_id"):
-        main([*argv[:5], "--sample-id", "999/0/los/0"])
+    assert main([*argv[:5], "--sample-id", "999/0/los/0"]) == 2  # a user error: one line, exit status 2
+    assert "bev-connector: error: sample_id '999/0/los/0' is in no split" in capsys.readouterr().err
 
 
 def test_training_fields_from_the_command_line_reach_every_run(tmp_path):

@@ -15,7 +15,7 @@ DIR/bev_cache/NAME/
 The cache is written into `NAME.partial/` and renamed to `NAME/` only when complete, so a folder named `NAME`
 is always whole. An interrupted run resumes from `NAME.partial/progress.json` when called again with the same
 encoder and dataset. Encoding again into a complete cache of the same fingerprint does nothing; one of another
-fingerprint is refused unless `overwrite`.
+fingerprint is refused; `overwrite` encodes again in either case.
 """
 
 from __future__ import annotations
@@ -96,8 +96,8 @@ def encode_agent_frames(
             (e.g. `"lidar"` for a camera+lidar encoder) runs it with the other branch switched off.
         batch_size: agent frames per encoder call.
         encoder_source: where the encoder came from, recorded in `cache.json`.
-        overwrite: replace an existing complete cache of another fingerprint (one of the same fingerprint is
-            kept as it is: encoding again would write the same features).
+        overwrite: encode again over an existing complete cache (without it, a cache of the same fingerprint is
+            kept as it is, and one of another fingerprint is refused).
         flush_every: batches between flushes of the memmap and of the resume point.
 
     Returns:
@@ -131,7 +131,7 @@ def encode_agent_frames(
             except ValueError:
                 if not overwrite:  # a damaged record: say so, unless it is to be replaced anyway
                     raise
-        if existing == fingerprint and (out_dir / "features.npy").is_file():
+        if existing == fingerprint and (out_dir / "features.npy").is_file() and not overwrite:
             return out_dir  # the same features are there already
         if not overwrite:
             found = f"a feature cache of fingerprint {existing}" if existing else "a folder that is no complete cache"

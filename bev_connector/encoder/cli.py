@@ -30,8 +30,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--overwrite",
         action="store_true",
-        help="replace a complete cache of another encoder, modality or dataset (refused without it; one of the "
-        "same fingerprint is kept as it is)",
+        help="encode again over a complete cache (without it, one of the same encoder, modality and dataset is "
+        "kept as it is, and any other is refused)",
     )
 
 

@@ -47,6 +47,13 @@ def _print_summary(summary: dict) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Simulate (and assemble) as asked; a user error prints one line and returns 2 (see `bev_connector.cli`)."""
+    from ..cli import run_reporting_errors
+
+    return run_reporting_errors(lambda: _run(args), "bev-connector", bool(getattr(args, "debug", False)))
+
+
+def _run(args: argparse.Namespace) -> int:
     from ..cli import CommandError
     from .config import preset_config
     from .llvm import LLVMUnavailableError
