@@ -479,8 +479,10 @@ class ConnectorTrainer(Trainer):
             if best_was_staged:
                 self.state.save_to_json(os.path.join(staged, TRAINER_STATE_NAME))
             _move_into_place(staged, final)
-            with_limit = self.args.save_total_limit
-            rotate_checkpoints(run_dir, with_limit, self.state.best_model_checkpoint, use_mtime=True)
+            # by step, not by modification time as the Trainer does: a folder a kill left half-deleted by an
+            # earlier rotation has a new mtime, and would be kept as "most recent" in place of a complete one
+            limit = self.args.save_total_limit
+            rotate_checkpoints(run_dir, limit, self.state.best_model_checkpoint, use_mtime=False)
             try:
                 os.rmdir(staging_root)
             except OSError:
