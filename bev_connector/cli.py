@@ -23,6 +23,7 @@ import sys
 from collections.abc import Callable, Sequence
 
 from .malloc_tuning import keep_freed_memory
+from .redaction import redact_text
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -78,7 +79,8 @@ def error_message(error: BaseException) -> str:
     if isinstance(error, OSError) and error.strerror and error.filename is not None:
         return f"{error.strerror}: {error.filename}"
     text = error.args[0] if isinstance(error, KeyError) else str(error)  # str(KeyError) adds quotes
-    return " ".join(str(text).split()) or type(error).__name__  # one line, whatever the message holds
+    # one line, whatever the message holds; a message may quote an argument, and so a token, back
+    return redact_text(" ".join(str(text).split())) or type(error).__name__
 
 
 def run_reporting_errors(function: Callable[[], int], prog: str, debug: bool = False) -> int:

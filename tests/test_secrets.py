@@ -78,3 +78,11 @@ def test_a_token_given_to_the_recipe_reaches_no_written_file(tmp_path, monkeypat
         f"--hub_token '{REDACTED}'" in card or f"--hub_token {REDACTED}" in card
     )  # the reproduce line names it
     assert "--max_steps 3" in card
+
+
+def test_a_one_line_error_that_quotes_a_token_prints_it_redacted(monkeypatch):
+    from bev_connector.cli import error_message
+
+    monkeypatch.setenv("HF_TOKEN", ENV_TOKEN)
+    message = error_message(ValueError(f"--hub_model_id {FLAG_TOKEN!r} is not a repo id (token {ENV_TOKEN})"))
+    assert FLAG_TOKEN not in message and ENV_TOKEN not in message and message.count(REDACTED) == 2
