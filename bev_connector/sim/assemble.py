@@ -16,6 +16,8 @@ from .writer import PARTS_DIR, SPLITS, TASKS, assign_splits, completed_episodes,
 
 TABLES = ("agent_frames", "frames", "episodes", "samples")
 LABEL_FIELDS = {"los": "label_los", "availability": "label_available", "blockage": "label_blockage"}
+EVIDENCE_COLUMNS = ("family", "obstruction_id", "blocker_id", "obstruction_ego_points", "obstruction_helper_points",
+                    "blocker_ego_points", "blocker_helper_points")  # fmt: skip
 
 
 def folder_size_bytes(path: str | os.PathLike) -> int:
@@ -135,7 +137,13 @@ def _assemble(out_dir, config, run_info, keep_parts, parquet) -> dict[str, Any]:
     if missing:
         raise RuntimeError(f"cannot assemble: episodes {missing} are not finished in {out / PARTS_DIR}")
     agent_features, frame_features, episode_features, sample_features = features()
-    splits = assign_splits(config.num_episodes, config.seed, config.episode_weathers())
+    splits = assign_splits(
+        config.num_episodes,
+        config.seed,
+        config.episode_weathers(),
+        config.validation_fraction,
+        config.test_fraction,
+    )
     parts, part_dirs = [], []
     for index in range(config.num_episodes):
         part_dir = out / PARTS_DIR / episode_dir_name(index)
@@ -152,7 +160,7 @@ def _assemble(out_dir, config, run_info, keep_parts, parquet) -> dict[str, Any]:
     )
     sample_rows: dict[str, list[dict[str, Any]]] = {split: [] for split in SPLITS}
     label_columns = ["episode_id", "frame_index", "weather", "rx_power_dbm", "obstruction_class", "blocker_class",
-                     "steps_to_blockage", *LABEL_FIELDS.values()]  # fmt: skip
+                     "steps_to_blockage", *LABEL_FIELDS.values(), *EVIDENCE_COLUMNS]  # fmt: skip
     light_frames = frames.select_columns(label_columns).to_list()
     by_episode: dict[int, list[dict[str, Any]]] = defaultdict(list)
     for row in light_frames:
@@ -180,6 +188,11 @@ def _assemble(out_dir, config, run_info, keep_parts, parquet) -> dict[str, Any]:
         export_parquet(out)
 
     summary = summarize(config, parts, light_frames, splits)
+    from .shares import dataset_shares
+
+    summary["shares"] = dataset_shares(
+        light_frames, config.episode_families(), splits, config.evidence_min_points
+    )
     summary["num_episodes"] = config.num_episodes
     summary["num_frames_total"] = len(frames)
     summary["num_agent_frames_total"] = len(agent_frames)

@@ -39,6 +39,11 @@ def render_dataset_card(config: SimulationConfig, summary: dict[str, Any]):
         return sum(v[key] * v["vehicle_blockage_events"] for v in all_vis) / events
 
     balance = summary["label_balance"]
+    shares_text = "not computed"
+    if "shares" in summary:
+        from .shares import format_shares
+
+        shares_text = "\n".join(f"- {line}" for line in format_shares(summary["shares"]))
     vers = versions()
     return DatasetCard.from_template(
         card_data,
@@ -74,4 +79,7 @@ def render_dataset_card(config: SimulationConfig, summary: dict[str, Any]):
         tx_power_dbm=config.radio.tx_power_dbm,
         tx_gain_dbi=config.radio.tx_gain_dbi,
         rx_gain_dbi=config.radio.rx_gain_dbi,
+        shares=shares_text,
+        evidence_min_points=config.evidence_min_points,
+        evidence_window=config.evidence_window_frames,
     )

@@ -41,6 +41,11 @@ def _print_summary(summary: dict) -> None:
     print(f"max RSU-ego distance {summary['max_rsu_ego_distance_m']} m; frames with the RSU outside the "
           f"±{summary['bev_range_m']} m BEV grid: {summary['frames_rsu_outside_bev_range']}")  # fmt: skip
     print(f"dataset {summary['dataset_size_mb']} MB, {summary['mean_episode_size_mb']} MB per episode")
+    if "shares" in summary:
+        from .shares import format_shares
+
+        for line in format_shares(summary["shares"]):
+            print(line)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from .cameras import CameraConfig
+from .families import FamilyConfig, check_families, default_families, episode_families
 from .lidar import LidarConfig
 from .radio import RadioConfig
 from .town import TownConfig
@@ -24,6 +25,23 @@ from .weather import WEATHERS
 
 # Independent random streams of one episode (an index each, so adding one never shifts the others).
 STREAMS = {"town": 0, "traffic": 1, "lidar": 2, "pose": 3, "share": 4, "cameras": 5, "samples": 6}
+
+# Fields added after datasets were published: left out of the fingerprint while they hold their defaults, so a
+# folder of an earlier configuration still resumes (paths into `SimulationConfig.to_dict()`).
+_ADDED_FIELDS: dict[tuple[str, ...], Any] = {
+    ("families",): {"shadowed_lane": {"share": 1.0, "town": {}, "traffic": {}}},
+    ("evidence_min_points",): 10,
+    ("evidence_window_frames",): 3,
+    ("validation_fraction",): 0.1,
+    ("test_fraction",): 0.1,
+    ("town", "rsu_side"): "right",
+    ("town", "rsu_arm_offset_range_m"): None,
+    ("traffic", "far_lane_gap_range"): None,
+    ("traffic", "far_lane_drop_prob"): 0.0,
+    ("traffic", "ego_distance_m"): None,
+    ("traffic", "crosser_first_arrival_s"): None,
+    ("traffic", "helpers_follow"): "far_lane",
+}
 
 
 @dataclass(frozen=True)
@@ -71,7 +89,13 @@ class SimulationConfig:
         bev_range_m: half extent of the BEV grid, to report whether the RSU stays in range of the ego.
         image_format: how camera images are stored (`png` is lossless and deterministic).
         templates_per_sample: paraphrase templates used per (frame, task): 1 = one seeded random template.
-        town, traffic, radio, lidar, cameras, noise: component settings.
+        town, traffic, radio, lidar, cameras, noise: component settings (the base of every family).
+        families: scenario families and their shares (`families.py`); each episode's town and traffic are the
+            base settings with its family's overrides. Default: every episode `shadowed_lane`, no overrides.
+        evidence_min_points: an agent has seen an object in a question's window when its LiDAR put at least this
+            many points on it in one frame of the window (`evidence.py`).
+        evidence_window_frames: frames of that window, `t - n + 1 .. t` (the connector's causal window).
+        validation_fraction, test_fraction: share of the episodes in the held-out splits (by episode).
     """
 
     preset: str = "custom"
@@ -89,6 +113,11 @@ class SimulationConfig:
     lidar: LidarConfig = field(default_factory=LidarConfig)
     cameras: CameraConfig = field(default_factory=CameraConfig)
     noise: SensorNoiseConfig = field(default_factory=SensorNoiseConfig)
+    families: dict[str, FamilyConfig] = field(default_factory=default_families)
+    evidence_min_points: int = 10
+    evidence_window_frames: int = 3
+    validation_fraction: float = 0.1
+    test_fraction: float = 0.1
 
     def __post_init__(self) -> None:
         if not isinstance(self.seed, int) or self.seed < 0:
@@ -115,6 +144,20 @@ class SimulationConfig:
             raise ValueError(f"image_format must be 'png', got {self.image_format!r}")
         if not isinstance(self.templates_per_sample, int) or self.templates_per_sample < 1:
             raise ValueError(f"templates_per_sample must be an int >= 1, got {self.templates_per_sample!r}")
+        check_families(self.families)
+        for name in ("evidence_min_points", "evidence_window_frames"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+        if not (
+            0 < self.validation_fraction < 1
+            and 0 < self.test_fraction < 1
+            and self.validation_fraction + self.test_fraction < 1
+        ):
+            raise ValueError(
+                "validation_fraction and test_fraction must be in (0, 1) with a sum below 1, got "
+                f"{self.validation_fraction} and {self.test_fraction}"
+            )
 
     # -- derived -----------------------------------------------------------------------------------------
     def episode_weathers(self) -> list[str]:
@@ -122,6 +165,17 @@ class SimulationConfig:
         names = [name for name in WEATHERS for _ in range(self.weather_counts.get(name, 0))]
         order = np.random.default_rng(np.random.SeedSequence([self.seed, 0xE0])).permutation(len(names))
         return [names[k] for k in order]
+
+    def episode_families(self) -> list[str]:
+        """Scenario family of every episode (`families.episode_families`)."""
+        return episode_families(self.families, self.num_episodes, self.seed)
+
+    def episode_components(self, episode_index: int):
+        """`(TownConfig, TrafficConfig)` of one episode: the base settings with its family's overrides."""
+        from .families import apply_family
+
+        family = self.families[self.episode_families()[episode_index]]
+        return apply_family(self.town, self.traffic, family)
 
     def rng(self, episode_index: int, stream: str, *extra: int) -> np.random.Generator:
         """The generator of one random stream of one episode (plus optional sub-indices, e.g. frame, agent)."""
@@ -137,6 +191,12 @@ class SimulationConfig:
         """sha256 of the config, minus the fields that do not change the data (the preset's name)."""
         content = self.to_dict()
         content.pop("preset")
+        for path, default in _ADDED_FIELDS.items():
+            holder = content
+            for key in path[:-1]:
+                holder = holder[key]
+            if holder.get(path[-1]) == default:
+                holder.pop(path[-1])
         return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()[:16]
 
 

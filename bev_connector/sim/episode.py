@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from .config import SimulationConfig
+from .evidence import object_point_counts, window_points
 from .labels import compute_labels
 from .town import Town, build_town
 from .traffic import TrafficFrames, simulate_traffic
@@ -149,11 +150,13 @@ def simulate_episode(
     clock = StageClock()
     weather_name = config.episode_weathers()[episode_index]
     weather = weather_config(weather_name)
+    family = config.episode_families()[episode_index]
+    town_config, traffic_config = config.episode_components(episode_index)
     num_frames = config.num_frames
 
     with clock("traffic"):
-        town = build_town(config.town, config.rng(episode_index, "town"))
-        traffic = simulate_traffic(town, config.traffic, num_frames, config.rng(episode_index, "traffic"))
+        town = build_town(town_config, config.rng(episode_index, "town"))
+        traffic = simulate_traffic(town, traffic_config, num_frames, config.rng(episode_index, "traffic"))
 
     with clock("scene"):
         radio_scene = build_episode_scene(
@@ -248,6 +251,15 @@ def simulate_episode(
         config.blockage_horizon,
     )
 
+    # Who saw the object that decides each question (evidence.py): the obstruction at t (LoS, availability) and
+    # the future blocker (blockage positives).
+    counts = [[object_point_counts(ids) for _, ids in frame] for frame in lidar_rows]
+    window = config.evidence_window_frames
+    obstruction_ids = np.array([o if not r.los else -1 for r, o, _ in radio_rows], dtype=np.int64)
+    blocker_ids = np.where(labels.blockage == 1, labels.blocker_id, -1)
+    obstruction_ego, obstruction_helper = window_points(counts, shared, obstruction_ids, window)
+    blocker_ego, blocker_helper = window_points(counts, shared, blocker_ids, window)
+
     frames = []
     for t, (result, _, _) in enumerate(radio_rows):
         frames.append(
@@ -269,6 +281,11 @@ def simulate_episode(
                 "steps_to_blockage": int(labels.steps_to_blockage[t]),
                 "obstruction_id": int(radio_rows[t][1]),
                 "obstruction_class": radio_rows[t][2],
+                "family": family,
+                "obstruction_ego_points": int(obstruction_ego[t]),
+                "obstruction_helper_points": int(obstruction_helper[t]),
+                "blocker_ego_points": int(blocker_ego[t]),
+                "blocker_helper_points": int(blocker_helper[t]),
                 "vehicle_boxes": traffic.boxes[t].astype(np.float32),
                 "vehicle_ids": traffic.vehicle_ids,
                 "vehicle_classes": traffic.vehicle_classes,
@@ -304,6 +321,7 @@ def simulate_episode(
     episode = {
         "episode_id": episode_index,
         "weather": weather_name,
+        "family": family,
         "seed": config.seed,
         "num_frames": num_frames,
         "num_agents": num_agents,
@@ -319,6 +337,7 @@ def simulate_episode(
         "availability_threshold_dbm": config.radio.availability_threshold_dbm,
     }
     stats = _episode_stats(traffic, town, labels, lidar_rows, shared, config)
+    stats["family"] = family
     stats["timings_s"] = clock.wall
     stats["cpu_s"] = clock.cpu
     return EpisodeResult(episode, frames, agent_frames, stats)

@@ -15,6 +15,8 @@ from ..data.templates import (
     num_templates,
 )
 from .config import SimulationConfig
+from .evidence import stratum_of
+from .families import DEFAULT_FAMILY, NOMINAL_STRATUM
 from .radio import NO_PATH_DBM
 
 
@@ -46,6 +48,26 @@ def _reason(task: str, frame: dict[str, Any], threshold_dbm: float, horizon: int
     return -1, ""
 
 
+def evidence_of(task: str, frame: dict[str, Any], min_points: int) -> dict[str, Any]:
+    """The evidence columns of one question (`evidence.py`): family, stratum, where it comes from (`object` or
+    `family`), the deciding object's id (-1 none) and the ego's / best shared helper's LiDAR points on it."""
+    family = frame.get("family") or DEFAULT_FAMILY
+    if task == "blockage":
+        ego, helper = int(frame["blocker_ego_points"]), int(frame["blocker_helper_points"])
+        object_id = int(frame["blocker_id"]) if ego >= 0 else -1
+    else:
+        ego, helper = int(frame["obstruction_ego_points"]), int(frame["obstruction_helper_points"])
+        object_id = int(frame["obstruction_id"]) if ego >= 0 else -1
+    return {
+        "family": family,
+        "stratum": stratum_of(ego, helper, min_points, NOMINAL_STRATUM[family]),
+        "stratum_source": "object" if ego >= 0 else "family",
+        "evidence_object_id": object_id,
+        "evidence_ego_points": ego,
+        "evidence_helper_points": helper,
+    }
+
+
 def episode_samples(config: SimulationConfig, frames: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Samples of one episode: for every frame and task where the task is asked, `templates_per_sample`
     distinct paraphrases (chosen by the episode's seeded `samples` stream)."""
@@ -64,6 +86,7 @@ def episode_samples(config: SimulationConfig, frames: list[dict[str, Any]]) -> l
             if label < 0:
                 continue
             answer = answer_for(task, label, reason)
+            evidence = evidence_of(task, frame, config.evidence_min_points)
             for template in np.sort(chosen):
                 out.append(
                     {
@@ -76,6 +99,7 @@ def episode_samples(config: SimulationConfig, frames: list[dict[str, Any]]) -> l
                         "answer": answer,
                         "label": label,
                         "reason": reason,
+                        **evidence,
                     }
                 )
     return out

@@ -42,6 +42,11 @@ class TownConfig:
             (from the other road's centre line; equal to `rsu_corner_offset_m` puts it on the corner). Down the
             arm, the link crosses the cross street outside the intersection, where traffic of both directions
             passes at once.
+        rsu_side: `"right"` (default) puts the pole down the arm to the approach's right, `"left"` down the arm to
+            its left (the scenario family `hidden_crossing`: the link then passes close to the near-left corner
+            building, which hides traffic coming from the left until it reaches the link).
+        rsu_arm_offset_range_m: `(min, max)`: draw the arm offset per episode, uniformly, instead of using
+            `rsu_arm_offset_m` (None, the default, keeps the fixed offset and draws nothing).
     """
 
     num_roads: int = 3
@@ -54,6 +59,8 @@ class TownConfig:
     rsu_height_m: float = 4.0
     rsu_corner_offset_m: float = 6.5
     rsu_arm_offset_m: float = 14.0
+    rsu_side: str = "right"
+    rsu_arm_offset_range_m: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.num_roads, int) or self.num_roads < 2:
@@ -82,6 +89,15 @@ class TownConfig:
                 "town.rsu_arm_offset_m must be in [rsu_corner_offset_m, block_pitch_m / 2] = "
                 f"[{self.rsu_corner_offset_m}, {self.block_pitch_m / 2}], got {self.rsu_arm_offset_m}"
             )
+        if self.rsu_side not in ("right", "left"):
+            raise ValueError(f"town.rsu_side must be 'right' or 'left', got {self.rsu_side!r}")
+        if self.rsu_arm_offset_range_m is not None:
+            low, high = self.rsu_arm_offset_range_m
+            if not self.rsu_corner_offset_m <= low <= high <= self.block_pitch_m / 2:
+                raise ValueError(
+                    "town.rsu_arm_offset_range_m must be (min, max) within [rsu_corner_offset_m, "
+                    f"block_pitch_m / 2], got {self.rsu_arm_offset_range_m}"
+                )
 
 
 @dataclass
@@ -98,7 +114,9 @@ class Town:
         rsu_position: `[3]` RSU antenna position.
         rsu_intersection: `(i, j)` of the intersection the RSU watches.
         rsu_approach: `[2]` unit vector of the approach the RSU is placed for: the pole stands
-            `rsu_corner_offset_m` ahead of the intersection's centre along it and `rsu_arm_offset_m` to its right.
+            `rsu_corner_offset_m` ahead of the intersection's centre along it and `rsu_arm_offset` to its right
+            (or left, `TownConfig.rsu_side`).
+        rsu_arm_offset: the pole's distance down the arm in this episode (m).
     """
 
     config: TownConfig
@@ -111,6 +129,7 @@ class Town:
     rsu_intersection: tuple[int, int]
     rsu_approach: np.ndarray
     ground_extent_m: float = field(default=0.0)
+    rsu_arm_offset: float = field(default=14.0)
 
     def intersection_xy(self, i: int, j: int) -> np.ndarray:
         """`[2]` world position of intersection `(i, j)`."""
@@ -184,7 +203,11 @@ def build_town(config: TownConfig, rng: np.random.Generator) -> Town:
     centre = config.num_roads // 2
     approach = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])[rng.integers(4)]
     right = np.array([approach[1], -approach[0]])
-    rsu_xy = roads[[centre, centre]] + approach * config.rsu_corner_offset_m + right * config.rsu_arm_offset_m
+    side = right if config.rsu_side == "right" else -right
+    arm = config.rsu_arm_offset_m
+    if config.rsu_arm_offset_range_m is not None:  # drawn only then: the fixed layouts keep their draws
+        arm = float(rng.uniform(*config.rsu_arm_offset_range_m))
+    rsu_xy = roads[[centre, centre]] + approach * config.rsu_corner_offset_m + side * arm
     pole_height = config.rsu_height_m - 0.3  # the antenna is mounted just above the pole's top
     boxes.append([rsu_xy[0], rsu_xy[1], pole_height / 2, 0.3, 0.3, pole_height, 0.0])
     classes.append("pole")
@@ -202,4 +225,5 @@ def build_town(config: TownConfig, rng: np.random.Generator) -> Town:
         rsu_intersection=(centre, centre),
         rsu_approach=approach,
         ground_extent_m=float(half_span + setback + ring + 10.0),
+        rsu_arm_offset=float(arm),
     )

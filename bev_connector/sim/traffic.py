@@ -73,6 +73,20 @@ class TrafficConfig:
             then about to reach the link, so short episodes hold their blockages).
         min_gap_m: bumper-to-bumper gap kept to the vehicle ahead.
         antenna_height_above_roof_m: the ego's antenna sits this much above its roof centre.
+        far_lane_gap_range: `(min, max)` frames: draw every far-lane truck's gap uniformly from these integers
+            instead of using `far_lane_gap_frames` (None, the default, keeps the fixed gap).
+        far_lane_drop_prob: probability of leaving out each far-lane truck (so a cleared link is followed by a
+            second blockage only part of the time; 0, the default, draws nothing).
+        ego_distance_m: `(min, max)`: distance (m) from the ego's front to the entry of the RSU's intersection at
+            spawn (before the warm-up), drawn uniformly; the ego then starts as many blocks back as needed and
+            crosses the intersections before it straight on. None (the default) keeps the fixed placement, 45-75 %
+            down the last block.
+        crosser_first_arrival_s: `(min, max)`: the first timed crosser reaches the intersection at a time drawn
+            uniformly in this range (s after spawn), the next ones `crosser_interval_s` (+-0.5 s) apart. None (the
+            default) times the train from the ego's own arrival.
+        helpers_follow: `"far_lane"` (the default): helpers go behind the far-lane trucks first, then behind the
+            other tall vehicles, last placed first; `"crossers"`: behind the timed crossers first (in arrival
+            order), then the far-lane trucks, then the rest.
     """
 
     num_helpers: int = 5
@@ -86,6 +100,11 @@ class TrafficConfig:
     warmup_frames: int = 15
     min_gap_m: float = 3.0
     antenna_height_above_roof_m: float = 0.1
+    far_lane_gap_range: tuple[int, int] | None = None
+    far_lane_drop_prob: float = 0.0
+    ego_distance_m: tuple[float, float] | None = None
+    crosser_first_arrival_s: tuple[float, float] | None = None
+    helpers_follow: str = "far_lane"
 
     def __post_init__(self) -> None:
         for name in (
@@ -107,6 +126,22 @@ class TrafficConfig:
             raise ValueError(f"traffic.far_lane_gap_frames must be >= 1, got {self.far_lane_gap_frames}")
         if self.min_gap_m <= 0:
             raise ValueError(f"traffic.min_gap_m must be > 0, got {self.min_gap_m}")
+        if self.far_lane_gap_range is not None:
+            low, high = self.far_lane_gap_range
+            if not (isinstance(low, int) and isinstance(high, int) and 1 <= low <= high):
+                raise ValueError(
+                    f"traffic.far_lane_gap_range must be two ints 1 <= min <= max, got {self.far_lane_gap_range}"
+                )
+        if not 0.0 <= self.far_lane_drop_prob < 1.0:
+            raise ValueError(f"traffic.far_lane_drop_prob must be in [0, 1), got {self.far_lane_drop_prob}")
+        for name in ("ego_distance_m", "crosser_first_arrival_s"):
+            value = getattr(self, name)
+            if value is not None and not 0 <= value[0] <= value[1]:
+                raise ValueError(f"traffic.{name} must be (min, max) with 0 <= min <= max, got {value}")
+        if self.helpers_follow not in ("far_lane", "crossers"):
+            raise ValueError(
+                f"traffic.helpers_follow must be 'far_lane' or 'crossers', got {self.helpers_follow!r}"
+            )
 
 
 class Route:
@@ -224,6 +259,7 @@ class Vehicle:
     role: str  # ego, helper, background
     anchor: int | None = None  # index of the vehicle it was placed behind or ahead of (same route and turns)
     meets: int | None = None  # far-lane truck: index of the near-lane crosser whose clearing it follows
+    gap_frames: int = 2  # far-lane truck: clear frames between its crosser's clearing and its own blockage
 
 
 @dataclass
@@ -274,7 +310,7 @@ def _arm_exists(town: Town, node: tuple[int, int], heading: int) -> bool:
     return 0 <= start[0] < count and 0 <= start[1] < count
 
 
-def _link_crossings(cfg: TownConfig) -> tuple[float, float]:
+def _link_crossings(cfg: TownConfig, arm_offset_m: float) -> tuple[float, float]:
     """Where the link crosses the RSU's arm for the ego waiting at the stop line: `(near_clear_r, far_reach_r)`,
     distances down the arm from the intersection's centre at which a near-lane vehicle's rear has left the link
     (the lane's far edge) and a far-lane vehicle's front first touches it (the lane's near edge)."""
@@ -284,7 +320,7 @@ def _link_crossings(cfg: TownConfig) -> tuple[float, float]:
 
     def crossing(f: float) -> float:  # f: offset of a line parallel to the arm, towards the RSU's side
         u = (f + ego_back) / (cfg.rsu_corner_offset_m + ego_back)
-        return cfg.lane_offset_m + u * (cfg.rsu_arm_offset_m - cfg.lane_offset_m)
+        return cfg.lane_offset_m + u * (arm_offset_m - cfg.lane_offset_m)
 
     half_lane = cfg.lane_offset_m / 2
     return crossing(-cfg.lane_offset_m + half_lane), crossing(cfg.lane_offset_m - half_lane)
@@ -316,6 +352,42 @@ def _add_crosser(
             return v
         s_abs = max(0.0, s_abs - 8.0)
     return None
+
+
+def _add_distant_ego(
+    town: Town,
+    config: TrafficConfig,
+    heading: int,
+    back_m: float,
+    rng: np.random.Generator,
+    add: Callable[..., Vehicle | None],
+) -> tuple[Vehicle | None, float]:
+    """The ego `ego_distance_m` (drawn) before the RSU intersection's entry, on its approach, starting as many
+    blocks back as that needs (crossing the intersections before it straight on).
+
+    Returns:
+        The ego and the arc length of the RSU intersection's entry on its route.
+    """
+    assert config.ego_distance_m is not None
+    cfg = town.config
+    edge_len = cfg.block_pitch_m - cfg.road_width_m
+    ci, cj = town.rsu_intersection
+    d = _DIRECTIONS[heading]
+    count = len(town.road_positions_m)
+    half = VEHICLE_SIZES["car"][0] / 2
+    distance = float(rng.uniform(*config.ego_distance_m))
+    blocks = 1
+    while True:
+        entry_s = back_m + edge_len + (blocks - 1) * cfg.block_pitch_m
+        node = (ci - blocks * d[0], cj - blocks * d[1])
+        further = (ci - (blocks + 1) * d[0], cj - (blocks + 1) * d[1])
+        fits = entry_s - half - distance >= 0
+        if fits or not (0 <= further[0] < count and 0 <= further[1] < count):
+            break
+        blocks += 1
+    s_abs = max(0.0, entry_s - half - distance)
+    route = Route(town, node, heading, int(rng.integers(2**31)), back_m=back_m, straight_turns=blocks - 1)
+    return add("car", "ego", route, s_abs), entry_s
 
 
 def spawn_vehicles(town: Town, config: TrafficConfig, rng: np.random.Generator) -> list[Vehicle]:
@@ -385,7 +457,11 @@ def spawn_vehicles(town: Town, config: TrafficConfig, rng: np.random.Generator) 
     heading = int(np.flatnonzero((_DIRECTIONS == np.round(town.rsu_approach)).all(axis=1))[0])
     d = _DIRECTIONS[heading]
     node = (ci - d[0], cj - d[1])
-    ego = add("car", "ego", new_route(node, heading), back_m + float(rng.uniform(0.45, 0.75) * edge_len))
+    if config.ego_distance_m is None:
+        ego = add("car", "ego", new_route(node, heading), back_m + float(rng.uniform(0.45, 0.75) * edge_len))
+        ego_entry_s = back_m + edge_len
+    else:
+        ego, ego_entry_s = _add_distant_ego(town, config, heading, back_m, rng, add)
     assert ego is not None  # the first vehicle cannot overlap anything
 
     blockers: list[Vehicle] = []
@@ -398,13 +474,17 @@ def spawn_vehicles(town: Town, config: TrafficConfig, rng: np.random.Generator) 
     #    ("around a corner"), timed to cross it one after another from about when the ego gets there: hidden
     #    from the ego by the corner buildings (and by the vehicles ahead of them) until they enter it; they
     #    leave it in the near lane of the RSU's arm, under the link.
-    nxt = (node[0] + d[0], node[1] + d[1])
+    nxt = (ci, cj)
     entry_s = back_m + edge_len  # arc length of the next intersection's entry on every fresh route
-    ego_arrival_s = max(0.5, (entry_s - ego.s) / (0.85 * ego.desired_speed))
+    ego_arrival_s = max(0.5, (ego_entry_s - ego.s) / (0.85 * ego.desired_speed))
+    # the train's centre k = 0.5 meets the ego's arrival, unless its first arrival is drawn
+    base_s, base_k = ego_arrival_s, 0.5
+    if config.crosser_first_arrival_s is not None:
+        base_s, base_k = float(rng.uniform(*config.crosser_first_arrival_s)), 0.0
     near_crossers: list[Vehicle] = []
     for k in range(config.num_timed_crossers if _arm_exists(town, nxt, (heading - 1) % 4) else 0):
         cls = "truck" if rng.random() < 0.75 else "bus"  # tall enough to cut the link in front of the ego
-        arrival = ego_arrival_s + config.crosser_interval_s * (k - 0.5) + float(rng.uniform(-0.5, 0.5))
+        arrival = base_s + config.crosser_interval_s * (k - base_k) + float(rng.uniform(-0.5, 0.5))
         v = _add_crosser(town, nxt, (heading - 1) % 4, cls, arrival, entry_s, back_m, rng, add)
         if v is not None:
             near_crossers.append(v)
@@ -415,13 +495,19 @@ def spawn_vehicles(town: Town, config: TrafficConfig, rng: np.random.Generator) 
     #    cleared it: at that moment the near-lane vehicle still hides it from the ego.
     far_blockers: list[Vehicle] = []
     if near_crossers and _arm_exists(town, nxt, (heading + 1) % 4):
-        near_clear_r, far_reach_r = _link_crossings(town.config)
+        near_clear_r, far_reach_r = _link_crossings(town.config, town.rsu_arm_offset)
         half_road = town.config.road_width_m / 2
         far_half = VEHICLE_SIZES["truck"][0] / 2
         for near in near_crossers[: config.num_far_lane_crossers]:
+            # drawn only when asked for: the fixed-gap layouts keep their draws
+            if config.far_lane_drop_prob > 0 and rng.random() < config.far_lane_drop_prob:
+                continue
+            gap_frames = config.far_lane_gap_frames
+            if config.far_lane_gap_range is not None:
+                gap_frames = int(rng.integers(config.far_lane_gap_range[0], config.far_lane_gap_range[1] + 1))
             # distance the near-lane crosser drives until its rear has cleared the link
             to_clear = entry_s + half_road + near_clear_r + near.size[0] / 2 - near.s
-            lag = near.desired_speed * config.far_lane_gap_frames * DT_S
+            lag = near.desired_speed * gap_frames * DT_S
             s_abs = entry_s - (far_reach_r - half_road) - far_half - to_clear - lag
             start = nxt[0] - _DIRECTIONS[(heading + 1) % 4][0], nxt[1] - _DIRECTIONS[(heading + 1) % 4][1]
             # no random vehicle queues in this lane: one waiting at the intersection would sit on the link
@@ -432,6 +518,7 @@ def spawn_vehicles(town: Town, config: TrafficConfig, rng: np.random.Generator) 
             v = add("truck", "background", route, s_abs, near.desired_speed, inside_ok=True)
             if v is not None:
                 v.meets = near.vehicle_id
+                v.gap_frames = gap_frames
                 far_blockers.append(v)
     blockers += far_blockers
     # 4) the rest anywhere
@@ -445,6 +532,8 @@ def spawn_vehicles(town: Town, config: TrafficConfig, rng: np.random.Generator) 
     # Helpers: some right behind (or, where there is no room, ahead of) a far-lane truck: the ego cannot see
     # it when it blocks, they do. The rest anywhere.
     followed = far_blockers + [b for b in blockers[::-1] if b not in far_blockers]
+    if config.helpers_follow == "crossers":
+        followed = near_crossers + far_blockers + [b for b in blockers[::-1] if b not in near_crossers + far_blockers]
     for k in range(config.num_helpers):
         v = None
         if k < min(config.helpers_near_blockers, len(followed)):
@@ -652,7 +741,7 @@ def _retime_far_lane(
         if not len(after):
             continue  # the crosser is still on the link at the episode's end
         # the truck stays just short of the link at `target` and is on it from the next frame
-        target = first[0] + int(after[0]) + config.far_lane_gap_frames - 1
+        target = first[0] + int(after[0]) + far.gap_frames - 1
         if target >= num_frames:
             continue
         # arc length at which the truck's front would first touch the link as it stands at `target`

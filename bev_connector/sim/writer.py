@@ -71,6 +71,11 @@ def features():
             "steps_to_blockage": Value("int32"),
             "obstruction_id": Value("int32"),
             "obstruction_class": Value("string"),
+            "family": Value("string"),
+            "obstruction_ego_points": Value("int32"),
+            "obstruction_helper_points": Value("int32"),
+            "blocker_ego_points": Value("int32"),
+            "blocker_helper_points": Value("int32"),
             "vehicle_boxes": Array2D(shape=(None, 7), dtype="float32"),
             "vehicle_ids": Sequence(Value("int32")),
             "vehicle_classes": Sequence(Value("string")),
@@ -83,6 +88,7 @@ def features():
             "episode_id": Value("int32"),
             "split": Value("string"),
             "weather": Value("string"),
+            "family": Value("string"),
             "seed": Value("int64"),
             "num_frames": Value("int32"),
             "num_agents": Value("int32"),
@@ -109,6 +115,12 @@ def features():
             "answer": Value("string"),
             "label": Value("int32"),
             "reason": Value("string"),
+            "family": Value("string"),
+            "stratum": Value("string"),
+            "stratum_source": Value("string"),
+            "evidence_object_id": Value("int32"),
+            "evidence_ego_points": Value("int32"),
+            "evidence_helper_points": Value("int32"),
         }
     )
     return agent_frames, frames, episodes, samples
@@ -170,8 +182,14 @@ def read_episode_json(out_dir: str | os.PathLike, episode_index: int) -> dict[st
         return json.load(handle)
 
 
-def assign_splits(num_episodes: int, seed: int, weathers: Sequence[str] | None = None) -> list[str]:
-    """Split of every episode (80/10/10 by episode, seeded).
+def assign_splits(
+    num_episodes: int,
+    seed: int,
+    weathers: Sequence[str] | None = None,
+    validation_fraction: float = 0.1,
+    test_fraction: float = 0.1,
+) -> list[str]:
+    """Split of every episode (80/10/10 by episode by default, `validation_fraction` / `test_fraction`; seeded).
 
     Validation and test get one episode each when there are at least 3 episodes, test gets one with 2, a single
     episode is `train`. With `weathers` (one per episode), each held-out split then holds as many weathers as it
@@ -182,8 +200,8 @@ def assign_splits(num_episodes: int, seed: int, weathers: Sequence[str] | None =
     moved, so none leaves training; a draw that already covers the weathers is kept as it is.
     """
     if num_episodes >= 3:
-        n_val = max(1, int(round(0.1 * num_episodes)))
-        n_test = max(1, int(round(0.1 * num_episodes)))
+        n_val = max(1, int(round(validation_fraction * num_episodes)))
+        n_test = max(1, int(round(test_fraction * num_episodes)))
     elif num_episodes == 2:
         n_val, n_test = 0, 1
     else:
