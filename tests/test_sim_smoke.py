@@ -147,3 +147,28 @@ def test_blockage_labels_follow_the_los_sequence(smoke):
         lambda s: s["task"] == "blockage" and s["label"]
     )
     assert len(samples) == positives and all("expected to block" in s["answer"] for s in samples)
+
+
+def test_evidence_points_recheck_from_the_lidar_rows(smoke):
+    """The stored LiDAR points on each deciding object equal a recount from `agent_frames`."""
+    config, out, _ = smoke
+    frames = load_from_disk(str(out / "frames"))
+    agents = load_from_disk(str(out / "agent_frames"))
+    ids = {(r["episode_id"], r["frame_index"], r["agent_index"]): (np.asarray(r["lidar_object_ids"]), r["shared"])
+           for r in agents.select_columns(["episode_id", "frame_index", "agent_index", "lidar_object_ids", "shared"])}  # fmt: skip
+    window = config.evidence_window_frames
+    checked = 0
+    for row in frames:
+        for prefix, obj in (("obstruction", row["obstruction_id"] if not row["los"] else -1),
+                            ("blocker", row["blocker_id"] if row["label_blockage"] == 1 else -1)):  # fmt: skip
+            if obj < 0:
+                assert row[f"{prefix}_ego_points"] == -1
+                continue
+            e, t = row["episode_id"], row["frame_index"]
+            span = range(max(0, t - window + 1), t + 1)
+            ego = max(int(np.sum(ids[(e, u, 0)][0] == obj)) for u in span)
+            helper = max([int(np.sum(ids[(e, u, a)][0] == obj)) for u in span for a in range(1, 6)
+                          if ids[(e, u, a)][1]] or [0])  # fmt: skip
+            assert (row[f"{prefix}_ego_points"], row[f"{prefix}_helper_points"]) == (ego, helper)
+            checked += 1
+    assert checked > 0  # the smoke episode has obstructions and a blockage

@@ -9,7 +9,7 @@ Every episode belongs to one family. A family is a named set of overrides of `To
 - `hidden_crossing`: the RSU down the arm to the ego's LEFT, so the link passes close to the near-left corner
   building; trucks and buses from the left, at random times, are hidden by that building until they reach the
   link; helpers follow them on the cross street.
-- `beyond_range`: the RSU on the far-right corner and the ego 60-100 m away: the crossing traffic that cuts the
+- `beyond_range`: the RSU on the far-right corner and a slow ego 95-130 m away: the crossing traffic that cuts the
   link does so near the RSU, at the edge of (or beyond) the ego's LiDAR range; helpers follow it.
 - `ego_visible`: the control: the RSU down the right arm, the ego 10-50 m away, near-lane crossers only (they cross
   the intersection in the ego's view before they reach the link); helpers anywhere.

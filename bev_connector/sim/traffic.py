@@ -84,6 +84,8 @@ class TrafficConfig:
         crosser_first_arrival_s: `(min, max)`: the first timed crosser reaches the intersection at a time drawn
             uniformly in this range (s after spawn), the next ones `crosser_interval_s` (+-0.5 s) apart. None (the
             default) times the train from the ego's own arrival.
+        ego_speed_mps: `(min, max)`: the ego's desired speed (m/s), drawn uniformly, instead of its class's range
+            (None, the default); a slow ego (queueing towards a busy intersection) stays far from the RSU.
         helpers_follow: `"far_lane"` (the default): helpers go behind the far-lane trucks first, then behind the
             other tall vehicles, last placed first; `"crossers"`: behind the timed crossers first (in arrival
             order), then the far-lane trucks, then the rest.
@@ -104,6 +106,7 @@ class TrafficConfig:
     far_lane_drop_prob: float = 0.0
     ego_distance_m: tuple[float, float] | None = None
     crosser_first_arrival_s: tuple[float, float] | None = None
+    ego_speed_mps: tuple[float, float] | None = None
     helpers_follow: str = "far_lane"
 
     def __post_init__(self) -> None:
@@ -134,7 +137,7 @@ class TrafficConfig:
                 )
         if not 0.0 <= self.far_lane_drop_prob < 1.0:
             raise ValueError(f"traffic.far_lane_drop_prob must be in [0, 1), got {self.far_lane_drop_prob}")
-        for name in ("ego_distance_m", "crosser_first_arrival_s"):
+        for name in ("ego_distance_m", "crosser_first_arrival_s", "ego_speed_mps"):
             value = getattr(self, name)
             if value is not None and not 0 <= value[0] <= value[1]:
                 raise ValueError(f"traffic.{name} must be (min, max) with 0 <= min <= max, got {value}")
@@ -386,8 +389,14 @@ def _add_distant_ego(
             break
         blocks += 1
     s_abs = max(0.0, entry_s - half - distance)
+    speed = None if config.ego_speed_mps is None else float(rng.uniform(*config.ego_speed_mps))
     route = Route(town, node, heading, int(rng.integers(2**31)), back_m=back_m, straight_turns=blocks - 1)
-    return add("car", "ego", route, s_abs), entry_s
+    route.ensure_length(entry_s + cfg.block_pitch_m)
+    # never inside an intersection it crosses on the way (it could meet a vehicle holding it): move back
+    for _, s_in, s_out, _, _ in route.visits:
+        if s_in < s_abs + half and s_abs - half < s_out:
+            s_abs = max(0.0, s_in - half - 0.5)
+    return add("car", "ego", route, s_abs, speed), entry_s
 
 
 def spawn_vehicles(town: Town, config: TrafficConfig, rng: np.random.Generator) -> list[Vehicle]:
