@@ -42,8 +42,16 @@ def test_presets_match_the_paper_protocol():
     assert (paper.num_episodes, paper.num_frames, paper.traffic.num_helpers) == (50, 200, 5)
     assert paper.weather_counts == {"noon": 30, "night": 10, "rain": 10}
     assert sorted(paper.episode_weathers()) == sorted(["noon"] * 30 + ["night"] * 10 + ["rain"] * 10)
-    assert preset_config("smoke").num_episodes == 1 and set(PRESETS) == {"smoke", "small", "paper"}
+    assert preset_config("smoke").num_episodes == 1 and set(PRESETS) == {"smoke", "small", "paper", "benchmark"}
     assert preset_config("small", num_episodes=5).weather_counts == {"noon": 3, "night": 1, "rain": 1}
+    # the benchmark keeps the paper's weather mix (60 / 20 / 20 %) and holds out at least 30 test episodes
+    benchmark = preset_config("benchmark")
+    assert benchmark.weather_counts == {"noon": 120, "night": 40, "rain": 40}
+    splits = assign_splits(
+        benchmark.num_episodes, benchmark.seed, benchmark.episode_weathers(), benchmark.validation_fraction,
+        benchmark.test_fraction,
+    )  # fmt: skip
+    assert splits.count("test") >= 30
 
 
 def test_bad_input_gives_clear_errors(tmp_path, capsys):

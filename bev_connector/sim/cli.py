@@ -25,6 +25,19 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--push-to-hub", default=None, metavar="REPO_ID", help="upload the dataset (needs network)"
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--shares-only",
+        action="store_true",
+        help="simulate labels only (traffic, radio, LiDAR; no cameras, nothing written) and print the family "
+        "shares, evidence strata and shortcut-rule accuracies (--out is not used)",
+    )
+    parser.add_argument(
+        "--shares-episodes",
+        type=int,
+        default=None,
+        metavar="N",
+        help="with --shares-only: simulate every k-th episode so that about N episodes are simulated",
+    )
 
 
 def _print_summary(summary: dict) -> None:
@@ -62,6 +75,8 @@ def run(args: argparse.Namespace) -> int:
         overrides["num_frames"] = args.frames
     try:
         config = preset_config(args.preset, **overrides)
+        if args.shares_only:
+            return _shares_only(config, args)
         result = generate(
             config,
             args.out,
@@ -87,4 +102,22 @@ def run(args: argparse.Namespace) -> int:
         from .assemble import push_dataset_to_hub
 
         push_dataset_to_hub(args.out, args.push_to_hub)
+    return 0
+
+
+def _shares_only(config, args: argparse.Namespace) -> int:
+    """`--shares-only`: the shares of the preset (or of every k-th of its episodes) from labels alone."""
+    from .llvm import ensure_llvm
+    from .shares import format_shares, simulate_shares
+
+    ensure_llvm()
+    step = 1
+    if args.shares_episodes:
+        step = max(1, config.num_episodes // args.shares_episodes)
+    episodes = list(range(0, config.num_episodes, step))
+    shares = simulate_shares(config, episodes, progress=not args.no_progress)
+    print(f"shares of {len(episodes)} of {config.num_episodes} episodes ({shares['frames']} frames, labels only) "
+          f"in {shares['wall_s']} s; process CPU seconds per stage: {shares['cpu_s_per_stage']}")  # fmt: skip
+    for line in format_shares(shares):
+        print(line)
     return 0

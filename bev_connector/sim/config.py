@@ -210,37 +210,41 @@ def _small_sensors() -> dict[str, Any]:
     }
 
 
-# The `benchmark` preset (docs/simulator.md): a 5 x 5 grid of 50 m blocks, so the ego can start two blocks before
-# the RSU's intersection (up to about 110 m from the RSU); 20 dBm EIRP (10 dBm into a 10 dBi sector antenna),
-# which puts the -80 dBm threshold inside the distances the ego drives (free space reaches it at about 85 m).
+# The `benchmark` preset (docs/simulator.md): a 5 x 5 grid of 60 m blocks, so the ego can start two blocks before
+# the RSU's intersection (up to about 130 m from the RSU); 15 dBm EIRP (5 dBm into a 10 dBi sector antenna, a
+# low-power roadside unit), which puts the -80 dBm threshold inside the distances the ego drives (free space
+# reaches it at about 48 m).
 BENCHMARK_TOWN = TownConfig(num_roads=5, block_pitch_m=60.0)
-BENCHMARK_RADIO = RadioConfig(tx_power_dbm=10.0)
-BENCHMARK_TRAFFIC = TrafficConfig(far_lane_gap_range=(1, 4), far_lane_drop_prob=0.35)
+BENCHMARK_RADIO = RadioConfig(tx_power_dbm=5.0)
+BENCHMARK_TRAFFIC = TrafficConfig(far_lane_gap_range=(1, 4), far_lane_drop_prob=0.25)
 BENCHMARK_FAMILIES = {
-    # the RSU down the right arm; far-lane trucks follow near-lane crossers after 1-5 clear frames, half of them
-    # left out
-    "shadowed_lane": FamilyConfig(share=0.35, traffic={"ego_distance_m": (8.0, 30.0)}),
+    # the RSU down the right arm; far-lane trucks follow near-lane crossers after 1-4 clear frames, a quarter of
+    # them left out
+    "shadowed_lane": FamilyConfig(share=0.3, traffic={"ego_distance_m": (8.0, 30.0)}),
     # the RSU down the left arm, close to the near-left corner building, which hides the crossers from the left
     "hidden_crossing": FamilyConfig(
-        share=0.3,
+        share=0.15,
         town={"rsu_side": "left", "rsu_arm_offset_range_m": (7.5, 10.0), "rsu_height_m": 3.5},
         traffic={
             "ego_distance_m": (15.0, 70.0),
             "num_far_lane_crossers": 0,
             "crosser_first_arrival_s": (1.5, 4.5),
             "helpers_follow": "crossers",
+            "helpers_near_blockers": 4,
         },
     ),
-    # the RSU on the far-right corner, a slow ego about 95-130 m away: blockers cross near the RSU, beyond the
-    # ego's LiDAR range (100 m)
+    # the RSU (3 m, so trucks and buses cut the link beside it) on the far-right corner, a slow ego about 95-130 m
+    # away: blockers cross near the RSU, beyond the ego's LiDAR range (100 m); helpers follow them
     "beyond_range": FamilyConfig(
-        share=0.2,
-        town={"rsu_arm_offset_m": 6.5, "rsu_height_m": 3.5},
+        share=0.4,
+        town={"rsu_arm_offset_m": 6.5, "rsu_height_m": 3.0},
         traffic={
             "ego_distance_m": (105.0, 122.0),
             "ego_speed_mps": (2.5, 4.0),
-            "crosser_first_arrival_s": (1.5, 4.0),
+            "crosser_first_arrival_s": (1.5, 3.5),
+            "crosser_interval_s": 1.4,
             "helpers_follow": "crossers",
+            "helpers_near_blockers": 5,
         },
     ),
     # control: near-lane crossers only, seen by the ego as they cross the intersection
@@ -264,12 +268,12 @@ PRESETS: dict[str, dict[str, Any]] = {
     "small": {"num_episodes": 8, "num_frames": 60, "weather_counts": {"noon": 4, "night": 2, "rain": 2}},
     "paper": {"num_episodes": 50, "num_frames": 200, "weather_counts": {"noon": 30, "night": 10, "rain": 10}},
     "benchmark": {
-        "num_episodes": 300,
-        "num_frames": 40,
-        "weather_counts": {"noon": 180, "night": 60, "rain": 60},
-        "test_fraction": 0.1,
+        "num_episodes": 200,
+        "num_frames": 50,
+        "weather_counts": {"noon": 120, "night": 40, "rain": 40},
+        "test_fraction": 0.35,
         "validation_fraction": 0.1,
-        "bev_range_m": 128.0,
+        "bev_range_m": 140.0,
         "town": BENCHMARK_TOWN,
         "radio": BENCHMARK_RADIO,
         "traffic": BENCHMARK_TRAFFIC,

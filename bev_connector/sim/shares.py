@@ -197,3 +197,51 @@ def format_shares(shares: dict[str, Any]) -> list[str]:
             + "; ".join(f"{task} " + " ".join(f"{s} {n}" for s, n in cell.items()) for task, cell in test.items())
         )
     return lines
+
+
+def simulate_shares(config, episodes: Sequence[int] | None = None, progress: bool = True) -> dict[str, Any]:
+    """The shares of a preset from its labels alone: every episode's traffic, radio and LiDAR, no cameras and
+    nothing written (the labels and strata are those of the full dataset: the cameras draw from their own
+    random stream). About half the cost of a full simulation per frame.
+
+    Args:
+        config: the dataset configuration.
+        episodes: episode indices to simulate (default: all); splits are those of the full dataset.
+        progress: print one line per episode.
+
+    Returns:
+        `dataset_shares` of the simulated episodes, plus `episodes`, `frames`, `wall_s` and `cpu_s_per_stage`.
+    """
+    import time
+
+    from .episode import simulate_episode
+    from .writer import assign_splits
+
+    indices = list(range(config.num_episodes)) if episodes is None else [int(e) for e in episodes]
+    splits_all = assign_splits(
+        config.num_episodes, config.seed, config.episode_weathers(), config.validation_fraction,
+        config.test_fraction,
+    )  # fmt: skip
+    families_all = config.episode_families()
+    keep = ("episode_id", "frame_index", "label_los", "label_available", "label_blockage", "family",
+            "obstruction_ego_points", "obstruction_helper_points", "blocker_ego_points", "blocker_helper_points")  # fmt: skip
+    rows: list[dict[str, Any]] = []
+    cpu: dict[str, float] = defaultdict(float)
+    start = time.perf_counter()
+    for k, episode in enumerate(indices):
+        result = simulate_episode(config, episode, render_cameras=False)
+        for stage, seconds in result.stats["cpu_s"].items():
+            cpu[stage] += seconds
+        # renumber 0.. so the shares see only the simulated episodes
+        rows += [{**{c: f[c] for c in keep}, "episode_id": k} for f in result.frames]
+        if progress:
+            print(f"episode {episode} ({families_all[episode]}, {splits_all[episode]}): "
+                  f"{time.perf_counter() - start:.0f} s", flush=True)  # fmt: skip
+    shares = dataset_shares(
+        rows, [families_all[e] for e in indices], [splits_all[e] for e in indices], config.evidence_min_points
+    )
+    shares["episodes"] = len(indices)
+    shares["frames"] = len(rows)
+    shares["wall_s"] = round(time.perf_counter() - start, 2)
+    shares["cpu_s_per_stage"] = {k: round(v, 2) for k, v in cpu.items()}
+    return shares

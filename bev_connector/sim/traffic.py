@@ -86,9 +86,9 @@ class TrafficConfig:
             default) times the train from the ego's own arrival.
         ego_speed_mps: `(min, max)`: the ego's desired speed (m/s), drawn uniformly, instead of its class's range
             (None, the default); a slow ego (queueing towards a busy intersection) stays far from the RSU.
-        helpers_follow: `"far_lane"` (the default): helpers go behind the far-lane trucks first, then behind the
-            other tall vehicles, last placed first; `"crossers"`: behind the timed crossers first (in arrival
-            order), then the far-lane trucks, then the rest.
+        helpers_follow: `"far_lane"` (the default): helpers go behind the far-lane trucks first (ahead of one where
+            there is no room behind), then behind the other tall vehicles, last placed first; `"crossers"`: behind
+            (or ahead of) the timed crossers first, in arrival order, then the far-lane trucks, then the rest.
     """
 
     num_helpers: int = 5
@@ -547,7 +547,7 @@ def spawn_vehicles(town: Town, config: TrafficConfig, rng: np.random.Generator) 
         v = None
         if k < min(config.helpers_near_blockers, len(followed)):
             v = add_beside(followed[k], "car", "helper")
-            if v is None and followed[k] in far_blockers:
+            if v is None and (followed[k] in far_blockers or config.helpers_follow == "crossers"):
                 v = add_beside(followed[k], "car", "helper", ahead=True)
         if v is None:
             v = add_random("car", "helper")
