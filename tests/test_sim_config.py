@@ -46,7 +46,7 @@ def test_presets_match_the_paper_protocol():
     assert preset_config("small", num_episodes=5).weather_counts == {"noon": 3, "night": 1, "rain": 1}
     # the benchmark keeps the paper's weather mix (60 / 20 / 20 %) and holds out at least 30 test episodes
     benchmark = preset_config("benchmark")
-    assert benchmark.weather_counts == {"noon": 120, "night": 40, "rain": 40}
+    assert benchmark.weather_counts == {"noon": 144, "night": 48, "rain": 48}
     splits = assign_splits(
         benchmark.num_episodes, benchmark.seed, benchmark.episode_weathers(), benchmark.validation_fraction,
         benchmark.test_fraction,

@@ -180,3 +180,21 @@ def test_the_stratum_never_reaches_a_model_batch(benchmark_slice):
     for keep in (False, True):
         batch = BevDataCollator(pad_token_id=0, keep_metadata=keep)([item, dict(item)])
         assert not evidence & set(batch)
+
+
+def test_shares_only_prints_the_shares_without_writing(tmp_path, capsys):
+    import argparse
+
+    from bev_connector.sim.cli import configure, run
+
+    parser = argparse.ArgumentParser()
+    configure(parser)
+    out = tmp_path / "never_written"
+    args = parser.parse_args(["--preset", "smoke", "--frames", "6", "--out", str(out), "--shares-only",
+                              "--no-progress"])  # fmt: skip
+    assert run(args) == 0
+    printed = capsys.readouterr().out
+    assert "shares of 1 of 1 episodes (6 frames, labels only)" in printed
+    assert "P(available | LoS)" in printed and "'LoS lost in the last 2 frames -> Yes'" in printed
+    assert "strata test, questions decided by an object, at >= 20 points" in printed
+    assert not out.exists()

@@ -268,9 +268,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     "small": {"num_episodes": 8, "num_frames": 60, "weather_counts": {"noon": 4, "night": 2, "rain": 2}},
     "paper": {"num_episodes": 50, "num_frames": 200, "weather_counts": {"noon": 30, "night": 10, "rain": 10}},
     "benchmark": {
-        "num_episodes": 200,
+        "num_episodes": 240,
         "num_frames": 50,
-        "weather_counts": {"noon": 120, "night": 40, "rain": 40},
+        "weather_counts": {"noon": 144, "night": 48, "rain": 48},
         "test_fraction": 0.35,
         "validation_fraction": 0.1,
         "bev_range_m": 140.0,

@@ -5,8 +5,10 @@ Everything is computed from the `frames` label and evidence columns (one questio
 `templates_per_sample` is), so it can be recomputed from a published dataset:
 
 - `families`: episodes and frames per scenario family;
-- `strata`: questions per split, task and stratum (and per label), at the dataset's `evidence_min_points`;
-- `threshold_sensitivity`: the same counts at other thresholds (1, 5, 10, 20 LiDAR points);
+- `strata`: questions per split, task, stratum and label, at the dataset's `evidence_min_points`: those decided
+  by an object (`neg`, `pos`) apart from those that take their family's stratum (`family_neg`, `family_pos`);
+- `threshold_sensitivity`: the questions decided by an object per stratum at other thresholds (1, 5, 10, 20
+  LiDAR points);
 - `p_available_given_los`, `p_available_given_nlos`: availability is its own question when both are far from 0/1;
 - `p_blockage_given_just_cleared`: share of positives among blockage questions whose link was blocked at t-1 or
   t-2 (clear at t);
@@ -99,15 +101,19 @@ def dataset_shares(
             }
 
     def strata_table(min_pts: int) -> dict[str, Any]:
+        # per stratum: questions decided by an object (`neg`, `pos`) and those that take their family's stratum
+        # (`family_neg`, `family_pos`: no deciding object; they do not depend on the threshold)
         table: dict[str, Any] = {}
         for split in (*SPLITS, "all"):
             per_task = {}
             for task in TASKS:
-                cell = {s: {"neg": 0, "pos": 0} for s in STRATA}
+                cell = {s: {"neg": 0, "pos": 0, "family_neg": 0, "family_pos": 0} for s in STRATA}
                 for r in records:
                     if r["task"] == task and (split == "all" or split_of[r["episode_id"]] == split):
                         stratum = stratum_of(r["ego_points"], r["helper_points"], min_pts, r["nominal"])
-                        cell[stratum]["pos" if r["label"] else "neg"] += 1
+                        key = ("pos" if r["label"] else "neg") if r["ego_points"] >= 0 else (
+                            "family_pos" if r["label"] else "family_neg")  # fmt: skip
+                        cell[stratum][key] += 1
                 per_task[task] = cell
             table[split] = per_task
         return table
@@ -144,6 +150,7 @@ def dataset_shares(
         "families": families,
         "evidence_min_points": min_points,
         "strata": strata_table(min_points),
+        # questions decided by an object, per stratum, at other thresholds
         "threshold_sensitivity": {
             str(k): {
                 split: {task: {s: v["neg"] + v["pos"] for s, v in cell.items()} for task, cell in per.items()}
@@ -188,12 +195,19 @@ def format_shares(shares: dict[str, Any]) -> list[str]:
     for split, per in shares["strata"].items():
         cells = []
         for task, cell in per.items():
-            cells.append(f"{task} " + " ".join(f"{s} {v['neg']}/{v['pos']}" for s, v in cell.items()))
-        lines.append(f"strata {split} (neg/pos, >= {k} LiDAR points): " + "; ".join(cells))
+            cells.append(
+                f"{task} "
+                + " ".join(
+                    f"{s} {v['neg']}/{v['pos']}"
+                    + (f" (+{v['family_neg']}/{v['family_pos']} by family)" if v["family_neg"] + v["family_pos"] else "")
+                    for s, v in cell.items()
+                )
+            )
+        lines.append(f"strata {split} (neg/pos decided by an object, >= {k} LiDAR points): " + "; ".join(cells))
     for threshold, per in shares["threshold_sensitivity"].items():
         test = per.get("test", {})
         lines.append(
-            f"strata test at >= {threshold} points: "
+            f"strata test, questions decided by an object, at >= {threshold} points: "
             + "; ".join(f"{task} " + " ".join(f"{s} {n}" for s, n in cell.items()) for task, cell in test.items())
         )
     return lines
