@@ -81,5 +81,5 @@ def render_dataset_card(config: SimulationConfig, summary: dict[str, Any]):
         rx_gain_dbi=config.radio.rx_gain_dbi,
         shares=shares_text,
         evidence_min_points=config.evidence_min_points,
-        evidence_window=config.evidence_window_frames,
+        evidence_window=f"t-{config.evidence_window_frames - 1} .. t" if config.evidence_window_frames > 1 else "t",
     )

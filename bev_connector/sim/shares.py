@@ -182,7 +182,8 @@ def format_shares(shares: dict[str, Any]) -> list[str]:
     lines.append(
         f"P(available | LoS) {pct(shares['p_available_given_los'])}, P(available | NLoS) "
         f"{pct(shares['p_available_given_nlos'])}, P(blockage | just cleared) "
-        f"{pct(shares['p_blockage_given_just_cleared'])}"
+        f"{pct(shares['p_blockage_given_just_cleared'])} ({shares['shortcuts']['all']['just_cleared_questions']} "
+        "just-cleared blockage questions)"
     )
     for split, row in shares["shortcuts"].items():
         lines.append(
