@@ -20,6 +20,8 @@ TASKS = ("los", "availability", "blockage")
 TASK_NAMES = {"los": "LoS/NLoS", "availability": "link availability", "blockage": "blockage risk"}
 # label of the positions the loss (and the scoring) skips: prompt, injected tokens, padding
 IGNORE_INDEX = -100
+# who could see the object that decides a question's label (the samples' `stratum` column)
+STRATA = ("ego_visible", "helper_only", "nobody")
 
 INSTRUCTION_TEMPLATES: dict[str, tuple[str, ...]] = {
     "los": (

@@ -45,7 +45,7 @@ def test_old_records_load_without_strata_and_new_ones_round_trip():
                "prediction": 1}  # fmt: skip
     (record,) = records_from_dicts([old_row])
     assert record.stratum is None and record.scene_family is None and record.score is None
-    new = _record(0, 0, "blockage", 1, 0, stratum="helper-only", scene_family="hidden_crossing")
+    new = _record(0, 0, "blockage", 1, 0, stratum="helper_only", scene_family="hidden_crossing")
     assert records_from_dicts(records_to_dicts([new])) == [new]
 
 
@@ -54,17 +54,17 @@ def test_strata_columns_appear_only_when_records_carry_them():
     report = evaluate_records(records, num_resamples=5)
     assert "by_stratum" not in report and "by_scene_family" not in report
     fields = {
-        r.sample_id: {"stratum": "helper-only" if r.episode_id else "ego-visible", "scene_family": "control"}
+        r.sample_id: {"stratum": "helper_only" if r.episode_id else "ego_visible", "scene_family": "control"}
         for r in records
     }
     # one blockage answer of the helper-only stratum made wrong: only that cell drops
     filled = with_sample_fields(records, fields)
     filled[-1] = dataclasses.replace(filled[-1], prediction=0)
-    assert filled[-1].stratum == "helper-only" and filled[-1].task == "blockage"
+    assert filled[-1].stratum == "helper_only" and filled[-1].task == "blockage"
     report = evaluate_records(filled, num_resamples=5)
-    assert set(report["by_stratum"]) == {"ego-visible", "helper-only"}
-    assert report["by_stratum"]["helper-only"]["blockage"]["accuracy"] == pytest.approx(0.5)
-    assert report["by_stratum"]["ego-visible"]["blockage"]["accuracy"] == 1.0
+    assert set(report["by_stratum"]) == {"ego_visible", "helper_only"}
+    assert report["by_stratum"]["helper_only"]["blockage"]["accuracy"] == pytest.approx(0.5)
+    assert report["by_stratum"]["ego_visible"]["blockage"]["accuracy"] == 1.0
     assert set(report["by_scene_family"]) == {"control"}
 
 

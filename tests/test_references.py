@@ -18,7 +18,7 @@ from bev_connector.eval.references import (
     oracle_cut,
     segment_hits_boxes,
 )
-from bev_connector.tasks import TASKS
+from bev_connector.tasks import STRATA, TASKS
 
 
 @pytest.fixture(scope="module")
@@ -39,8 +39,10 @@ def test_every_reference_answers_every_question_with_a_verdict(dataset):
         assert [r.sample_id for r in records] == samples["sample_id"], name
         assert all(r.prediction in (0, 1) for r in records), name
         assert [r.label for r in records] == samples["label"], name
-        # the smoke dataset stores no strata yet: records carry None, as old records do
-        assert all(r.stratum is None and r.scene_family is None for r in records)
+        # every record carries its question's stored stratum and family, never a default
+        assert [r.stratum for r in records] == samples["stratum"], name
+        assert [r.scene_family for r in records] == samples["scene_family"], name
+        assert set(samples["stratum"]) <= set(STRATA)
 
 
 def test_majorities_answer_the_most_frequent_label_of_their_split(dataset):

@@ -30,7 +30,7 @@ the interval is that of the difference and not the overlap of two marginal inter
 bootstrap has only C(2E - 1, E) distinct draws (3 for E = 2), reported as `distinct_draws`: below a few
 hundred, read an interval as a handful of episode scores, not as a confidence interval.
 
-Records may carry the question's evidence stratum (`ego-visible`, `helper-only`, `nobody`) and scene family,
+Records may carry the question's evidence stratum (`ego_visible`, `helper_only`, `nobody`) and scene family,
 read from the dataset's samples when it stores them (`with_sample_fields`); `evaluate_records` then adds a
 breakdown per stratum and per family beside the one per weather.
 """
@@ -47,7 +47,6 @@ import numpy as np
 from ..tasks import TASKS
 
 METRIC_NAMES = ("accuracy", "balanced_accuracy", "macro_f1", "f1", "precision", "recall")
-STRATA = ("ego-visible", "helper-only", "nobody")
 # The figures Table I shows per task, in the paper's order.
 PAPER_TASK_METRICS: dict[str, tuple[str, ...]] = {
     "los": ("accuracy", "macro_f1"),
@@ -69,9 +68,9 @@ class EvalRecord:
         prediction: the decoded answer, 0, 1 or `None` when it could not be decoded.
         score: how strongly the system answers 1 rather than 0 (e.g. `log p(Yes) - log p(No)`), or `None` when
             it gives no score; the task's ROC AUC is computed from it.
-        stratum: who could see the object that decides the label (`ego-visible`, `helper-only`, `nobody`), from
-            the samples' `evidence_stratum`; `None` when the dataset does not store it.
-        scene_family: the scenario family of the question's episode/scene (samples' `scene_family`), or `None`.
+        stratum: who could see the object that decides the label (`ego_visible`, `helper_only`, `nobody`), from
+            the samples' `stratum`; `None` when the dataset does not store it.
+        scene_family: the scenario family of the question's episode/scene (samples' `family`), or `None`.
     """
 
     sample_id: str

@@ -43,7 +43,7 @@ from ..tasks import TASKS
 from .metrics import EvalRecord
 
 SPLITS = ("train", "validation", "test")
-SAMPLE_FIELDS = {"evidence_stratum": "stratum", "scene_family": "scene_family"}
+SAMPLE_FIELDS = {"stratum": "stratum", "family": "scene_family"}
 STATIC_ID_OFFSET = 10000  # object ids >= this are static objects (docs/data_format.md)
 DEFAULT_HORIZON = 3
 JUST_CLEARED_FRAMES = 2
@@ -59,7 +59,7 @@ def _load_split(dataset_dir: str | Path, split: str) -> Any:
 def sample_rows(dataset_dir: str | Path, split: str) -> dict[str, list]:
     """The columns of a sample split the references need, as lists of length N: `sample_id`, `episode_id`,
     `frame_index`, `task`, `weather`, `label`, and `stratum` / `scene_family` (from the samples'
-    `evidence_stratum` / `scene_family` when the dataset stores them, else `None` for every row)."""
+    `stratum` / `family` when the dataset stores them, else `None` for every row)."""
     samples = _load_split(dataset_dir, split)
     wanted = ["sample_id", "episode_id", "frame_index", "task", "weather", "label"]
     present = [column for column in SAMPLE_FIELDS if column in samples.column_names]

@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from ..eval.metrics import PAPER_TASK_METRICS
-from ..tasks import TASKS
+from ..tasks import STRATA, TASKS
 from .paper_numbers import FIG4, TABLE1, TABLE1_SYSTEMS, TABLE2, TABLE2_COLUMNS, TABLE2_SYSTEMS
 from .paper_numbers import SYSTEM_TITLES as PAPER_SYSTEM_TITLES
 
@@ -44,7 +44,7 @@ REFERENCE_TITLES = {
     "oracle_ego_visible": "oracle, ego-visible objects",
 }
 SYSTEM_TITLES = {**PAPER_SYSTEM_TITLES, **REFERENCE_TITLES}
-STRATUM_ORDER = ("ego-visible", "helper-only", "nobody")
+STRATUM_ORDER = STRATA
 
 TASK_TITLES = {
     "los": "LoS/NLoS",

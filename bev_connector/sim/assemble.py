@@ -15,10 +15,13 @@ from ..tasks import TASKS
 from .card import package_versions, render_dataset_card
 from .config import SimulationConfig
 from .samples import episode_samples
+from .shares import dataset_shares
 from .writer import PARTS_DIR, SPLITS, assign_splits, completed_episodes, episode_dir_name, features
 
 TABLES = ("agent_frames", "frames", "episodes", "samples")
 LABEL_FIELDS = {"los": "label_los", "availability": "label_available", "blockage": "label_blockage"}
+EVIDENCE_COLUMNS = ("family", "obstruction_id", "blocker_id", "obstruction_ego_points", "obstruction_helper_points",
+                    "blocker_ego_points", "blocker_helper_points")  # fmt: skip
 
 
 def folder_size_bytes(path: str | os.PathLike) -> int:
@@ -138,7 +141,13 @@ def _assemble(out_dir, config, run_info, keep_parts, parquet) -> dict[str, Any]:
     if missing:
         raise RuntimeError(f"cannot assemble: episodes {missing} are not finished in {out / PARTS_DIR}")
     agent_features, frame_features, episode_features, sample_features = features()
-    splits = assign_splits(config.num_episodes, config.seed, config.episode_weathers())
+    splits = assign_splits(
+        config.num_episodes,
+        config.seed,
+        config.episode_weathers(),
+        config.validation_fraction,
+        config.test_fraction,
+    )
     parts, part_dirs = [], []
     for index in range(config.num_episodes):
         part_dir = out / PARTS_DIR / episode_dir_name(index)
@@ -155,7 +164,7 @@ def _assemble(out_dir, config, run_info, keep_parts, parquet) -> dict[str, Any]:
     )
     sample_rows: dict[str, list[dict[str, Any]]] = {split: [] for split in SPLITS}
     label_columns = ["episode_id", "frame_index", "weather", "rx_power_dbm", "obstruction_class", "blocker_class",
-                     "steps_to_blockage", *LABEL_FIELDS.values()]  # fmt: skip
+                     "steps_to_blockage", *LABEL_FIELDS.values(), *EVIDENCE_COLUMNS]  # fmt: skip
     light_frames = frames.select_columns(label_columns).to_list()
     by_episode: dict[int, list[dict[str, Any]]] = defaultdict(list)
     for row in light_frames:
@@ -183,6 +192,9 @@ def _assemble(out_dir, config, run_info, keep_parts, parquet) -> dict[str, Any]:
         export_parquet(out)
 
     summary = summarize(config, parts, light_frames, splits)
+    summary["shares"] = dataset_shares(
+        light_frames, config.episode_families(), splits, config.evidence_min_points
+    )
     summary["num_episodes"] = config.num_episodes
     summary["num_frames_total"] = len(frames)
     summary["num_agent_frames_total"] = len(agent_frames)

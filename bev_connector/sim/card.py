@@ -7,6 +7,7 @@ from typing import Any
 
 from ..hub_cards import DATASET_CARD_TEMPLATE, read_card_template
 from .config import SimulationConfig
+from .shares import format_shares
 
 
 def _fmt_share(value: float | None) -> str:
@@ -37,6 +38,9 @@ def render_dataset_card(config: SimulationConfig, summary: dict[str, Any]):
         return sum(v[key] * v["vehicle_blockage_events"] for v in all_vis) / events
 
     balance = summary["label_balance"]
+    shares_text = "not computed"
+    if "shares" in summary:
+        shares_text = "\n".join(f"- {line}" for line in format_shares(summary["shares"]))
     vers = package_versions()
     return DatasetCard.from_template(
         card_data,
@@ -72,6 +76,9 @@ def render_dataset_card(config: SimulationConfig, summary: dict[str, Any]):
         tx_power_dbm=config.radio.tx_power_dbm,
         tx_gain_dbi=config.radio.tx_gain_dbi,
         rx_gain_dbi=config.radio.rx_gain_dbi,
+        shares=shares_text,
+        evidence_min_points=config.evidence_min_points,
+        evidence_window=f"t-{config.evidence_window_frames - 1} .. t" if config.evidence_window_frames > 1 else "t",
     )
 
 

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from .cameras import CameraConfig
+from .families import FamilyConfig, check_families, default_families, episode_families
 from .lidar import LidarConfig
 from .radio import RadioConfig
 from .town import TownConfig
@@ -24,6 +25,24 @@ from .weather import WEATHERS
 
 # Independent random streams of one episode (an index each, so adding one never shifts the others).
 STREAMS = {"town": 0, "traffic": 1, "lidar": 2, "pose": 3, "share": 4, "cameras": 5, "samples": 6}
+
+# Fields added after datasets were published: left out of the fingerprint while they hold their defaults, so a
+# folder of an earlier configuration still resumes (paths into `SimulationConfig.to_dict()`).
+_ADDED_FIELDS: dict[tuple[str, ...], Any] = {
+    ("families",): {"shadowed_lane": {"share": 1.0, "town": {}, "traffic": {}}},
+    ("evidence_min_points",): 10,
+    ("evidence_window_frames",): 3,
+    ("validation_fraction",): 0.1,
+    ("test_fraction",): 0.1,
+    ("town", "rsu_side"): "right",
+    ("town", "rsu_arm_offset_range_m"): None,
+    ("traffic", "far_lane_gap_range"): None,
+    ("traffic", "far_lane_drop_prob"): 0.0,
+    ("traffic", "ego_distance_m"): None,
+    ("traffic", "crosser_first_arrival_s"): None,
+    ("traffic", "ego_speed_mps"): None,
+    ("traffic", "helpers_follow"): "far_lane",
+}
 
 
 @dataclass(frozen=True)
@@ -71,7 +90,13 @@ class SimulationConfig:
         bev_range_m: half extent of the BEV grid, to report whether the RSU stays in range of the ego.
         image_format: how camera images are stored (`png` is lossless and deterministic).
         templates_per_sample: paraphrase templates used per (frame, task): 1 = one seeded random template.
-        town, traffic, radio, lidar, cameras, noise: component settings.
+        town, traffic, radio, lidar, cameras, noise: component settings (the base of every family).
+        families: scenario families and their shares (`families.py`); each episode's town and traffic are the
+            base settings with its family's overrides. Default: every episode `shadowed_lane`, no overrides.
+        evidence_min_points: an agent has seen an object in a question's window when its LiDAR put at least this
+            many points on it in one frame of the window (`evidence.py`).
+        evidence_window_frames: frames of that window, `t - n + 1 .. t` (the connector's causal window).
+        validation_fraction, test_fraction: share of the episodes in the held-out splits (by episode).
     """
 
     preset: str = "custom"
@@ -89,6 +114,11 @@ class SimulationConfig:
     lidar: LidarConfig = field(default_factory=LidarConfig)
     cameras: CameraConfig = field(default_factory=CameraConfig)
     noise: SensorNoiseConfig = field(default_factory=SensorNoiseConfig)
+    families: dict[str, FamilyConfig] = field(default_factory=default_families)
+    evidence_min_points: int = 10
+    evidence_window_frames: int = 3
+    validation_fraction: float = 0.1
+    test_fraction: float = 0.1
 
     def __post_init__(self) -> None:
         if not isinstance(self.seed, int) or self.seed < 0:
@@ -115,6 +145,20 @@ class SimulationConfig:
             raise ValueError(f"image_format must be 'png', got {self.image_format!r}")
         if not isinstance(self.templates_per_sample, int) or self.templates_per_sample < 1:
             raise ValueError(f"templates_per_sample must be an int >= 1, got {self.templates_per_sample!r}")
+        check_families(self.families)
+        for name in ("evidence_min_points", "evidence_window_frames"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+        if not (
+            0 < self.validation_fraction < 1
+            and 0 < self.test_fraction < 1
+            and self.validation_fraction + self.test_fraction < 1
+        ):
+            raise ValueError(
+                "validation_fraction and test_fraction must be in (0, 1) with a sum below 1, got "
+                f"{self.validation_fraction} and {self.test_fraction}"
+            )
 
     # -- derived -----------------------------------------------------------------------------------------
     def episode_weathers(self) -> list[str]:
@@ -122,6 +166,17 @@ class SimulationConfig:
         names = [name for name in WEATHERS for _ in range(self.weather_counts.get(name, 0))]
         order = np.random.default_rng(np.random.SeedSequence([self.seed, 0xE0])).permutation(len(names))
         return [names[k] for k in order]
+
+    def episode_families(self) -> list[str]:
+        """Scenario family of every episode (`families.episode_families`)."""
+        return episode_families(self.families, self.num_episodes, self.seed)
+
+    def episode_components(self, episode_index: int):
+        """`(TownConfig, TrafficConfig)` of one episode: the base settings with its family's overrides."""
+        from .families import apply_family
+
+        family = self.families[self.episode_families()[episode_index]]
+        return apply_family(self.town, self.traffic, family)
 
     def rng(self, episode_index: int, stream: str, *extra: int) -> np.random.Generator:
         """The generator of one random stream of one episode (plus optional sub-indices, e.g. frame, agent)."""
@@ -137,6 +192,12 @@ class SimulationConfig:
         """sha256 of the config, minus the fields that do not change the data (the preset's name)."""
         content = self.to_dict()
         content.pop("preset")
+        for path, default in _ADDED_FIELDS.items():
+            holder = content
+            for key in path[:-1]:
+                holder = holder[key]
+            if holder.get(path[-1]) == default:
+                holder.pop(path[-1])
         return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -148,6 +209,49 @@ def _small_sensors() -> dict[str, Any]:
         "radio": RadioConfig(samples_per_src=20_000),
     }
 
+
+# The `benchmark` preset (docs/simulator.md): a 5 x 5 grid of 60 m blocks, so the ego can start two blocks before
+# the RSU's intersection (up to about 130 m from the RSU); 15 dBm EIRP (5 dBm into a 10 dBi sector antenna, a
+# low-power roadside unit), which puts the -80 dBm threshold inside the distances the ego drives (free space
+# reaches it at about 48 m).
+BENCHMARK_TOWN = TownConfig(num_roads=5, block_pitch_m=60.0)
+BENCHMARK_RADIO = RadioConfig(tx_power_dbm=5.0)
+BENCHMARK_TRAFFIC = TrafficConfig(far_lane_gap_range=(1, 4), far_lane_drop_prob=0.25)
+BENCHMARK_FAMILIES = {
+    # the RSU down the right arm; far-lane trucks follow near-lane crossers after 1-4 clear frames, a quarter of
+    # them left out
+    "shadowed_lane": FamilyConfig(share=0.3, traffic={"ego_distance_m": (8.0, 30.0)}),
+    # the RSU down the left arm, close to the near-left corner building, which hides the crossers from the left
+    "hidden_crossing": FamilyConfig(
+        share=0.15,
+        town={"rsu_side": "left", "rsu_arm_offset_range_m": (7.5, 10.0), "rsu_height_m": 3.5},
+        traffic={
+            "ego_distance_m": (15.0, 70.0),
+            "num_far_lane_crossers": 0,
+            "crosser_first_arrival_s": (1.5, 4.5),
+            "helpers_follow": "crossers",
+            "helpers_near_blockers": 4,
+        },
+    ),
+    # the RSU (3 m, so trucks and buses cut the link beside it) on the far-right corner, a slow ego about 95-130 m
+    # away: blockers cross near the RSU, beyond the ego's LiDAR range (100 m); helpers follow them
+    "beyond_range": FamilyConfig(
+        share=0.4,
+        town={"rsu_arm_offset_m": 6.5, "rsu_height_m": 3.0},
+        traffic={
+            "ego_distance_m": (105.0, 122.0),
+            "ego_speed_mps": (2.5, 4.0),
+            "crosser_first_arrival_s": (1.5, 3.5),
+            "crosser_interval_s": 1.4,
+            "helpers_follow": "crossers",
+            "helpers_near_blockers": 5,
+        },
+    ),
+    # control: near-lane crossers only, seen by the ego as they cross the intersection
+    "ego_visible": FamilyConfig(
+        share=0.15, traffic={"ego_distance_m": (10.0, 50.0), "num_far_lane_crossers": 0}
+    ),
+}
 
 PRESETS: dict[str, dict[str, Any]] = {
     # seed 7, 2.4 s of warm-up: the smoke episode's line of sight is lost to a near-lane truck after 0.2 s (a
@@ -163,6 +267,18 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
     "small": {"num_episodes": 8, "num_frames": 60, "weather_counts": {"noon": 4, "night": 2, "rain": 2}},
     "paper": {"num_episodes": 50, "num_frames": 200, "weather_counts": {"noon": 30, "night": 10, "rain": 10}},
+    "benchmark": {
+        "num_episodes": 240,
+        "num_frames": 50,
+        "weather_counts": {"noon": 144, "night": 48, "rain": 48},
+        "test_fraction": 0.35,
+        "validation_fraction": 0.1,
+        "bev_range_m": 140.0,
+        "town": BENCHMARK_TOWN,
+        "radio": BENCHMARK_RADIO,
+        "traffic": BENCHMARK_TRAFFIC,
+        "families": BENCHMARK_FAMILIES,
+    },
 }
 
 
