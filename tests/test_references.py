@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -153,3 +154,44 @@ def test_the_runner_gets_every_reference_or_a_note(dataset, tmp_path):
     assert all(system["purpose"] and system["records"] for system in systems.values())
     systems, notes = reference_systems(tmp_path, "test")  # not a dataset: notes, no crash
     assert systems == {} and len(notes) == len(REFERENCE_SYSTEMS)
+
+
+def test_the_oracle_calls_a_link_available_only_within_the_free_space_range_of_the_stored_budget(dataset, tmp_path):
+    # 28 GHz, 15 dBm EIRP into a 0 dBi car antenna, -80 dBm threshold: Friis gives 95 dB of path loss, at 47.9 m
+    radio = {"tx_power_dbm": 5.0, "tx_gain_dbi": 10.0, "rx_gain_dbi": 0.0, "frequency_hz": 28e9,
+             "availability_threshold_dbm": -80.0}  # fmt: skip
+    (tmp_path / "simulation.json").write_text(json.dumps({"config": {"radio": radio}}))
+    assert references.free_space_range_m(tmp_path) == pytest.approx(47.9, abs=0.05)
+    (tmp_path / "simulation.json").write_text(json.dumps({"config": {}}))
+    assert references.free_space_range_m(tmp_path) == float("inf")
+
+    # on the real data: "available" only where the oracle also says LoS, never beyond the dataset's own range
+    reach = references.free_space_range_m(dataset)
+    assert 10 < reach < 1e4
+    records = references.oracle_records(dataset, "train")
+    frame_of = {r.sample_id: int(r.sample_id.split("/")[1]) for r in records}  # "{episode}/{frame}/{task}/..."
+    los = {(r.episode_id, frame_of[r.sample_id]): r.prediction for r in records if r.task == "los"}
+    geometry = load_geometry(dataset, sorted({r.episode_id for r in records}))
+    checked = 0
+    for record in records:
+        t = frame_of[record.sample_id]
+        key = (record.episode_id, t)
+        if record.task == "availability" and key in los:
+            episode = geometry[record.episode_id]
+            distance = np.linalg.norm(episode.ego_antenna[t] - episode.rsu[t])
+            assert record.prediction <= los[key] and (distance <= reach or record.prediction == 0)
+            checked += 1
+    assert checked > 0
+
+
+def test_the_command_prints_a_table_per_stratum_and_writes_every_report(dataset, tmp_path, capsys):
+    out = tmp_path / "references.json"
+    assert references.main([str(dataset), "--split", "train", "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    saved = json.loads(out.read_text())
+    assert set(saved["references"]) == set(REFERENCES)
+    strata = set(saved["references"]["oracle"]["by_stratum"])
+    assert strata and strata <= set(STRATA)
+    for stratum in strata:
+        assert f"train questions of evidence stratum `{stratum}`" in printed
+    assert saved["references"]["shortcuts"]["num_samples"] == len(references.sample_rows(dataset, "train")["label"])

@@ -20,9 +20,11 @@ columns of the simulated dataset (docs/data_format.md) and runs in seconds on th
   box (`frames.vehicle_boxes`) is moved on by its last displacement (t-1 -> t) for `k = 1..horizon` frames,
   the ego's antenna too, and the link is called cut when the segment RSU antenna -> ego antenna crosses a
   vehicle box or a static box (`episodes.static_boxes`) in 3-D. LoS at t is "not cut at t" (no forecast
-  needed); blockage is "cut at some t+k"; availability is predicted as the oracle's LoS (the oracle knows no
-  power budget, so on data where NLoS frames can stay available through reflections it is not a bound for
-  availability). With `visible_only=True` the oracle knows only the objects the ego's LiDAR hit with at least
+  needed); blockage is "cut at some t+k"; availability is "not cut at t, and the free-space power at the
+  RSU-ego distance reaches the threshold" (Friis with the dataset's stored link budget, `simulation.json`:
+  transmit power, both antennas' peak gains, carrier, threshold). It knows no reflection, no antenna pattern
+  off boresight and no rain loss, so it calls every NLoS frame unavailable and a LoS frame near the range
+  limit available: a strong reference for availability, not a bound. With `visible_only=True` the oracle knows only the objects the ego's LiDAR hit with at least
   `min_points` points in the causal window `t-T+1..t` (`agent_frames.lidar_object_ids` of agent 0): the limit
   of an ego that perceives what it sees perfectly. Only stored geometry is read, never a label; what it cannot
   know is what the ray tracer adds beyond boxes (diffraction around a corner counts as NLoS in both) and any
@@ -44,6 +46,7 @@ from .metrics import EvalRecord
 
 SPLITS = ("train", "validation", "test")
 SAMPLE_FIELDS = {"stratum": "stratum", "family": "scene_family"}
+SPEED_OF_LIGHT = 299_792_458.0  # m/s
 STATIC_ID_OFFSET = 10000  # object ids >= this are static objects (docs/data_format.md)
 DEFAULT_HORIZON = 3
 JUST_CLEARED_FRAMES = 2
@@ -235,6 +238,20 @@ def _horizon(dataset_dir: str | Path) -> int:
     return DEFAULT_HORIZON
 
 
+def free_space_range_m(dataset_dir: str | Path) -> float:
+    """The RSU-ego distance (m) at which the free-space LoS power falls to the availability threshold, from the
+    link budget in the dataset's `simulation.json` (`config.radio`): Friis,
+    `P_tx + G_tx + G_rx - 20 log10(4 pi d f / c) = threshold`. Infinite when the file holds no budget."""
+    path = Path(dataset_dir) / "simulation.json"
+    radio = json.loads(path.read_text()).get("config", {}).get("radio", {}) if path.is_file() else {}
+    fields = ("tx_power_dbm", "tx_gain_dbi", "rx_gain_dbi", "frequency_hz", "availability_threshold_dbm")
+    if not all(name in radio for name in fields):
+        return float("inf")
+    margin_db = radio["tx_power_dbm"] + radio["tx_gain_dbi"] + radio["rx_gain_dbi"] - radio["availability_threshold_dbm"]
+    wavelength_m = SPEED_OF_LIGHT / radio["frequency_hz"]
+    return float(wavelength_m / (4 * np.pi) * 10 ** (margin_db / 20))
+
+
 # ------------------------------------------------------------------------------------------- shortcuts
 def los_persistence(label_los: np.ndarray, t: int) -> int:
     """LoS at t predicted as the stored LoS at t-1 (LoS before the episode's first frame)."""
@@ -357,19 +374,23 @@ def oracle_records(
         horizon: the blockage look-ahead in frames; `None` reads the dataset's (`simulation.json`), else 3.
 
     Returns:
-        One record per question: LoS = not cut at t; availability = the oracle's LoS; blockage = cut at some
-        t+1..t+horizon.
+        One record per question: LoS = not cut at t; availability = not cut at t and in free-space range
+        (`free_space_range_m`); blockage = cut at some t+1..t+horizon.
     """
     rows = sample_rows(dataset_dir, split)
     geometry = _geometry_for(dataset_dir, rows, with_lidar=True)
     steps = _horizon(dataset_dir) if horizon is None else int(horizon)
+    reach_m = free_space_range_m(dataset_dir)
 
     def predict(i: int) -> int:
         episode = geometry[int(rows["episode_id"][i])]
         t, task = int(rows["frame_index"][i]), rows["task"][i]
         known = _visible(episode, t, num_frames, min_points) if visible_only else None
-        if task in ("los", "availability"):
+        if task == "los":
             return int(not oracle_cut(episode, t, 0, known))
+        if task == "availability":
+            distance = float(np.linalg.norm(episode.ego_antenna[t] - episode.rsu[t]))
+            return int(distance <= reach_m and not oracle_cut(episode, t, 0, known))
         return int(any(oracle_cut(episode, t, k, known) for k in range(1, steps + 1)))
 
     return _records(rows, predict)
@@ -388,7 +409,7 @@ REFERENCES: dict[str, tuple[str, Callable[..., list[EvalRecord]]]] = {
     ),
     "oracle": (
         "constant-velocity forecast of every true box; link cut = RSU-ego segment crosses a box; "
-        "availability = oracle LoS",
+        "available = not cut and within the free-space range of the stored link budget",
         oracle_records,
     ),
     "oracle_ego_visible": (
@@ -403,35 +424,60 @@ def reference_records(dataset_dir: str | Path, split: str = "test") -> dict[str,
     return {name: function(dataset_dir, split) for name, (_, function) in REFERENCES.items()}
 
 
-def format_reference_table(dataset_dir: str | Path, split: str = "test") -> str:
-    """A markdown table of every reference's accuracy (balanced accuracy) per task on `split`, in percent."""
-    from .metrics import metrics_by_task
+def _cell(figures: Mapping[str, Any], task: str) -> str:
+    if task not in figures:
+        return "-"
+    f = figures[task]
+    return f"{100 * f['accuracy']:.1f} ({100 * f['balanced_accuracy']:.1f}), n={f['support']}"
 
-    header = "| reference | " + " | ".join(f"{task} acc (bal-acc)" for task in TASKS) + " | macro-avg acc |"
-    lines = [header, "|" + " --- |" * (len(TASKS) + 2)]
-    for name, records in reference_records(dataset_dir, split).items():
-        figures = metrics_by_task(records)
-        cells = [
-            f"{100 * figures[task]['accuracy']:.1f} ({100 * figures[task]['balanced_accuracy']:.1f}), "
-            f"n={figures[task]['support']}"
-            if task in figures
-            else "-"
-            for task in TASKS
-        ]
+
+def format_reference_table(
+    dataset_dir: str | Path, split: str = "test", records: Mapping[str, Sequence[EvalRecord]] | None = None
+) -> str:
+    """Markdown tables of every reference's accuracy (balanced accuracy) per task on `split`, in percent: all
+    questions, then one table per evidence stratum and per weather when the samples store them."""
+    from .metrics import breakdown, metrics_by_task
+
+    records = reference_records(dataset_dir, split) if records is None else records
+    header = "| reference | " + " | ".join(f"{task} acc (bal-acc)" for task in TASKS) + " |"
+    rule = "|" + " --- |" * (len(TASKS) + 1)
+    lines = [f"All {split} questions:", "", header[:-1] + "| macro-avg acc |", rule + " --- |"]
+    for name, answered in records.items():
+        figures = metrics_by_task(answered)
         macro = 100 * figures["overall"]["macro_accuracy"]
-        lines.append(f"| {name} | " + " | ".join(cells) + f" | {macro:.1f} |")
+        lines.append(f"| {name} | " + " | ".join(_cell(figures, t) for t in TASKS) + f" | {macro:.1f} |")
+    for title, key in (("evidence stratum", lambda r: r.stratum), ("weather", lambda r: r.weather)):
+        groups = {name: breakdown(answered, key=key) for name, answered in records.items()}
+        for group in sorted({g for per_name in groups.values() for g in per_name}):
+            lines += ["", f"{split} questions of {title} `{group}`:", "", header, rule]
+            for name, per_group in groups.items():
+                figures = per_group.get(group, {})
+                lines.append(f"| {name} | " + " | ".join(_cell(figures, t) for t in TASKS) + " |")
     return "\n".join(lines)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """`python -m bev_connector.eval.references DATASET [--split test]`: print the references' table."""
+    """`python -m bev_connector.eval.references DATASET [--split test] [--json OUT]`: print the references'
+    tables (all questions, per stratum, per weather); with `--json`, also write each reference's
+    `evaluate_records` report (episode-bootstrap intervals, breakdowns) to OUT."""
     import argparse
+
+    from ..atomic_write import atomic_write_json
+    from .metrics import evaluate_records
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("dataset", help="a `bev-connector simulate` folder")
     parser.add_argument("--split", default="test", choices=SPLITS)
+    parser.add_argument("--json", metavar="OUT", help="also write every reference's full report to this file")
     args = parser.parse_args(argv)
-    print(format_reference_table(args.dataset, args.split))
+    records = reference_records(args.dataset, args.split)
+    print(format_reference_table(args.dataset, args.split, records))
+    if args.json:
+        reports = {
+            name: {"description": REFERENCES[name][0], **evaluate_records(answered)}
+            for name, answered in records.items()
+        }
+        atomic_write_json(args.json, {"dataset": str(args.dataset), "split": args.split, "references": reports}, indent=1)
     return 0
 
 
