@@ -27,8 +27,10 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	OMP_NUM_THREADS=$${DEMO_THREADS:-$$(getconf _NPROCESSORS_ONLN)} $(BIN)/python examples/demo.py
 
+# One test process per core (pytest-xdist): the slowest tests load the real SmolLM2 or build and install a wheel,
+# and run side by side.
 test: $(STAMP)
-	$(BIN)/python -m pytest tests
+	$(BIN)/python -m pytest tests -n auto
 
 lint: $(STAMP)
 	$(BIN)/ruff check bev_connector hub_cards recipes examples tests benchmarks
