@@ -75,6 +75,16 @@ def test_evaluation_uses_exactly_the_held_out_test_samples(experiment):
     assert {r["sample_id"] for r in heads["records"]} <= test_ids
 
 
+def test_the_collaborative_head_reads_the_helpers_and_is_compared_with_the_ego_only_one(experiment):
+    out, results = experiment
+    ego, collaborative = (json.loads((out / "heads" / f"{kind}.json").read_text()) for kind in ("lstm", "collaborative_lstm"))
+    assert [r["sample_id"] for r in collaborative["records"]] == [r["sample_id"] for r in ego["records"]]
+    entry = results["systems"]["collaborative_lstm"]
+    assert entry["kind"] == "head" and entry["helpers"] is True and results["systems"]["lstm"]["helpers"] is False
+    assert "collaborative_lstm - lstm" in results["paired"]
+    assert "collaborative LSTM (fused helpers)" in (out / "report.md").read_text()
+
+
 def test_likelihood_and_head_records_carry_the_score_behind_their_verdict(experiment):
     """The margin log p(Yes) - log p(No) (a head's logit margin) decides each verdict and gives the task's AUC."""
     out, results = experiment

@@ -4,7 +4,7 @@
 - `scoring`: decode answers by candidate log-likelihood or by parsing free generation.
 - `baselines`: ego-only LLM connector configs; LSTM / GRU / Transformer heads trained from scratch.
 - `evaluate`: evaluate a trained connector on a split.
-- `ego_inputs`: the ego-only baselines' camera/LiDAR inputs.
+- `head_inputs`: the sequence heads' inputs, the ego's windows alone or beside the fused helpers'.
 - `predict`: answer one instruction for one sample (`bev-connector ask`).
 
 Names are imported on first use, so `import bev_connector.eval` stays light.

@@ -25,7 +25,10 @@ from typing import Any
 from ..eval.baselines import EGO_LLM_BASELINES
 
 MODALITY_OF_CACHE = {"camera+lidar": "camera+lidar", "camera": "camera", "lidar": "lidar"}
-HEAD_KINDS = ("lstm", "gru", "transformer")
+# The non-LLM sequence heads: the paper's three on the ego's windows, and an LSTM on the ego's windows beside the
+# fused helpers' ("collaborative_"), which shows what the LLM adds beyond fusion itself.
+HEAD_KINDS = ("lstm", "gru", "transformer", "collaborative_lstm")
+COLLABORATIVE_PREFIX = "collaborative_"
 FIG3_MODES = ("eval_mask", "train_per_count")
 
 

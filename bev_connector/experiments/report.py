@@ -43,7 +43,9 @@ REFERENCE_TITLES = {
     "oracle": "oracle (true boxes, const. velocity)",
     "oracle_ego_visible": "oracle, ego-visible objects",
 }
-SYSTEM_TITLES = {**PAPER_SYSTEM_TITLES, **REFERENCE_TITLES}
+# systems the paper has no column for, printed after its columns in Table I
+EXTRA_SYSTEM_TITLES = {"collaborative_lstm": "collaborative LSTM (fused helpers)"}
+SYSTEM_TITLES = {**PAPER_SYSTEM_TITLES, **EXTRA_SYSTEM_TITLES, **REFERENCE_TITLES}
 STRATUM_ORDER = STRATA
 
 TASK_TITLES = {
@@ -100,8 +102,8 @@ def _row(values: Sequence[str]) -> str:
 def format_table1(results: Mapping[str, Any], decoding: str = "likelihood") -> str:
     """Table I: every baseline and BEV injection, the paper's metric per task, macro-average accuracy."""
     # every column of the paper's table, measured or not (`- / paper`), and the references that were run
-    extra = reference_names(results)
-    columns = list(TABLE1_SYSTEMS) + extra
+    measured = [name for name in EXTRA_SYSTEM_TITLES if name in results.get("systems", {})]
+    columns = list(TABLE1_SYSTEMS) + measured + reference_names(results)
     lines = [
         _row(["task", "metric", *(SYSTEM_TITLES.get(name, name) for name in columns)]),
         _row(["---"] * (2 + len(columns))),

@@ -47,12 +47,17 @@ from ..eval.metrics import (
 )
 from ..recipe_configs import resolve_recipe_config
 from ..redaction import command_line
-from .plan import HEAD_KINDS, ExperimentPreset, RunSpec, get_preset, plan_runs
+from .plan import COLLABORATIVE_PREFIX, HEAD_KINDS, ExperimentPreset, RunSpec, get_preset, plan_runs
 from .report import write_report
 
 RESULTS_FILE = "results.json"
 # (A, B) pairs whose paired difference A - B every report shows, when both systems ran
-PAIRED_COMPARISONS = (("bev_injection", "ego_llm_img_lidar"), ("bev_injection", "lstm"))
+PAIRED_COMPARISONS = (
+    ("bev_injection", "ego_llm_img_lidar"),
+    ("bev_injection", "lstm"),
+    ("bev_injection", "collaborative_lstm"),
+    ("collaborative_lstm", "lstm"),
+)
 
 
 def _write_json(path: Path, content: Any) -> None:
@@ -355,7 +360,8 @@ class ExperimentRunner:
 
     # ----------------------------------------------------------------------------------------- 5. heads
     def train_heads(self, caches: dict[str, str]) -> dict[str, dict[str, Any]]:
-        """Non-LLM heads (one per task) on the ego's camera+lidar windows: `{kind: {"records", "training"}}`."""
+        """Non-LLM heads (one per task) on the camera+lidar windows, the ego's alone or beside the fused helpers'
+        (`collaborative_*`): `{kind: {"records", "training"}}`."""
         from .steps import run_sequence_heads
 
         results = {}
@@ -411,6 +417,7 @@ class ExperimentRunner:
                 "kind": "head",
                 "purpose": "Table I",
                 "cache": "camera+lidar",
+                "helpers": kind.startswith(COLLABORATIVE_PREFIX),
                 "training": head["training"],
                 "evaluations": {"head": evaluate(head["records"])},
             }
@@ -453,9 +460,10 @@ class ExperimentRunner:
         heads: dict[str, dict[str, Any]],
         fields: dict[str, dict[str, str | None]],
     ) -> dict[str, Any]:
-        """Paired episode-bootstrap differences of BEV injection against the ego-only LLM and the ego-only LSTM
-        head, on the same test questions (likelihood decoding): `{"A - B": paired_bootstrap(A, B)}`, plus one per
-        stratum when the questions carry strata."""
+        """Paired episode-bootstrap differences of `PAIRED_COMPARISONS` (BEV injection against the ego-only LLM,
+        the ego-only and the collaborative LSTM head; the collaborative head against the ego-only one), on the
+        same test questions (likelihood decoding): `{"A - B": paired_bootstrap(A, B)}`, plus one per stratum when
+        the questions carry strata."""
         records = {name: result["likelihood"] for name, result in evaluations.items() if "likelihood" in result}
         records.update({kind: head["records"] for kind, head in heads.items()})
         paired: dict[str, Any] = {}

@@ -277,28 +277,33 @@ def pretrain_encoder(argv: list[str], encoder_dir: str | Path) -> None:
 def run_sequence_heads(
     kind: str, dataset_dir: str | Path, cache_name: str, preset: Any, progress: bool = True
 ) -> dict[str, Any]:
-    """Train one `kind` head per task on the ego's windows (train split), early-stopped on validation, and
-    predict the test split. Returns `{"records": [...], "training": {task: summary}}` (JSON-ready)."""
+    """Train one `kind` head per task (train split), early-stopped on validation, and predict the test split.
+
+    `kind` is a `SequenceHeadConfig.kind` (the head reads the ego's windows) or `collaborative_<kind>` (the ego's
+    windows beside the max-fused helpers', `head_windows(num_helpers=max_agents - 1)`). Returns
+    `{"records": [...], "training": {task: summary}}` (JSON-ready)."""
     from ..data.dataset import (
         connector_fields_from_cache,
         load_rsu_positions,
         load_samples,
         open_feature_cache,
     )
-    from ..eval.ego_inputs import ego_windows
+    from ..eval.head_inputs import head_windows
+    from .plan import COLLABORATIVE_PREFIX
 
     cache = open_feature_cache(dataset_dir, cache_name)
     # the heads see the same window, and the same link geometry, as the connectors
     num_frames = int(recipe_value(preset, "num_frames"))
     window = str(recipe_value(preset, "temporal_window"))
-    link = {}
+    bev_range_m = connector_fields_from_cache(cache)["bev_range_m"]
+    inputs: dict[str, Any] = {"bev_range_m": bev_range_m}
     if recipe_value(preset, "use_link_geometry"):
-        link = {
-            "rsu_positions": load_rsu_positions(dataset_dir),
-            "bev_range_m": connector_fields_from_cache(cache)["bev_range_m"],
-        }
+        inputs["rsu_positions"] = load_rsu_positions(dataset_dir)
+    if kind.startswith(COLLABORATIVE_PREFIX):
+        kind = kind.removeprefix(COLLABORATIVE_PREFIX)
+        inputs["num_helpers"] = int(recipe_value(preset, "max_agents")) - 1
     splits = {
-        split: ego_windows(cache, load_samples(dataset_dir, split), num_frames, window, **link)
+        split: head_windows(cache, load_samples(dataset_dir, split), num_frames, window, **inputs)
         for split in SPLITS
     }
     channels = int(splits["train"].bev.shape[2])
