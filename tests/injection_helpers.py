@@ -7,6 +7,9 @@ import hashlib
 import torch
 from torch import nn
 
+from bev_connector import attach, encode_examples
+from bev_connector.backbones.tiny_models import build_tiny_backbone
+
 # A connector small enough for milliseconds per step: 16x16 maps, 2 frames, 3 agents, 2*2 ego + 4 BEV tokens.
 TINY_CONNECTOR = dict(
     bev_channels=8,
@@ -90,3 +93,21 @@ def lm_head_input_and_output(model: nn.Module, inputs: dict) -> tuple[torch.Tens
     finally:
         handle.remove()
     return seen["hidden"], seen["logits"], output
+
+
+def trained_model(family: str):
+    """An attached tiny model after one optimizer step (so its weights differ from any fresh initialisation)."""
+    backbone, tokenizer = build_tiny_backbone(family)
+    torch.manual_seed(0)
+    model = attach(backbone, tokenizer=tokenizer, **TINY_CONNECTOR)
+    batch = {
+        **encode_examples(
+            tokenizer, INSTRUCTIONS, ANSWERS, num_injected_tokens=model.config.num_injected_tokens
+        ),
+        **bev_batch(model.config),
+    }
+    optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-2)
+    model.train()
+    model(**batch).loss.backward()
+    optimizer.step()
+    return model.eval(), tokenizer, batch

@@ -10,33 +10,20 @@ import time
 
 import pytest
 import torch
-from injection_helpers import ANSWERS, INSTRUCTIONS, TINY_CONNECTOR, bev_batch
+from injection_helpers import trained_model
 from safetensors.torch import load_file, save_file
 
-from bev_connector import BevConnectorConfig, BevInjectedModel, BevInjectionConnector, attach, encode_examples
-from bev_connector.backbones.tiny_models import build_tiny_backbone
+from bev_connector import BevConnectorConfig, BevInjectedModel, BevInjectionConnector
 from bev_connector.modeling_bev_connector import looks_like_local_path
 
 
 @pytest.fixture(scope="module")
 def saved(tmp_path_factory):
     """`(folder, trained model, batch)`: a tiny Llama-backed connector after one optimizer step, saved."""
-    backbone, tokenizer = build_tiny_backbone("llama")
-    torch.manual_seed(0)
-    model = attach(backbone, tokenizer=tokenizer, **TINY_CONNECTOR)
-    batch = {
-        **encode_examples(
-            tokenizer, INSTRUCTIONS, ANSWERS, num_injected_tokens=model.config.num_injected_tokens
-        ),
-        **bev_batch(model.config),
-    }
-    optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-2)
-    model.train()
-    model(**batch).loss.backward()
-    optimizer.step()
+    model, _, batch = trained_model("llama")
     folder = tmp_path_factory.mktemp("connector")
     model.save_pretrained(folder)
-    return folder, model.eval(), batch
+    return folder, model, batch
 
 
 @pytest.fixture

@@ -7,30 +7,12 @@ import os
 
 import pytest
 import torch
-from injection_helpers import ANSWERS, INSTRUCTIONS, TINY_CONNECTOR, bev_batch
+from injection_helpers import trained_model
 from safetensors import safe_open
 from transformers import AutoModel
 
-from bev_connector import BevInjectedModel, BevInjectionConnector, attach, encode_examples
+from bev_connector import BevInjectedModel, BevInjectionConnector
 from bev_connector.backbones.tiny_models import build_tiny_backbone
-
-
-def trained_model(family: str):
-    """An attached tiny model after one optimizer step (so its weights differ from any fresh initialisation)."""
-    backbone, tokenizer = build_tiny_backbone(family)
-    torch.manual_seed(0)
-    model = attach(backbone, tokenizer=tokenizer, **TINY_CONNECTOR)
-    batch = {
-        **encode_examples(
-            tokenizer, INSTRUCTIONS, ANSWERS, num_injected_tokens=model.config.num_injected_tokens
-        ),
-        **bev_batch(model.config),
-    }
-    optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-2)
-    model.train()
-    model(**batch).loss.backward()
-    optimizer.step()
-    return model.eval(), tokenizer, batch
 
 
 @pytest.mark.parametrize("family", ["llama", "mllama", "gpt2", "qwen2"])
