@@ -18,6 +18,7 @@ needs precision (building sampling grids) runs in float32 internally.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -266,3 +267,31 @@ def warp_bev(
     if valid_threshold is not None:
         valid = (valid >= valid_threshold).to(compute_dtype)
     return warped.to(bev.dtype), valid.to(bev.dtype)
+
+
+def segments_cross_boxes(starts: np.ndarray, ends: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """Whether segment k (`starts[k] -> ends[k]`) crosses oriented box k: the 3-D slab test in the box's frame.
+
+    Args:
+        starts, ends: `[K, 3]` world points in metres (or `[3]`, broadcast to every box).
+        boxes: `[K, 7]` `cx, cy, cz, length, width, height, yaw` (cz the box centre, yaw about z).
+
+    Returns:
+        `[K]` bool; a segment that only touches a face counts as crossing.
+    """
+    cos_yaw, sin_yaw = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
+
+    def local(points: np.ndarray) -> np.ndarray:  # [K, 3] each point in its box's frame
+        d = points - boxes[:, :3]
+        return np.stack([d[:, 0] * cos_yaw + d[:, 1] * sin_yaw, -d[:, 0] * sin_yaw + d[:, 1] * cos_yaw, d[:, 2]], -1)
+
+    origin = local(np.broadcast_to(starts, boxes[:, :3].shape))
+    direction = local(np.broadcast_to(ends, boxes[:, :3].shape)) - origin
+    half = boxes[:, 3:6] / 2
+    flat = np.abs(direction) < 1e-12
+    safe = np.where(flat, 1.0, direction)
+    u0, u1 = (-half - origin) / safe, (half - origin) / safe
+    inside = np.abs(origin) <= half
+    low = np.where(flat, np.where(inside, -np.inf, np.inf), np.minimum(u0, u1))
+    high = np.where(flat, np.where(inside, np.inf, -np.inf), np.maximum(u0, u1))
+    return np.maximum(low.max(axis=1), 0.0) <= np.minimum(high.min(axis=1), 1.0)

@@ -41,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from ..geometry import segments_cross_boxes
 from ..tasks import TASKS
 from .metrics import EvalRecord
 
@@ -299,23 +300,7 @@ def segment_hits_boxes(start: np.ndarray, end: np.ndarray, boxes: np.ndarray) ->
     boxes = np.asarray(boxes, np.float64).reshape(-1, 7)
     if len(boxes) == 0:
         return np.zeros(0, dtype=bool)
-    cos_yaw, sin_yaw = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
-
-    def local(point: np.ndarray) -> np.ndarray:  # [K, 3] the point in each box's frame
-        d = np.asarray(point, np.float64)[None, :] - boxes[:, :3]
-        x, y = d[:, 0] * cos_yaw + d[:, 1] * sin_yaw, -d[:, 0] * sin_yaw + d[:, 1] * cos_yaw
-        return np.stack([x, y, d[:, 2]], -1)
-
-    origin = local(start)
-    direction = local(end) - origin
-    half = boxes[:, 3:6] / 2.0
-    flat = np.abs(direction) < 1e-12
-    safe = np.where(flat, 1.0, direction)
-    u0, u1 = (-half - origin) / safe, (half - origin) / safe
-    inside = np.abs(origin) <= half
-    low = np.where(flat, np.where(inside, -np.inf, np.inf), np.minimum(u0, u1))
-    high = np.where(flat, np.where(inside, np.inf, -np.inf), np.maximum(u0, u1))
-    return np.maximum(low.max(axis=1), 0.0) <= np.minimum(high.min(axis=1), 1.0)
+    return segments_cross_boxes(np.asarray(start, np.float64), np.asarray(end, np.float64), boxes)
 
 
 def _visible(episode: EpisodeGeometry, t: int, num_frames: int, min_points: int) -> set[int]:

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..geometry import segments_cross_boxes
 from .town import Town, TownConfig
 
 VEHICLE_CLASSES = ("car", "van", "truck", "bus")
@@ -656,24 +657,7 @@ def _link_hits(rsu: np.ndarray, antenna: np.ndarray, boxes: np.ndarray) -> np.nd
     Returns:
         `[N]` bool.
     """
-    cos_yaw, sin_yaw = np.cos(boxes[:, 6]), np.sin(boxes[:, 6])
-
-    def local(points: np.ndarray) -> np.ndarray:
-        d = points - boxes[:, :3]
-        return np.stack(
-            [d[:, 0] * cos_yaw + d[:, 1] * sin_yaw, -d[:, 0] * sin_yaw + d[:, 1] * cos_yaw, d[:, 2]], -1
-        )
-
-    start = local(np.broadcast_to(rsu, antenna.shape))
-    direction = local(antenna) - start
-    half = boxes[:, 3:6] / 2
-    flat = np.abs(direction) < 1e-12
-    safe = np.where(flat, 1.0, direction)
-    u0, u1 = (-half - start) / safe, (half - start) / safe
-    inside = np.abs(start) <= half
-    low = np.where(flat, np.where(inside, -np.inf, np.inf), np.minimum(u0, u1))
-    high = np.where(flat, np.where(inside, np.inf, -np.inf), np.maximum(u0, u1))
-    return np.maximum(low.max(axis=1), 0.0) <= np.minimum(high.min(axis=1), 1.0)
+    return segments_cross_boxes(rsu, antenna, boxes)
 
 
 def _drive(
