@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from ..eval.baselines import EGO_LLM_BASELINES
+from ..tasks import TASKS
 
 MODALITY_OF_CACHE = {"camera+lidar": "camera+lidar", "camera": "camera", "lidar": "lidar"}
 # The non-LLM sequence heads: the paper's three on the ego's windows, and an LSTM on the ego's windows beside the
@@ -75,6 +76,10 @@ class ExperimentPreset:
         modalities: encoders / caches to build; the ego-only LLM baselines need all three.
         head: `SequenceHeadConfig` fields of the non-LLM heads.
         head_training: `HeadTrainingArguments` fields.
+        head_frame_stride: the heads train and early-stop on the questions of every k-th frame of the train and
+            validation splits (their windows are held in memory); they are tested on every test question.
+        test_questions: `{task: n}`: every system is tested on a seeded draw of `n` test questions of `task`
+            (`bev_connector.eval.test_questions`) and on all questions of the tasks not named; `None`: on all.
         helper_counts: Fig. 3's x axis.
         fig3_mode: `eval_mask` (mask helpers of the full model at evaluation) or `train_per_count` (also train one
             connector per helper count, with the same count at training and evaluation).
@@ -101,6 +106,8 @@ class ExperimentPreset:
     modalities: tuple[str, ...] = ("camera+lidar", "camera", "lidar")
     head: dict[str, Any] = field(default_factory=dict)
     head_training: dict[str, Any] = field(default_factory=dict)
+    head_frame_stride: int = 1
+    test_questions: dict[str, int] | None = None
     helper_counts: tuple[int, ...] = (0, 1, 2, 3, 4, 5)
     fig3_mode: str = "eval_mask"
     generation_systems: tuple[str, ...] = ("bev_injection", "ego_llm_img_lidar")
@@ -120,6 +127,12 @@ class ExperimentPreset:
             )
         if any(not 0 <= k <= 5 for k in self.helper_counts):
             raise ValueError(f"helper_counts must lie in 0..5, got {self.helper_counts}")
+        if not (isinstance(self.head_frame_stride, int) and self.head_frame_stride >= 1):
+            raise ValueError(f"head_frame_stride must be an integer >= 1, got {self.head_frame_stride!r}")
+        if self.test_questions is not None:
+            bad = {t: n for t, n in self.test_questions.items() if t not in TASKS or not (isinstance(n, int) and n > 0)}
+            if bad:
+                raise ValueError(f"test_questions must map tasks of {TASKS} to positive counts, got {bad}")
 
     def replace(self, **changes: Any) -> ExperimentPreset:
         return dataclasses.replace(self, **changes)
@@ -131,6 +144,20 @@ class ExperimentPreset:
 # The `small` preset's connector options (the comment at that preset says why), shared with `smoke` so that the
 # tests run the same connector path.
 _SMALL_CONNECTOR_RECIPE = {"helper_fusion": "max", "use_readout_token": True, "readout_asked_task": True}
+
+# The `small` preset's training budget and recipe (the comment at that preset says why), kept by `benchmark`.
+_SMALL_TRAINING = {
+    "max_steps": 160,
+    "learning_rate": 1e-3,
+    "per_device_train_batch_size": 8,
+    "eval_steps": 40,
+    "save_steps": 40,
+    "max_eval_samples": 96,
+    "logging_steps": 10,
+    "alignment_steps": 400,
+    "probe_loss_weight": 5.0,
+    "verdict_loss_weight": 10.0,
+}
 
 PRESETS: dict[str, ExperimentPreset] = {
     "smoke": ExperimentPreset(
@@ -218,18 +245,7 @@ PRESETS: dict[str, ExperimentPreset] = {
         # readout token handed it the asked task's probe verdict along one direction, with the probe's loss
         # weighted 5x so that verdict keeps its threshold over the LM stage: 0.95 / 0.91 / 0.82 on the whole
         # validation split at seed 0, 0.94 / 0.93 / 0.87 at seed 1 (results/archive/blockage_readout_variants/README.md)
-        training={
-            "max_steps": 160,
-            "learning_rate": 1e-3,
-            "per_device_train_batch_size": 8,
-            "eval_steps": 40,
-            "save_steps": 40,
-            "max_eval_samples": 96,
-            "logging_steps": 10,
-            "alignment_steps": 400,
-            "probe_loss_weight": 5.0,
-            "verdict_loss_weight": 10.0,
-        },
+        training=dict(_SMALL_TRAINING),
         connector=dict(_SMALL_CONNECTOR_RECIPE),
         encoder_config="recipes/configs/encoder_small.yaml",
         encoder={"num_train_epochs": 1, "frame_stride": 3},
@@ -237,6 +253,32 @@ PRESETS: dict[str, ExperimentPreset] = {
         head={"compute_dtype": "bfloat16_if_native"},
         head_training={"max_epochs": 40, "patience": 6},
         max_new_tokens=8,  # the verdict is the answer's first word
+        eval_batch_size=16,
+        bootstrap_resamples=1000,
+    ),
+    "benchmark": ExperimentPreset(
+        name="benchmark",
+        simulate_preset="benchmark",
+        simulate_workers=2,
+        backbone="smollm2",
+        recipe_config="recipes/configs/smollm2.yaml",
+        # the `small` preset's connector recipe unchanged (alignment, joint probe loss, weighted verdict, readout
+        # token), so that what moves between the two tables is the data
+        training=dict(_SMALL_TRAINING),
+        connector=dict(_SMALL_CONNECTOR_RECIPE),
+        # +-144 m in 4 m cells: the RSU and the `beyond_range` blockers lie up to about 131 m from the ego
+        encoder_config="recipes/configs/encoder_benchmark.yaml",
+        encoder={},
+        head={"compute_dtype": "bfloat16_if_native"},
+        head_training={"max_epochs": 15, "patience": 4},
+        # the heads' windows of every train / validation frame would not fit in 24 GB with the fused helpers
+        head_frame_stride=4,
+        helper_counts=(0, 1, 3, 5),
+        generation_systems=(),  # likelihood only: free generation of 3 800 questions per system is hours here
+        # every blockage question (the helper-only positives are the benchmark's point), a seeded draw of the
+        # two frequent tasks: per-task figures stay unbiased, and a CPU evaluates a system in minutes
+        test_questions={"los": 800, "availability": 800},
+        max_new_tokens=8,
         eval_batch_size=16,
         bootstrap_resamples=1000,
     ),
