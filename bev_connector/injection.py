@@ -243,6 +243,52 @@ class BevInjectedModel(nn.Module):
             embeds = self.embed(ids)
         return embeds, mask
 
+    def connector_outputs(
+        self,
+        bev: torch.Tensor,
+        poses: torch.Tensor,
+        agent_mask: torch.Tensor,
+        instruction_input_ids: torch.LongTensor | None = None,
+        instruction_attention_mask: torch.Tensor | None = None,
+        rsu_position: torch.Tensor | None = None,
+    ) -> BevConnectorOutput:
+        """The connector alone, without the backbone: its tokens, and its readout logits where it has them.
+
+        Args:
+            bev, poses, agent_mask: `[B, A, T, C, H, W]`, `[B, A, T, 6]`, `[B, A]` (see `BevInjectionConnector`).
+            instruction_input_ids, instruction_attention_mask: `[B, L]` the instruction, which the Q-Former (and
+                an asked-task readout) reads through the backbone's embeddings.
+            rsu_position: `[B, 3]` (a connector with `use_link_geometry` needs it).
+        """
+        for name, value in (("bev", bev), ("poses", poses), ("agent_mask", agent_mask)):
+            _require_tensor(name, value)
+        device = self.device
+        if instruction_input_ids is not None:
+            instruction_input_ids = instruction_input_ids.to(device)
+            if instruction_attention_mask is not None:
+                instruction_attention_mask = instruction_attention_mask.to(device)
+        embeds, mask = self._instruction_for_qformer(
+            None, None, None, instruction_input_ids, instruction_attention_mask, None
+        )
+        return self._run_connector(bev, poses, agent_mask, embeds, mask, rsu_position)
+
+    def _run_connector(
+        self,
+        bev: torch.Tensor,
+        poses: torch.Tensor,
+        agent_mask: torch.Tensor,
+        instruction_embeds: torch.Tensor | None,
+        instruction_mask: torch.Tensor | None,
+        rsu_position: torch.Tensor | None,
+    ) -> BevConnectorOutput:
+        device = self.connector.device
+        move = lambda value: None if value is None else value.to(device)  # noqa: E731
+        return self.connector(
+            bev=bev.to(device), poses=poses.to(device), agent_mask=agent_mask.to(device),
+            instruction_embeds=move(instruction_embeds), instruction_mask=move(instruction_mask),
+            rsu_position=move(rsu_position),
+        )  # fmt: skip
+
     def build_inputs(
         self,
         input_ids: torch.LongTensor | None,
@@ -344,16 +390,8 @@ class BevInjectedModel(nn.Module):
             instruction_attention_mask,
             labels,
         )
-        connector_device = self.connector.device
-        connector_output = self.connector(
-            bev=bev.to(connector_device),
-            poses=poses.to(connector_device),
-            agent_mask=agent_mask.to(connector_device),
-            instruction_embeds=None
-            if instruction_embeds is None
-            else instruction_embeds.to(connector_device),
-            instruction_mask=None if instruction_mask is None else instruction_mask.to(connector_device),
-            rsu_position=None if rsu_position is None else rsu_position.to(connector_device),
+        connector_output = self._run_connector(
+            bev, poses, agent_mask, instruction_embeds, instruction_mask, rsu_position
         )
         injected = connector_output.inputs_embeds.to(device)
         prefix_embeds = prefix_mask = None

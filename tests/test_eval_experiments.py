@@ -15,10 +15,11 @@ import shlex
 
 import pytest
 
-from bev_connector.data.dataset import load_samples
+from bev_connector import BevConnectorConfig
+from bev_connector.data.dataset import BevInstructionDataset, load_samples
 from bev_connector.experiments.paper_numbers import TABLE1_SYSTEMS, TABLE2_SYSTEMS
 from bev_connector.experiments.plan import get_preset, plan_runs
-from bev_connector.experiments.runner import RESULTS_FILE, run_experiments
+from bev_connector.experiments.runner import RESULTS_FILE, ExperimentRunner, run_experiments
 from bev_connector.training.arguments import parse_recipe_args
 
 
@@ -47,8 +48,8 @@ def test_every_table_and_figure_is_produced(experiment):
         assert name in systems, name
         evaluation = next(iter(systems[name]["evaluations"].values()))
         assert set(evaluation["metrics"]) >= {"los", "availability", "overall"}
-    # the LLM systems are decoded both ways in the smoke preset
-    assert set(systems["bev_injection"]["evaluations"]) == {"likelihood", "generation"}
+    # the LLM systems are decoded both ways in the smoke preset, and their readout token's verdict is scored too
+    assert set(systems["bev_injection"]["evaluations"]) == {"likelihood", "generation", "readout"}
     assert [p["num_helpers"] for p in results["fig3"]["points"]] == list(get_preset("smoke").helper_counts)
     assert set(results["fig4"]["systems"]) == {"bev_injection", "ego_llm_img_lidar"}
     assert "rain" in results["fig4"]["systems"]["bev_injection"]  # the zero-shot weather of the smoke split
@@ -231,3 +232,23 @@ def test_training_fields_from_the_command_line_reach_every_run(tmp_path):
                          ("alignment_steps", "expects FIELD=VALUE")):  # fmt: skip
         with pytest.raises(ValueError, match=message):
             preset_from_args(parser.parse_args(["--out", "x", "--training", bad]))
+
+
+def test_a_drawn_set_of_test_questions_is_what_every_system_is_scored_on(experiment, tmp_path):
+    out, _ = experiment
+    test = load_samples(out / "dataset", "test")
+    counts = {task: test["task"].count(task) for task in ("los", "availability", "blockage")}
+    preset = get_preset("smoke").replace(test_questions={"los": 3})
+    runner = ExperimentRunner(preset, tmp_path / "drawn", out / "dataset", progress=False,
+                              systems=["bev_injection", "lstm"])  # fmt: skip
+    results = runner.run()
+    drawn = json.loads((tmp_path / "drawn" / "test_questions.json").read_text())
+    assert drawn["counts"] == {**counts, "los": 3} and len(drawn["sample_ids"]) == sum(counts.values()) - counts["los"] + 3
+    for name, decoding in (("bev_injection", "likelihood"), ("bev_injection", "readout"), ("lstm", "head"),
+                           ("majority", "reference")):  # fmt: skip
+        metrics = results["systems"][name]["evaluations"][decoding]["metrics"]
+        assert metrics["los"]["support"] == 3, name
+        assert metrics["availability"]["support"] == counts["availability"], name
+    with pytest.raises(ValueError, match="not in split"):
+        config = BevConnectorConfig.from_pretrained(tmp_path / "drawn" / "runs" / "bev_injection" / "connector")
+        BevInstructionDataset(out / "dataset", "test", None, config, sample_ids=["0/0/nowhere/0"])

@@ -122,3 +122,16 @@ def test_a_helper_that_does_not_share_adds_nothing_to_the_collaborative_window()
     assert fused[0, :, 2].max().item() == 0.5  # only helper 2 covers cells
     with pytest.raises(ValueError, match="bev_range_m"):
         head_windows(cache, samples, num_frames=2, num_helpers=2)
+
+
+def test_windows_gathered_a_chunk_of_frames_at_a_time_equal_those_gathered_at_once():
+    cache, _ = _helper_scene(shared_helper=True)
+    samples = {"sample_id": [f"0/{f}/los/0" for f in (3, 1, 2, 3)], "episode_id": [0] * 4,
+               "frame_index": [3, 1, 2, 3], "task": ["los"] * 4, "weather": ["noon"] * 4, "label": [1, 0, 0, 1]}  # fmt: skip
+    rsu = {0: np.array([20.0, 4.0, 5.0])}
+    options = dict(num_frames=2, bev_range_m=16.0, num_helpers=2, rsu_positions=rsu)
+    whole = head_windows(cache, samples, **options)
+    chunked = head_windows(cache, samples, chunk_frames=1, **options)
+    assert whole.bev.shape[0] == 3  # frames 1, 2, 3: one window per distinct frame
+    assert torch.equal(whole.bev, chunked.bev) and torch.equal(whole.frame_of_sample, chunked.frame_of_sample)
+    assert whole.bev[:, :, 1].any()  # the helper's object is in the fused channel, so the test compares something

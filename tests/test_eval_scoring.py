@@ -14,10 +14,12 @@ from bev_connector.eval.scoring import (
     continuation_log_likelihoods,
     decode_by_generation,
     decode_by_likelihood,
+    decode_by_readout,
     generate_texts,
 )
 from bev_connector.injection import attach
 from bev_connector.prompting import encode_examples
+from bev_connector.tasks import TASKS
 
 CONNECTOR = dict(
     bev_channels=8, bev_height=16, bev_width=16, bev_range_m=16.0, num_frames=2, max_agents=3,
@@ -225,3 +227,25 @@ def test_float32_projection_leaves_a_float32_head_alone(model_and_items):
             assert not head._forward_hooks
             again = model(**batch).logits
     assert torch.equal(plain, again)
+
+
+def test_readout_decoding_reads_the_connectors_own_logit_of_each_items_task(model_and_items):
+    _, tokenizer, items = model_and_items
+    backbone, _ = build_tiny_backbone("llama", seed=0)
+    torch.manual_seed(0)
+    model = attach(backbone, tokenizer=tokenizer, use_readout_token=True, **CONNECTOR)
+    model.eval()
+    answers = decode_by_readout(model, items, batch_size=2, progress=False)
+    assert [a.sample_id for a in answers] == [item["sample_id"] for item in items]
+    for item, answer in zip(items, answers, strict=True):
+        with torch.no_grad():
+            instruction = item["instruction_input_ids"][None]  # the Q-Former reads the instruction
+            logits = model.connector(
+                bev=item["bev"].float()[None], poses=item["poses"][None], agent_mask=item["agent_mask"][None],
+                instruction_embeds=model.embed(instruction), instruction_mask=torch.ones_like(instruction),
+            ).readout_logits[0]  # fmt: skip
+        expected = float(logits[TASKS.index(item["task"])])
+        assert answer.scores[1] == pytest.approx(expected, abs=1e-5) and answer.scores[0] == 0.0
+        assert answer.prediction == int(expected > 0)
+    with pytest.raises(ValueError, match="use_readout_token"):
+        decode_by_readout(model_and_items[0], items, progress=False)

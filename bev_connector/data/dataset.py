@@ -175,6 +175,7 @@ class BevInstructionDataset(Dataset):
         system_prompt: system message for chat templates (`None`: the connector config's `system_prompt`, the
             one it was trained with, or the template's own default when that is `None` too).
         layout: `"placeholder"` (the connector's tokens replace `<bev>` tokens in the chat prompt) or `"prefix"`.
+        sample_ids: keep only the samples of these ids (applied first; an id the split lacks is an error).
 
     Items (see `BevDataCollator`): `input_ids` `[L]`, `prompt_length`, `instruction_input_ids` `[L_i]`, `bev`
     `[A, T, C, H, W]` (float16), `poses` `[A, T, 6]`, `agent_mask` `[A]`, `rsu_position` `[3]` (the RSU
@@ -198,6 +199,7 @@ class BevInstructionDataset(Dataset):
         seed: int = 0,
         system_prompt: str | None = None,
         layout: str = "placeholder",
+        sample_ids: Sequence[str] | None = None,
     ) -> None:
         tasks = _check_subset("tasks", tasks, TASKS)
         weathers = _check_subset("weathers", weathers, WEATHERS)
@@ -216,6 +218,15 @@ class BevInstructionDataset(Dataset):
         self.config = config
         self.num_helpers = num_helpers
         samples = load_samples(dataset_dir, split)
+        if sample_ids is not None:
+            wanted = set(sample_ids)
+            rows = [i for i, sample_id in enumerate(samples["sample_id"]) if sample_id in wanted]
+            if len(rows) != len(wanted):
+                raise ValueError(
+                    f"sample_ids: {len(wanted) - len(rows)} of the {len(wanted)} ids are not in split {split!r} "
+                    f"of {self.dataset_dir}"
+                )
+            samples = samples.select(rows)
         self.cache = cache if isinstance(cache, BevFeatureCache) else open_feature_cache(dataset_dir, cache)
         check_cache_matches(self.cache, config)
         if tasks is not None:

@@ -9,9 +9,16 @@ from typing import Any
 from torch import nn
 
 from .metrics import EvalRecord
-from .scoring import DatasetItems, DecodedAnswer, decode_by_generation, decode_by_likelihood
+from .scoring import (
+    DatasetItems,
+    DecodedAnswer,
+    decode_by_generation,
+    decode_by_likelihood,
+    decode_by_readout,
+)
 
-DECODINGS = ("likelihood", "generation")
+# "readout": the connector's own per-task verdict without the LLM (connectors with a readout token only)
+DECODINGS = ("likelihood", "generation", "readout")
 
 
 def verdict_margin(answer: DecodedAnswer) -> float | None:
@@ -49,7 +56,7 @@ def evaluate_model(
     model: nn.Module,
     tokenizer: Any,
     dataset: Any,
-    decodings: Sequence[str] = DECODINGS,
+    decodings: Sequence[str] = ("likelihood", "generation"),
     batch_size: int = 16,
     max_new_tokens: int = 24,
     progress: bool = True,
@@ -68,6 +75,8 @@ def evaluate_model(
     for decoding in decodings:
         if decoding == "likelihood":
             answers = decode_by_likelihood(model, tokenizer, items, batch_size=batch_size, progress=progress)
+        elif decoding == "readout":
+            answers = decode_by_readout(model, items, batch_size=batch_size, progress=progress)
         else:
             answers = decode_by_generation(
                 model,
@@ -94,16 +103,18 @@ def evaluate_connector(
     cache_name: str | None = None,
     num_helpers: int | None = None,
     weathers: Sequence[str] | None = None,
-    decodings: Sequence[str] = DECODINGS,
+    decodings: Sequence[str] = ("likelihood", "generation"),
     batch_size: int = 16,
     max_new_tokens: int = 24,
     system_prompt: str | None = None,
+    sample_ids: Sequence[str] | None = None,
     progress: bool = True,
 ) -> dict[str, dict[str, Any]]:
     """Load a trained connector onto an already loaded frozen backbone and evaluate it on `split`.
 
     The backbone is loaded once by the caller and shared by every connector evaluated on it. See `evaluate_model`
-    for the result; `num_helpers` masks all helpers after the first `num_helpers` (Fig. 3).
+    for the result; `num_helpers` masks all helpers after the first `num_helpers` (Fig. 3); `sample_ids` keeps only
+    those questions of `split` (`bev_connector.eval.test_questions`).
     """
     from ..data.dataset import BevInstructionDataset
     from ..injection import BevInjectedModel
@@ -118,5 +129,6 @@ def evaluate_connector(
         weathers=weathers,
         num_helpers=num_helpers,
         system_prompt=system_prompt,
+        sample_ids=sample_ids,
     )
     return evaluate_model(model, tokenizer, dataset, decodings, batch_size, max_new_tokens, progress)

@@ -88,6 +88,7 @@ def head_windows(
     rsu_positions: Mapping[int, np.ndarray] | None = None,
     bev_range_m: float | None = None,
     num_helpers: int = 0,
+    chunk_frames: int = 256,
 ) -> HeadWindows:
     """Gather the window `[T, C', H, W]` of every sample from a BEV feature cache.
 
@@ -107,6 +108,7 @@ def head_windows(
         rsu_positions: `{episode_id: [3]}` the RSU antenna's world position (`load_rsu_positions`), or `None`.
         bev_range_m: half-width of the cache's grid (needed with `rsu_positions` or helpers).
         num_helpers: helper slots to fuse (0: ego only; the dataset's helpers beyond these are left out).
+        chunk_frames: distinct frames gathered at once (bounds the memory beyond the result's).
     """
     columns = {key: list(samples[key]) for key in SAMPLE_COLUMNS}
     if not columns["sample_id"]:
@@ -119,6 +121,32 @@ def head_windows(
     keys = list(zip(columns["episode_id"], columns["frame_index"], strict=True))
     distinct = sorted(set((int(e), int(f)) for e, f in keys))
     position = {key: row for row, key in enumerate(distinct)}
+    bev: torch.Tensor | None = None
+    # a chunk of frames at a time: the gathered windows of every agent are 1 + num_helpers times the result
+    for begin in range(0, len(distinct), chunk_frames):
+        block = _windows(
+            cache, meta, distinct[begin : begin + chunk_frames], num_frames, temporal_window, rsu_positions,
+            bev_range_m, num_helpers,
+        )  # fmt: skip
+        if bev is None:
+            bev = torch.empty((len(distinct), *block.shape[1:]), dtype=block.dtype)
+        bev[begin : begin + len(block)] = block
+    assert bev is not None
+    frame_of_sample = torch.as_tensor([position[(int(e), int(f))] for e, f in keys], dtype=torch.long)
+    return HeadWindows(bev=bev, frame_of_sample=frame_of_sample, samples=columns)
+
+
+def _windows(
+    cache,
+    meta: FramesMeta,
+    distinct: Sequence[tuple[int, int]],
+    num_frames: int,
+    temporal_window: str,
+    rsu_positions: Mapping[int, np.ndarray] | None,
+    bev_range_m: float | None,
+    num_helpers: int,
+) -> torch.Tensor:
+    """`[F, T, C', H, W]` float16 windows of the distinct `(episode_id, frame_index)` pairs (see `head_windows`)."""
     window = gather_windows(
         cache,
         meta,
@@ -140,8 +168,7 @@ def head_windows(
         rsu_xy = rsu_in_agent_frame(poses, rsu.repeat_interleave(t, dim=0))[:, :2]
         link = link_maps(rsu_xy, h, bev_range_m).view(f, t, -1, h, h)
         bev = torch.cat([bev, link.to(bev.dtype)], dim=2)
-    frame_of_sample = torch.as_tensor([position[(int(e), int(f))] for e, f in keys], dtype=torch.long)
-    return HeadWindows(bev=bev, frame_of_sample=frame_of_sample, samples=columns)
+    return bev
 
 
 def _fused_helpers(window, bev_range_m: float, slots: int) -> torch.Tensor:

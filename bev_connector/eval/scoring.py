@@ -288,6 +288,44 @@ def decode_by_likelihood(
     return answers
 
 
+@torch.no_grad()
+def decode_by_readout(
+    model: nn.Module, items: Sequence[Mapping[str, Any]], batch_size: int = 16, progress: bool = True
+) -> list[DecodedAnswer]:
+    """The connector's own verdict, without the LLM: the readout token's logit of each item's task, > 0 = label 1.
+
+    For a connector with `use_readout_token`, this is the label probe the LLM is handed as one token, so its
+    accuracy beside the LLM's says how much of the LLM's answer is the probe's. Runs the connector only (and the
+    instruction's embedding, which `readout_asked_task` reads). `scores` is `{0: 0.0, 1: logit}`.
+    """
+    if not getattr(model.config, "use_readout_token", False):
+        raise ValueError("decode_by_readout needs a connector with use_readout_token=True")
+    from ..tasks import TASKS
+
+    tasks = _tasks_of(items)
+    was_training = model.training
+    model.eval()
+    answers: list[DecodedAnswer] = []
+    starts = range(0, len(items), batch_size)
+    try:
+        for start in tqdm(starts, desc="readout verdicts", disable=not progress):
+            chunk = [items[i] for i in range(start, min(start + batch_size, len(items)))]
+            batch = build_batch(chunk, [[] for _ in chunk], 0, _model_device(model))
+            for key in ("input_ids", "attention_mask"):
+                batch.pop(key)
+            connector_output = model.connector_outputs(**batch)
+            task_index = torch.as_tensor([TASKS.index(tasks[start + row]) for row in range(len(chunk))])
+            logits = connector_output.readout_logits.float().cpu()
+            picked = logits.gather(1, task_index.view(-1, 1)).squeeze(1).tolist()
+            answers += [
+                DecodedAnswer(str(_sample_id_of(items, start + row)), int(logit > 0), {0: 0.0, 1: logit}, "readout")
+                for row, logit in enumerate(picked)
+            ]
+    finally:
+        model.train(was_training)
+    return answers
+
+
 def _default_parser() -> Callable[[str, str], int | None]:
     from ..tasks import parse_answer
 

@@ -243,6 +243,21 @@ def format_probe_table(results: Mapping[str, Any]) -> str | None:
             for task in TASKS:
                 cells.append(f"{_percent(figures['llm'].get(task))} / {_percent(figures['probe'].get(task))}")
             rows.append(_row(cells))
+        # on the test questions: the LLM's likelihood verdict against the connector's readout logit
+        evaluations = entry.get("evaluations", {})
+        if "readout" in evaluations and "likelihood" in evaluations:
+            llm, probe = evaluations["likelihood"], evaluations["readout"]
+            groups = [("test", llm["metrics"], probe["metrics"])] + [
+                (f"test, {stratum}", llm["by_stratum"][stratum], metrics)
+                for stratum, metrics in (probe.get("by_stratum") or {}).items()
+                if stratum in (llm.get("by_stratum") or {})
+            ]
+            for label, llm_metrics, probe_metrics in groups:
+                cells = [SYSTEM_TITLES.get(name, name), label]
+                for task in TASKS:
+                    pair = (m.get(task, {}).get("accuracy") for m in (llm_metrics, probe_metrics))
+                    cells.append(" / ".join(_percent(value) for value in pair))
+                rows.append(_row(cells))
     if not rows:
         return None
     header = ["system", "split", *(f"{TASK_TITLES[task]} LLM / probe" for task in TASKS)]
@@ -502,9 +517,10 @@ def format_report(results: Mapping[str, Any]) -> str:
         lines += [
             "## Connector probe beside its LLM",
             "",
-            "Accuracy of the LLM's verdict and of the linear probe on the connector's tokens, from the "
-            "training run's evaluations (the validation split; a test pass only where the recipe was given "
-            "one).",
+            "Accuracy of the LLM's verdict and of the linear probe on the connector's tokens (`LLM / probe`): "
+            "the training run's evaluations (the validation split), and on the test questions the LLM's "
+            "likelihood verdict against the connector's readout logit (> 0 = yes), where the connector has a "
+            "readout token, overall and per evidence stratum.",
             "",
             probe,
             "",

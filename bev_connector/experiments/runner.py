@@ -45,6 +45,7 @@ from ..eval.metrics import (
     records_to_dicts,
     with_sample_fields,
 )
+from ..eval.test_questions import keep_questions
 from ..recipe_configs import resolve_recipe_config
 from ..redaction import command_line
 from .plan import COLLABORATIVE_PREFIX, HEAD_KINDS, ExperimentPreset, RunSpec, get_preset, plan_runs
@@ -127,6 +128,7 @@ class ExperimentRunner:
         needed = {"camera+lidar"} | {run.cache for run in self.runs}
         self.modalities = [m for m in self.preset.modalities if m in needed]
         self._backbone: tuple[Any, Any] | None = None
+        self._test_ids: set[str] | None = None
 
     # ------------------------------------------------------------------------------------------- helpers
     def log(self, message: str) -> None:
@@ -250,6 +252,27 @@ class ExperimentRunner:
             argv += [f"--{key}", *_flag(value)]
         return argv
 
+    def test_question_ids(self) -> set[str] | None:
+        """The test questions every system is scored on (the preset's `test_questions` draw), `None`: all of them.
+
+        The ids are written to `OUT/test_questions.json` with their count per task, for readers and rechecks."""
+        if self.preset.test_questions is None:
+            return None
+        if self._test_ids is None:
+            from ..data.dataset import load_samples
+            from ..eval.test_questions import DRAW_SEED, draw_test_questions
+
+            columns = load_samples(self.dataset_dir, "test").select_columns(["sample_id", "task"])[:]
+            ids = draw_test_questions(columns["sample_id"], columns["task"], self.preset.test_questions)
+            self._test_ids = set(ids)
+            task_of = dict(zip(columns["sample_id"], columns["task"], strict=True))
+            counts = {task: sum(task_of[i] == task for i in ids) for task in TASKS}
+            _write_json(
+                self.out / "test_questions.json",
+                {"per_task": self.preset.test_questions, "seed": DRAW_SEED, "counts": counts, "sample_ids": ids},
+            )
+        return self._test_ids
+
     @staticmethod
     def _repo_file(name_or_path: str | None) -> str | None:
         """A recipe config (`recipes/configs/...`, or the packaged copy outside a checkout): relative to the
@@ -325,15 +348,18 @@ class ExperimentRunner:
 
         backbone, tokenizer = self.backbone()
         decodings = ["likelihood"] + (["generation"] if self.preset.decodes_by_generation(run.name) else [])
+        connector_dir = self.run_dir(run) / "connector"
+        if json.loads((connector_dir / "config.json").read_text()).get("use_readout_token"):
+            decodings.append("readout")  # the connector's own verdict beside its LLM's
         common = dict(
             split="test",
             cache_name=cache_name,
             batch_size=self.preset.eval_batch_size,
             max_new_tokens=self.preset.max_new_tokens,
             system_prompt=self.preset.system_prompt,
+            sample_ids=sorted(ids) if (ids := self.test_question_ids()) is not None else None,
             progress=self.progress,
         )
-        connector_dir = self.run_dir(run) / "connector"
         self.log(f"evaluation: {run.name} on the test split ({', '.join(decodings)})")
         # A run trained with fewer helpers is tested with the same count; weathers are never filtered at test.
         result = evaluate_connector(
@@ -372,13 +398,14 @@ class ExperimentRunner:
                 content = self._timed(
                     f"heads/{kind}",
                     lambda k=kind: run_sequence_heads(
-                        k, self.dataset_dir, caches["camera+lidar"], self.preset, progress=self.progress
+                        k, self.dataset_dir, caches["camera+lidar"], self.preset, progress=self.progress,
+                        test_ids=self.test_question_ids(),
                     ),
                 )
                 _write_json(path, content)
             content = json.loads(path.read_text())
             results[kind] = {
-                "records": records_from_dicts(content["records"]),
+                "records": keep_questions(records_from_dicts(content["records"]), self.test_question_ids()),
                 "training": content["training"],
             }
         return results
@@ -388,6 +415,7 @@ class ExperimentRunner:
         self, evaluations: dict[str, dict[str, Any]], heads: dict[str, dict[str, Any]]
     ) -> dict[str, Any]:
         """Every figure of the experiment as one JSON-ready dict (see `bev_connector.experiments.report`)."""
+        from ..eval.evaluate import DECODINGS
         from ..eval.references import sample_fields
         from ..training.recipe import RESULTS_FILE as TRAIN_RESULTS
         from .steps import dataset_summary, probe_accuracies, reference_systems
@@ -407,7 +435,7 @@ class ExperimentRunner:
                 "cache": run.cache,
                 "connector_overrides": run.connector,
                 "data": run.data,
-                "evaluations": {d: evaluate(result[d]) for d in ("likelihood", "generation") if d in result},
+                "evaluations": {d: evaluate(result[d]) for d in DECODINGS if d in result},
             }
             probe = probe_accuracies(self.run_dir(run) / "connector" / TRAIN_RESULTS)
             if probe is not None:
@@ -427,12 +455,12 @@ class ExperimentRunner:
             systems[name] = {
                 "kind": "reference",
                 "purpose": reference["purpose"],
-                "evaluations": {"reference": evaluate(reference["records"])},
+                "evaluations": {"reference": evaluate(keep_questions(reference["records"], self.test_question_ids()))},
             }
         dataset = dataset_summary(self.dataset_dir)
         return {
             "preset": preset.name,
-            "decodings": ["likelihood", "generation"],
+            "decodings": ["likelihood"] + (["generation"] if any("generation" in e for e in evaluations.values()) else []),
             "setup": self._setup(),
             "systems": systems,
             "paired": self._paired(evaluations, heads, fields),
@@ -677,7 +705,7 @@ def _load_evaluation(path: Path) -> dict[str, Any]:
     loaded: dict[str, Any] = {
         "helpers": {k: records_from_dicts(v) for k, v in content.get("helpers", {}).items()}
     }
-    for decoding in ("likelihood", "generation"):
+    for decoding in ("likelihood", "generation", "readout"):  # evaluate.DECODINGS, without importing torch
         if decoding in content:
             loaded[decoding] = records_from_dicts(content[decoding]["records"])
     return loaded

@@ -275,9 +275,16 @@ def pretrain_encoder(argv: list[str], encoder_dir: str | Path) -> None:
 
 # -------------------------------------------------------------------------------------------------- heads
 def run_sequence_heads(
-    kind: str, dataset_dir: str | Path, cache_name: str, preset: Any, progress: bool = True
+    kind: str,
+    dataset_dir: str | Path,
+    cache_name: str,
+    preset: Any,
+    progress: bool = True,
+    test_ids: set[str] | None = None,
 ) -> dict[str, Any]:
-    """Train one `kind` head per task (train split), early-stopped on validation, and predict the test split.
+    """Train one `kind` head per task (train split), early-stopped on validation, and predict the test split (its
+    `test_ids` questions only, when given). The train and validation questions are those of every
+    `preset.head_frame_stride`-th frame.
 
     `kind` is a `SequenceHeadConfig.kind` (the head reads the ego's windows) or `collaborative_<kind>` (the ego's
     windows beside the max-fused helpers', `head_windows(num_helpers=max_agents - 1)`). Returns
@@ -302,10 +309,18 @@ def run_sequence_heads(
     if kind.startswith(COLLABORATIVE_PREFIX):
         kind = kind.removeprefix(COLLABORATIVE_PREFIX)
         inputs["num_helpers"] = int(recipe_value(preset, "max_agents")) - 1
-    splits = {
-        split: head_windows(cache, load_samples(dataset_dir, split), num_frames, window, **inputs)
-        for split in SPLITS
-    }
+    def questions(split: str) -> Any:
+        samples = load_samples(dataset_dir, split)
+        if split == "test":
+            keep = None if test_ids is None else (lambda sample_id: sample_id in test_ids)
+            column = "sample_id"
+        else:
+            stride = preset.head_frame_stride
+            keep = None if stride == 1 else (lambda frame: frame % stride == 0)
+            column = "frame_index"
+        return samples if keep is None else samples.filter(keep, input_columns=column)
+
+    splits = {split: head_windows(cache, questions(split), num_frames, window, **inputs) for split in SPLITS}
     channels = int(splits["train"].bev.shape[2])
     head_fields = dict(preset.head)
     records: list[EvalRecord] = []
