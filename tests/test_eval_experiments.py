@@ -137,7 +137,24 @@ def test_recorded_commands_reproduce_the_runs(experiment):
         assert saved[field] == small.connector[field], field
     assert small.training["probe_loss_weight"] == get_preset("smoke").training["probe_loss_weight"]
     assert results["seeds"]["training"] == get_preset("smoke").seed
+    assert results["seeds"]["encoder"] == get_preset("smoke").encoder_seed == 0
     assert "simulate" in results["commands"] and "encode" in results["commands"]
+    # the paper's recipe: the LM loss alone, twice the LM steps, no readout token, no alignment, no probe
+    _, _, lm_connector, lm_training = parse_recipe_args(shlex.split(commands["lm_loss_only"])[2:])
+    assert lm_training.max_steps == 2 * get_preset("smoke").training["max_steps"]
+    assert (lm_training.alignment_steps, lm_training.probe_loss_weight, lm_training.verdict_loss_weight) == (0, 0, 1)
+    saved = json.loads((out / "runs" / "lm_loss_only" / "connector" / "config.json").read_text())
+    assert saved.get("use_readout_token", False) is False
+
+
+def test_the_connector_with_its_helpers_dropped_is_a_system_paired_with_itself(experiment):
+    out, results = experiment
+    dropped = results["systems"]["bev_injection_helpers_dropped"]["evaluations"]["likelihood"]
+    fig3_zero = next(p for p in results["fig3"]["points"] if p["num_helpers"] == 0)
+    assert dropped["metrics"]["overall"]["macro_accuracy"] == pytest.approx(fig3_zero["macro_accuracy"])
+    pair = results["paired"]["bev_injection - bev_injection_helpers_dropped"]
+    assert pair["overall"]["questions"] == dropped["metrics"]["overall"]["support"]
+    assert "BEV injection, helpers dropped" in (out / "report.md").read_text()
 
 
 def test_a_rerun_resumes_without_recomputing(experiment):
@@ -226,7 +243,10 @@ def test_training_fields_from_the_command_line_reach_every_run(tmp_path):
     for run in plan_runs(preset):
         argv = runner.recipe_argv(run, "camera+lidar")
         training_args = parse_recipe_args(argv)[3]
-        assert (training_args.alignment_steps, training_args.learning_rate) == (3, 2e-3), run.name
+        # a run's own training fields define it (the paper's recipe has no alignment) and stay
+        expected = run.training.get("alignment_steps", 3)
+        assert (training_args.alignment_steps, training_args.learning_rate) == (expected, 2e-3), run.name
+    assert any(run.training for run in plan_runs(preset))
     for bad, message in (("alignment_step=3", "unknown field.*did you mean 'alignment_steps'"),
                          ("output_dir=y", "the experiment runner sets output_dir itself"),
                          ("alignment_steps", "expects FIELD=VALUE")):  # fmt: skip

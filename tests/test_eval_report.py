@@ -112,7 +112,7 @@ def test_every_planned_run_is_a_valid_connector_config():
             BevConnectorConfig(**{**preset.connector, **run.connector})
     names = {run.name for run in plan_runs(get_preset("small"))}
     assert {"bev_injection", "ego_llm_img_lidar", "ego_llm_lidar", "ego_llm_image", "no_temporal_fusion",
-            "no_qformer", "no_warp", "fig4_bev_injection", "fig4_ego_llm_img_lidar"} == names  # fmt: skip
+            "no_qformer", "no_warp", "fig4_bev_injection", "fig4_ego_llm_img_lidar", "lm_loss_only"} == names  # fmt: skip
     per_count = plan_runs(get_preset("small").replace(fig3_mode="train_per_count"))
     assert {run.data.get("num_helpers") for run in per_count if run.name.startswith("helpers_")} == set(
         range(6)

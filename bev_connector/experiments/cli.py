@@ -22,7 +22,16 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--backbone", default=None, help="frozen LLM (e.g. smollm2, tiny:llama, a Hub id or folder)"
     )
     parser.add_argument("--fig3-mode", choices=FIG3_MODES, default=None, help="how Fig. 3 varies the helpers")
-    parser.add_argument("--seed", type=int, default=None, help="seed of training, heads and bootstrap")
+    parser.add_argument(
+        "--seed", type=int, default=None, help="seed of the connectors' training, the heads and the bootstrap"
+    )
+    parser.add_argument(
+        "--encoder-seed",
+        type=int,
+        default=None,
+        help="seed of the frozen BEV encoders' pre-training (default 0); seed s > 0 writes its own feature "
+        "caches, DATASET/bev_cache/<modality>-encoder-seed<s>",
+    )
     parser.add_argument(
         "--helper-counts",
         default=None,
@@ -79,6 +88,8 @@ def preset_from_args(args: argparse.Namespace) -> Any:
         changes["fig3_mode"] = args.fig3_mode
     if args.seed is not None:
         changes["seed"] = args.seed
+    if args.encoder_seed is not None:
+        changes["encoder_seed"] = args.encoder_seed
     if args.helper_counts is not None:
         changes["helper_counts"] = tuple(int(k) for k in args.helper_counts.split(","))
     if args.training:

@@ -42,6 +42,7 @@ class RunSpec:
         cache: feature cache (= encoder modality) it reads: `camera+lidar`, `camera` or `lidar`.
         connector: `BevConnectorConfig` overrides of this run (on top of the preset's).
         data: recipe data flags of this run (e.g. `{"train_weathers": ["noon"]}`).
+        training: recipe training flags of this run, over the preset's (e.g. the paper's recipe's).
         eval_helpers: helper counts to evaluate at, besides all helpers (Fig. 3, eval-time masking).
         purpose: which table or figure it serves.
     """
@@ -50,6 +51,7 @@ class RunSpec:
     cache: str
     connector: dict[str, Any] = field(default_factory=dict)
     data: dict[str, Any] = field(default_factory=dict)
+    training: dict[str, Any] = field(default_factory=dict)
     eval_helpers: tuple[int, ...] = ()
     purpose: str = ""
 
@@ -87,7 +89,10 @@ class ExperimentPreset:
         max_new_tokens: generation budget.
         eval_batch_size: sequences per forward pass at evaluation.
         bootstrap_resamples: bootstrap replicates of every confidence interval.
-        seed: seed of training, heads and bootstrap.
+        seed: seed of the connectors' training, the heads and the bootstrap.
+        encoder_seed: seed of the frozen encoders' pre-training, varied apart from `seed`: the two sources of
+            spread (the features, the connector trained on them) are measured separately. The cache of
+            encoder seed 0 is `DATASET/bev_cache/<modality>`, of seed `s > 0` `<modality>-encoder-seed<s>`.
         system_prompt: system message for chat templates (the same at training and evaluation).
     """
 
@@ -115,6 +120,7 @@ class ExperimentPreset:
     eval_batch_size: int = 16
     bootstrap_resamples: int = 1000
     seed: int = 0
+    encoder_seed: int = 0
     system_prompt: str | None = None
 
     def __post_init__(self) -> None:
@@ -127,12 +133,18 @@ class ExperimentPreset:
             )
         if any(not 0 <= k <= 5 for k in self.helper_counts):
             raise ValueError(f"helper_counts must lie in 0..5, got {self.helper_counts}")
+        if not (isinstance(self.encoder_seed, int) and self.encoder_seed >= 0):
+            raise ValueError(f"encoder_seed must be an integer >= 0, got {self.encoder_seed!r}")
         if not (isinstance(self.head_frame_stride, int) and self.head_frame_stride >= 1):
             raise ValueError(f"head_frame_stride must be an integer >= 1, got {self.head_frame_stride!r}")
         if self.test_questions is not None:
             bad = {t: n for t, n in self.test_questions.items() if t not in TASKS or not (isinstance(n, int) and n > 0)}
             if bad:
                 raise ValueError(f"test_questions must map tasks of {TASKS} to positive counts, got {bad}")
+
+    def cache_name(self, modality: str) -> str:
+        """The feature cache of `modality` under this preset's encoder seed (see `encoder_seed`)."""
+        return modality if self.encoder_seed == 0 else f"{modality}-encoder-seed{self.encoder_seed}"
 
     def replace(self, **changes: Any) -> ExperimentPreset:
         return dataclasses.replace(self, **changes)
@@ -325,6 +337,23 @@ def plan_runs(preset: ExperimentPreset) -> list[RunSpec]:
                 purpose="Table I" + (", Table II" if modality == "camera+lidar" else ""),
             )
         )
+    # The paper's recipe: the LM loss alone, no alignment, probe or readout token, no weight on the verdict, for
+    # twice the preset's LM steps (about the wall time of the alignment and LM stages of the other runs)
+    lm_steps = preset.training.get("max_steps")
+    runs.append(
+        RunSpec(
+            "lm_loss_only",
+            "camera+lidar",
+            connector={"use_readout_token": False, "readout_asked_task": False},
+            training={
+                "alignment_steps": 0,
+                "probe_loss_weight": 0.0,
+                "verdict_loss_weight": 1.0,
+                **({"max_steps": 2 * lm_steps} if lm_steps else {}),
+            },
+            purpose="Table I (the paper's recipe)",
+        )
+    )
     ablations = {
         "no_temporal_fusion": {"use_temporal_fusion": False},
         "no_qformer": {"use_qformer": False},

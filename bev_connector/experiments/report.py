@@ -44,7 +44,11 @@ REFERENCE_TITLES = {
     "oracle_ego_visible": "oracle, ego-visible objects",
 }
 # systems the paper has no column for, printed after its columns in Table I
-EXTRA_SYSTEM_TITLES = {"collaborative_lstm": "collaborative LSTM (fused helpers)"}
+EXTRA_SYSTEM_TITLES = {
+    "collaborative_lstm": "collaborative LSTM (fused helpers)",
+    "lm_loss_only": "BEV injection, LM loss only (paper recipe)",
+    "bev_injection_helpers_dropped": "BEV injection, helpers dropped",
+}
 SYSTEM_TITLES = {**PAPER_SYSTEM_TITLES, **EXTRA_SYSTEM_TITLES, **REFERENCE_TITLES}
 STRATUM_ORDER = STRATA
 

@@ -53,11 +53,15 @@ from .report import write_report
 
 RESULTS_FILE = "results.json"
 # (A, B) pairs whose paired difference A - B every report shows, when both systems ran
+# The same connector with every helper masked at evaluation (Fig. 3's zero-helper point), as a system of its own
+HELPERS_DROPPED = "bev_injection_helpers_dropped"
 PAIRED_COMPARISONS = (
     ("bev_injection", "ego_llm_img_lidar"),
+    ("bev_injection", HELPERS_DROPPED),
     ("bev_injection", "lstm"),
     ("bev_injection", "collaborative_lstm"),
     ("collaborative_lstm", "lstm"),
+    ("bev_injection", "lm_loss_only"),
 )
 
 
@@ -182,12 +186,13 @@ class ExperimentRunner:
         self.commands.setdefault("encode", {})
         self.commands.setdefault("caches", {})
         for modality in self.modalities:
-            name = modality
+            name = self.preset.cache_name(modality)
             folder = cache_dir(self.dataset_dir, name)
-            encoder_dir = self.out / "encoders" / modality
+            encoder_dir = self.out / "encoders" / name
             argv = pretrain_encoder_argv(
                 self.dataset_dir, encoder_dir, modality, self._repo_file(self.preset.encoder_config),
-                {**self.preset.encoder, **({} if self.progress else {"disable_tqdm": True})}, self.preset.seed,
+                {**self.preset.encoder, **({} if self.progress else {"disable_tqdm": True})},
+                self.preset.encoder_seed,
             )  # fmt: skip
             caches[modality] = name
             if cache_is_complete(folder):
@@ -237,6 +242,7 @@ class ExperimentRunner:
             "output_dir": str(self.run_dir(run) / "connector"),
             "seed": preset.seed,
             **preset.training,
+            **run.training,
             **preset.connector,
             **run.connector,
             **run.data,
@@ -440,6 +446,14 @@ class ExperimentRunner:
             probe = probe_accuracies(self.run_dir(run) / "connector" / TRAIN_RESULTS)
             if probe is not None:
                 systems[run.name]["probe"] = probe
+        dropped = evaluations.get("bev_injection", {}).get("helpers", {}).get("0")
+        if dropped is not None:
+            systems[HELPERS_DROPPED] = {
+                "kind": "llm",
+                "purpose": "BEV injection with every helper masked at evaluation (Fig. 3's zero-helper point)",
+                "cache": "camera+lidar",
+                "evaluations": {"likelihood": evaluate(dropped)},
+            }
         for kind, head in heads.items():
             systems[kind] = {
                 "kind": "head",
@@ -469,6 +483,7 @@ class ExperimentRunner:
             "dataset": dataset,
             "seeds": {
                 "experiment": preset.seed,
+                "encoder": preset.encoder_seed,
                 "training": preset.seed,
                 "heads": preset.seed,
                 "bootstrap": preset.seed,
@@ -489,11 +504,15 @@ class ExperimentRunner:
         fields: dict[str, dict[str, str | None]],
     ) -> dict[str, Any]:
         """Paired episode-bootstrap differences of `PAIRED_COMPARISONS` (BEV injection against the ego-only LLM,
-        the ego-only and the collaborative LSTM head; the collaborative head against the ego-only one), on the
+        itself with its helpers masked, the ego-only and the collaborative LSTM head and the paper's LM-loss
+        recipe; the collaborative head against the ego-only one), on the
         same test questions (likelihood decoding): `{"A - B": paired_bootstrap(A, B)}`, plus one per stratum when
         the questions carry strata."""
         records = {name: result["likelihood"] for name, result in evaluations.items() if "likelihood" in result}
         records.update({kind: head["records"] for kind, head in heads.items()})
+        dropped = evaluations.get("bev_injection", {}).get("helpers", {}).get("0")
+        if dropped is not None:
+            records[HELPERS_DROPPED] = dropped
         paired: dict[str, Any] = {}
         for a, b in PAIRED_COMPARISONS:
             if a not in records or b not in records:
