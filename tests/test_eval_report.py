@@ -258,3 +258,25 @@ def test_probe_accuracies_read_the_training_metrics(tmp_path):
     assert probe_accuracies(path) == {
         "validation": {"llm": {"los": 0.5, "blockage": 0.6}, "probe": {"los": 0.9, "blockage": 0.7}}
     }
+
+
+def test_the_headline_table_shows_each_tasks_balanced_accuracy_where_only_a_helper_saw_the_deciding_object():
+    import dataclasses
+
+    from bev_connector.eval.metrics import metrics_by_task
+    from bev_connector.experiments.report import format_headline_table
+
+    results = _results()
+    assert format_headline_table(results) is None  # no strata, no headline
+    strata = ("ego_visible", "helper_only")
+    records = [dataclasses.replace(r, stratum=strata[r.episode_id % 2]) for r in _records(6)]
+    results["systems"]["bev_injection"]["evaluations"]["likelihood"] = evaluate_records(records, num_resamples=30)
+    table = format_headline_table(results).splitlines()
+    helper_only = [r for r in records if r.stratum == "helper_only"]
+    expected = metrics_by_task(helper_only)["blockage"]["balanced_accuracy"]
+    header = [c.strip() for c in table[0].strip("|").split("|")]
+    row = [c.strip() for c in table[2].strip("|").split("|")]
+    column = header.index(f"blockage bal-acc, helper_only (n={sum(r.task == 'blockage' for r in helper_only)})")
+    assert row[0] == "BEV injection" and row[column].startswith(f"{100 * expected:.1f} [")
+    assert len(table) == 3  # only the system whose records carry strata
+    assert "## What the helpers add" in format_report(results)

@@ -383,6 +383,16 @@ def evaluate_records(
     }
     if any(record.stratum is not None for record in records):
         report["by_stratum"] = breakdown(records, key=lambda record: record.stratum)
+        # the helper-only column is the benchmark's answer: its figures get their own episode-bootstrap intervals
+        report["by_stratum_intervals"] = {
+            stratum: {
+                key: {metric: list(bounds) for metric, bounds in figures.items()}
+                for key, figures in bootstrap_intervals(
+                    [r for r in records if r.stratum == stratum], num_resamples, confidence, seed, unit
+                ).items()
+            }
+            for stratum in report["by_stratum"]
+        }
     if any(record.scene_family is not None for record in records):
         report["by_scene_family"] = breakdown(records, key=lambda record: record.scene_family)
     return report

@@ -196,6 +196,37 @@ def _signed(value: float | None) -> str:
     return f"{100.0 * value:+.1f}"
 
 
+HEADLINE_STRATA = ("ego_visible", "helper_only")
+
+
+def format_headline_table(results: Mapping[str, Any], decoding: str = "likelihood") -> str | None:
+    """What the helpers add: per system (references included), the macro-average accuracy over all test questions
+    and each task's balanced accuracy among the questions whose deciding object the ego saw (`ego_visible`) and
+    those only a helper saw (`helper_only`), with episode-bootstrap intervals; `None` without strata."""
+    columns = [(task, stratum) for task in TASKS for stratum in HEADLINE_STRATA]
+    supports: dict[tuple[str, str], int] = {}
+    rows = []
+    for name in _ordered_systems(results):
+        evaluation = system_evaluation(results, name, decoding)
+        if evaluation is None or not evaluation.get("by_stratum"):
+            continue
+        cells = [SYSTEM_TITLES.get(name, name), cell(evaluation, "overall", "macro_accuracy", None)]
+        for task, stratum in columns:
+            figures = evaluation["by_stratum"].get(stratum, {}).get(task)
+            bounds = evaluation.get("by_stratum_intervals", {}).get(stratum, {}).get(task, {})
+            cells.append(cell({"metrics": {task: figures or {}}, "intervals": {task: bounds}}, task,
+                              "balanced_accuracy", None))  # fmt: skip
+            if figures:
+                supports[task, stratum] = max(supports.get((task, stratum), 0), int(figures.get("support", 0)))
+        rows.append(_row(cells))
+    if not rows:
+        return None
+    header = ["system", "macro-avg acc, all"] + [
+        f"{TASK_TITLES[task]} bal-acc, {stratum} (n={supports.get((task, stratum), 0)})" for task, stratum in columns
+    ]
+    return "\n".join([_row(header), _row(["---"] * len(header)), *rows])
+
+
 def format_paired(results: Mapping[str, Any]) -> str | None:
     """The paired episode-bootstrap differences `A - B` (accuracy points), one line per task and comparison,
     with the questions on which the two answer differently; `None` when no pair was computed."""
@@ -452,6 +483,20 @@ def format_report(results: Mapping[str, Any]) -> str:
     for key, value in setup.items():
         lines.append(f"- {key}: {value}")
     lines.append("")
+    headline = format_headline_table(results)
+    if headline is not None:
+        lines += [
+            "## What the helpers add (likelihood decoding)",
+            "",
+            "Balanced accuracy (the mean recall of the two classes: 50 for any constant answer) per evidence "
+            "stratum: `ego_visible` questions are decided by an object the ego's own LiDAR hit in its window, "
+            "`helper_only` ones by an object only a shared helper's LiDAR hit (docs/simulator.md). A system that "
+            "uses the helpers should gain in the helper-only columns; the ego-visible oracle bounds what perfect "
+            "ego-only perception can do there.",
+            "",
+            headline,
+            "",
+        ]
     decodings = results.get("decodings", ["likelihood"])
     for decoding in decodings:
         lines += [
@@ -466,7 +511,8 @@ def format_report(results: Mapping[str, Any]) -> str:
             "Balanced accuracy is the mean recall of the two classes: 50 for any constant answer. The "
             "references: train / test majority; shortcut rules (LoS = LoS at t-1, available = LoS at t, "
             "blockage = NLoS at t-1 or t-2); an oracle that moves every true box on at constant velocity and "
-            "calls the link cut when the RSU-ego segment crosses a box (availability = its LoS), and the same "
+            "calls the link cut when the RSU-ego segment crosses a box (available: not cut and within the link "
+            "budget's free-space range), and the same "
             "oracle knowing only the objects the ego's LiDAR hit in its window.",
             "",
             format_accuracy_table(results, decoding),
