@@ -14,6 +14,7 @@ from bev_connector.eval.baselines import (
     SequenceHeadConfig,
     majority_label,
     predict_labels,
+    predict_logits,
     train_sequence_head,
 )
 
@@ -154,3 +155,13 @@ def test_ego_llm_baselines_are_valid_connector_configs():
 def test_majority_label():
     assert majority_label([1, 1, 0]) == 1
     assert majority_label([0, 1]) == 0
+
+
+def test_logits_of_rows_gathered_a_batch_at_a_time_equal_those_of_the_copied_rows():
+    torch.manual_seed(0)
+    head = SequenceHead(SequenceHeadConfig(kind="lstm", in_channels=CHANNELS, num_frames=FRAMES))
+    bev, _ = _moving_blob(7, seed=3)
+    rows = torch.tensor([4, 0, 4, 6, 1, 1, 2, 5, 3])  # shared and repeated windows, out of order
+    gathered = predict_logits(head, bev, batch_size=4, rows=rows)
+    assert gathered.shape == (9, 2)
+    assert torch.allclose(gathered, predict_logits(head, bev[rows], batch_size=4), atol=1e-6)

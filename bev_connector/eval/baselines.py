@@ -229,10 +229,15 @@ def _check_split(bev: torch.Tensor, labels: torch.Tensor, name: str) -> None:
 
 
 @torch.no_grad()
-def predict_logits(model: SequenceHead, bev: torch.Tensor, batch_size: int = 64) -> torch.Tensor:
-    """Logits `[N, 2]` of `bev [N, T, C, H, W]` in eval mode."""
+def predict_logits(
+    model: SequenceHead, bev: torch.Tensor, batch_size: int = 64, rows: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Logits `[N, 2]` of `bev [N, T, C, H, W]` in eval mode; with `rows [N]`, of `bev[rows]`, gathered a batch at
+    a time (samples that share a window are not copied out first)."""
     model.eval()
-    return torch.cat([model(bev[start : start + batch_size]) for start in range(0, bev.shape[0], batch_size)])
+    if rows is None:
+        return torch.cat([model(bev[start : start + batch_size]) for start in range(0, bev.shape[0], batch_size)])
+    return torch.cat([model(bev[rows[start : start + batch_size]]) for start in range(0, len(rows), batch_size)])
 
 
 def _loss_and_accuracy(

@@ -338,7 +338,7 @@ def run_sequence_heads(
             config, train_bev, train_labels, validation_bev, validation_labels, arguments, f"{kind}/{task}",
             progress=progress,
         )
-        logits = predict_logits(trained.model, test.inputs())  # [N, 2]
+        logits = predict_logits(trained.model, test.bev, rows=test.frame_of_sample)  # [N, 2]
         predictions, margins = logits.argmax(-1).tolist(), (logits[:, 1] - logits[:, 0]).tolist()
         samples = test.samples
         records += [
