@@ -1,30 +1,34 @@
-"""`make demo`: the whole story on the embedded default, on a laptop CPU.
+"""`make demo`: the helper-only story on a slice of the benchmark's scene mix, on a laptop CPU.
 
-Simulates the `small` preset with the embedded co-simulator, pre-trains and freezes the BEV encoder, caches its
-features, trains the BEV-injection connector and the ego-only (Img+LiDAR) baseline on the frozen
-SmolLM2-135M-Instruct, evaluates both on the held-out test episodes (Fig. 3's helper sweep included) and prints
-the comparison table. Every stage caches its output under `--out`, so an interrupted demo resumes.
+Simulates the `demo` experiment preset (30 episodes of the `benchmark` simulator preset's four scene families:
+shadowed lane, hidden crossing, beyond the ego's range, ego-visible control), pre-trains and freezes the BEV
+encoder, caches its features, trains the BEV-injection connector on the frozen SmolLM2-135M-Instruct and the
+ego-only and collaborative LSTM heads, evaluates them on the held-out test episodes beside the shortcut rules,
+the oracles and the same connector with every helper masked, and prints each system's balanced accuracy where
+the ego saw the deciding object and where only a helper did. Every stage caches its output under `--out`, so an
+interrupted demo resumes.
 
     python examples/demo.py [--out outputs/demo] [--systems ...]
 
-The non-LLM heads (about 4.5 min more on two cores) are
-`--systems bev_injection,ego_llm_img_lidar,lstm,gru,transformer`, or a later
-`bev-connector experiments --preset small --out outputs/demo --systems lstm,gru,transformer`. The full set of
-experiments (every ablation, the helper sweep and the weather shift) is
-`bev-connector experiments --preset small --out DIR`; a rerun into the demo's folder adds the missing systems.
+Ten test episodes are too few to separate systems; the `benchmark` preset (84 test episodes) does that:
+`bev-connector experiments --preset benchmark --out DIR`. The ego-only LLM (Img+LiDAR) joins the demo's table
+with `bev-connector experiments --preset demo --out outputs/demo --systems ego_llm_img_lidar` (it resumes into
+the demo's folder and trains only the missing system).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
 
 from bev_connector.cli import main as cli_main
+from bev_connector.experiments.report import format_headline_table, format_paired
 
-# the comparison the demo tells: BEV injection against the ego-only LLM on the same frozen backbone
-DEMO_SYSTEMS = "bev_injection,ego_llm_img_lidar"
+# the story: the connector with its helpers against itself without them, an ego-only and a collaborative head
+DEMO_SYSTEMS = "bev_injection,lstm,collaborative_lstm"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -35,15 +39,23 @@ def main(argv: list[str] | None = None) -> int:
         "--out", default="outputs/demo", help="output folder; a rerun resumes (default: %(default)s)"
     )
     parser.add_argument("--systems", default=DEMO_SYSTEMS, help="systems to run (default: %(default)s)")
+    parser.add_argument(
+        "--preset", default="demo", help="experiment preset (default: %(default)s; `smoke` checks the path in a minute)"
+    )
     args = parser.parse_args(argv)
 
     start = time.perf_counter()
-    status = cli_main(["experiments", "--preset", "small", "--out", args.out, "--systems", args.systems])
+    status = cli_main(["experiments", "--preset", args.preset, "--out", args.out, "--systems", args.systems])
     if status:
         return status
-    report = Path(args.out) / "report.md"
-    if report.exists():
-        print(report.read_text())
+    results = json.loads((Path(args.out) / "results.json").read_text())
+    print("\n## What the helpers add: balanced accuracy per evidence stratum, test split [95% CI]\n")
+    print(format_headline_table(results) or "(the dataset holds no evidence strata)")
+    paired = format_paired(results, strata=("helper_only",))
+    if paired is not None:
+        print("\n## Paired differences on the helper-only questions (accuracy points, 95% CI)\n")
+        print(paired)
+    print(f"\nThe full report: {args.out}/report.md")
     print(f"demo finished in {(time.perf_counter() - start) / 60:.1f} min; results in {args.out}/")
     return 0
 

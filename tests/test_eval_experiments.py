@@ -204,6 +204,35 @@ def test_the_recorded_command_is_the_one_given_to_the_cli(experiment, capsys):
     assert shlex.split(recorded) == ["bev-connector", *argv]
 
 
+def test_the_demo_prints_the_helper_only_story(experiment, tmp_path, capsys):
+    """`examples/demo.py` on a copy of the smoke experiment: it resumes (nothing is trained again) and prints the
+    headline table and the paired differences on the helper-only questions, the connector against itself with its
+    helpers dropped."""
+    import importlib.util
+    import shutil
+    from pathlib import Path
+
+    out, _ = experiment
+    copy = tmp_path / "demo"
+    shutil.copytree(out, copy)
+    path = Path(__file__).resolve().parents[1] / "examples" / "demo.py"
+    spec = importlib.util.spec_from_file_location("demo", path)
+    demo = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(demo)
+    with contextlib.redirect_stderr(io.StringIO()):
+        assert demo.main(["--preset", "smoke", "--out", str(copy)]) == 0
+    printed = capsys.readouterr().out
+    assert "## What the helpers add" in printed and "| BEV injection, helpers dropped |" in printed
+    assert "| collaborative LSTM (fused helpers) |" in printed
+    paired = printed.split("## Paired differences on the helper-only questions")[1]
+    rows = [line for line in paired.splitlines() if line.startswith("| BEV injection - ")]
+    assert rows and all("(helper_only) |" in row for row in rows)
+    assert "demo finished in" in printed
+    results = json.loads((copy / RESULTS_FILE).read_text())
+    assert set(results["systems"]) >= {"bev_injection", "bev_injection_helpers_dropped", "lstm", "collaborative_lstm"}
+    assert "ego_llm_img_lidar" not in results["systems"]  # the demo's systems only
+
+
 def test_ask_answers_one_test_sample_like_the_evaluation(experiment, capsys):
     from bev_connector.cli import main
 

@@ -123,6 +123,24 @@ def test_every_planned_run_is_a_valid_connector_config():
         get_preset("small").replace(fig3_mode="both")
 
 
+def test_the_demo_preset_is_a_slice_of_the_benchmarks_scene_mix():
+    from bev_connector.experiments.steps import simulation_overrides
+    from bev_connector.sim.config import preset_config
+
+    demo, benchmark = get_preset("demo"), get_preset("benchmark")
+    config = preset_config(demo.simulate_preset, **simulation_overrides(demo.simulate_preset, demo.simulate_overrides))
+    full = preset_config(benchmark.simulate_preset)
+    assert (config.families, config.town, config.radio, config.traffic, config.bev_range_m) == (
+        full.families, full.town, full.radio, full.traffic, full.bev_range_m)  # fmt: skip
+    assert config.num_episodes == 30 and sum(config.weather_counts.values()) == 30
+    assert config.weather_counts["noon"] == 3 * config.weather_counts["rain"]  # the paper's 60 / 20 / 20 %
+    assert (config.cameras.width, config.cameras.height) == (64, 64) and config.cameras.spp == full.cameras.spp
+    assert sorted(set(config.episode_families())) == sorted(full.families)  # every family has episodes
+    # the ego-only LLM is one `--systems` away; Fig. 3 is the no-helper point, the "helpers dropped" system
+    assert {"bev_injection", "ego_llm_img_lidar"} <= {run.name for run in plan_runs(demo)}
+    assert demo.helper_counts == (0,) and demo.encoder_config == benchmark.encoder_config
+
+
 def test_runner_restricted_to_some_systems_builds_only_their_encoders(tmp_path):
     from bev_connector.experiments.runner import ExperimentRunner
 
@@ -280,3 +298,26 @@ def test_the_headline_table_shows_each_tasks_balanced_accuracy_where_only_a_help
     assert row[0] == "BEV injection" and row[column].startswith(f"{100 * expected:.1f} [")
     assert len(table) == 3  # only the system whose records carry strata
     assert "## What the helpers add" in format_report(results)
+
+
+def test_the_paired_table_can_show_the_helper_only_questions_alone():
+    """The demo prints the paired differences on the helper-only questions only."""
+    import dataclasses
+
+    from bev_connector.eval.metrics import paired_bootstrap
+    from bev_connector.experiments.report import format_paired
+
+    strata = ("ego_visible", "helper_only")
+    full, dropped = ([dataclasses.replace(r, stratum=strata[r.episode_id % 2]) for r in _records(every)]
+                     for every in (6, 3))  # fmt: skip
+    helper_only = [[r for r in records if r.stratum == "helper_only"] for records in (full, dropped)]
+    by_stratum = paired_bootstrap(*helper_only, num_resamples=30)
+    results = {"paired": {"bev_injection - bev_injection_helpers_dropped": {
+        "a": "bev_injection", "b": "bev_injection_helpers_dropped", **paired_bootstrap(full, dropped, num_resamples=30),
+        "by_stratum": {"helper_only": by_stratum}}}}  # fmt: skip
+    rows = [line for line in format_paired(results, strata=("helper_only",)).splitlines()[2:] if line.startswith("|")]
+    assert len(rows) == 4 and all("(helper_only) |" in row for row in rows)  # three tasks and the macro average
+    blockage = next(row for row in rows if "| blockage (helper_only) |" in row)
+    assert f"| {100 * by_stratum['blockage']['accuracy']['difference']:+.1f} [" in blockage
+    assert "helpers dropped" in blockage
+    assert len(format_paired(results).splitlines()) == 2 * len(rows) + 4  # all questions, then helper-only

@@ -227,9 +227,12 @@ def format_headline_table(results: Mapping[str, Any], decoding: str = "likelihoo
     return "\n".join([_row(header), _row(["---"] * len(header)), *rows])
 
 
-def format_paired(results: Mapping[str, Any]) -> str | None:
+def format_paired(results: Mapping[str, Any], strata: Sequence[str] | None = None) -> str | None:
     """The paired episode-bootstrap differences `A - B` (accuracy points), one line per task and comparison,
-    with the questions on which the two answer differently; `None` when no pair was computed."""
+    with the questions on which the two answer differently; `None` when no pair was computed.
+
+    `strata`: only these evidence strata's lines (e.g. `("helper_only",)`); `None`: all questions, then each
+    stratum."""
     paired = results.get("paired") or {}
     if not paired:
         return None
@@ -250,6 +253,8 @@ def format_paired(results: Mapping[str, Any]) -> str | None:
         title = f"{a} - {b}"
         draws.add(comparison.get("bootstrap", {}).get("distinct_draws"))
         sections = [("all", comparison)] + sorted((comparison.get("by_stratum") or {}).items())
+        if strata is not None:
+            sections = [(section, entry) for section, entry in sections if section in strata]
         for section, entry in sections:
             for task in (*TASKS, "overall"):
                 if task not in entry:
