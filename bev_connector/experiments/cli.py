@@ -35,7 +35,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--helper-counts",
         default=None,
-        help="Fig. 3's helper counts, comma-separated (default: the preset's 0..5)",
+        help="Fig. 3's helper counts, comma-separated (default: the preset's, e.g. 0..5 for small)",
     )
     parser.add_argument(
         "--systems",

@@ -295,11 +295,11 @@ PRESETS: dict[str, ExperimentPreset] = {
         bootstrap_resamples=1000,
     ),
     # `make demo` (examples/demo.py): the benchmark's four scene families and weathers at a slice of its size, for
-    # the helper-only story in minutes on two cores. 30 episodes (about 17 train / 3 validation / 10 test),
-    # cameras at 64 x 64 instead of 128 x 128 (the renderer's time scales with the pixels), the benchmark's
-    # +-144 m range in 48 x 48 cells of 6 m (the connector's convolutions and Q-Former keys scale with the cells),
-    # half the small recipe's stage-1 alignment and LM steps, and one masked evaluation (no helpers) beside the
-    # full one. Too few test episodes to separate systems: the benchmark preset does that.
+    # the helper-only story in minutes on two cores. 30 episodes (17 train / 3 validation / 10 test), cameras at
+    # 64 x 64 instead of 128 x 128 (11.5 simulated frames/s against the full benchmark's 8.0 on one 2-core
+    # machine), the benchmark's +-144 m range in 48 x 48 cells of 6 m (a connector step costs about a fifth of
+    # one at 72 x 72, benchmarks/connector_speed.py), the benchmark's connector recipe and budget, and one masked
+    # evaluation (no helpers) beside the full one. Too few test episodes to separate systems: `benchmark` does.
     "demo": ExperimentPreset(
         name="demo",
         simulate_preset="benchmark",
@@ -307,7 +307,7 @@ PRESETS: dict[str, ExperimentPreset] = {
         simulate_workers=2,
         backbone="smollm2",
         recipe_config="recipes/configs/smollm2.yaml",
-        training={**_SMALL_TRAINING, "max_steps": 80, "alignment_steps": 200, "max_eval_samples": 64},
+        training=dict(_SMALL_TRAINING),
         connector=dict(_SMALL_CONNECTOR_RECIPE),
         encoder_config="recipes/configs/encoder_benchmark.yaml",
         encoder={"bev_height": 48, "bev_width": 48, "frame_stride": 2},
