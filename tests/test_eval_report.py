@@ -321,3 +321,15 @@ def test_the_paired_table_can_show_the_helper_only_questions_alone():
     assert f"| {100 * by_stratum['blockage']['accuracy']['difference']:+.1f} [" in blockage
     assert "helpers dropped" in blockage
     assert len(format_paired(results).splitlines()) == 2 * len(rows) + 4  # all questions, then helper-only
+
+
+def test_a_huge_count_of_bootstrap_draws_is_printed_as_its_order_of_magnitude():
+    import math
+
+    from bev_connector.eval.metrics import distinct_draws
+    from bev_connector.experiments.report import format_paired
+
+    results = _with_references(_results())
+    results["paired"]["bev_injection - ego_llm_img_lidar"]["bootstrap"]["distinct_draws"] = distinct_draws(84)
+    assert distinct_draws(84) == math.comb(167, 84)
+    assert format_paired(results).endswith("Distinct bootstrap draws of the test episodes: 1.1e+49.")

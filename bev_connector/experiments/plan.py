@@ -297,9 +297,10 @@ PRESETS: dict[str, ExperimentPreset] = {
     # `make demo` (examples/demo.py): the benchmark's four scene families and weathers at a slice of its size, for
     # the helper-only story in minutes on two cores. 30 episodes (17 train / 3 validation / 10 test), cameras at
     # 64 x 64 instead of 128 x 128 (11.5 simulated frames/s against the full benchmark's 8.0 on one 2-core
-    # machine), the benchmark's +-144 m range in 48 x 48 cells of 6 m (a connector step costs about a fifth of
-    # one at 72 x 72, benchmarks/connector_speed.py), the benchmark's connector recipe and budget, and one masked
-    # evaluation (no helpers) beside the full one. Too few test episodes to separate systems: `benchmark` does.
+    # machine), the benchmark's +-144 m range in 48 x 48 cells of 6 m (the feature cache encodes 2x faster per
+    # frame; the connector's steps cost about what they cost at 72 x 72, docs/performance.md), the benchmark's
+    # connector recipe and budget, and one masked evaluation (no helpers) beside the full one. Too few test
+    # episodes to separate systems: `benchmark` does.
     "demo": ExperimentPreset(
         name="demo",
         simulate_preset="benchmark",

@@ -268,7 +268,8 @@ def format_paired(results: Mapping[str, Any], strata: Sequence[str] | None = Non
                 )  # fmt: skip
     draws.discard(None)
     if draws:
-        counts = ", ".join(str(count) for count in sorted(draws))
+        # C(2E - 1, E) passes 10^49 at E = 84: past a million, the order of magnitude is what a reader needs
+        counts = ", ".join(str(count) if count < 10**6 else f"{float(count):.1e}" for count in sorted(draws))
         lines += ["", f"Distinct bootstrap draws of the test episodes: {counts}."]
     return "\n".join(lines)
 
