@@ -294,33 +294,6 @@ PRESETS: dict[str, ExperimentPreset] = {
         eval_batch_size=16,
         bootstrap_resamples=1000,
     ),
-    # `make demo` (examples/demo.py): the benchmark's four scene families and weathers at a slice of its size, for
-    # the helper-only story in minutes on two cores. 30 episodes (17 train / 3 validation / 10 test), cameras at
-    # 64 x 64 instead of 128 x 128 (11.5 simulated frames/s against the full benchmark's 8.0 on one 2-core
-    # machine), the benchmark's +-144 m range in 48 x 48 cells of 6 m (the feature cache encodes 2x faster per
-    # frame; the connector's steps cost about what they cost at 72 x 72, docs/performance.md), the benchmark's
-    # connector recipe and budget, and one masked evaluation (no helpers) beside the full one. Too few test
-    # episodes to separate systems: `benchmark` does.
-    "demo": ExperimentPreset(
-        name="demo",
-        simulate_preset="benchmark",
-        simulate_overrides={"num_episodes": 30, "cameras": {"width": 64, "height": 64}},
-        simulate_workers=2,
-        backbone="smollm2",
-        recipe_config="recipes/configs/smollm2.yaml",
-        training=dict(_SMALL_TRAINING),
-        connector=dict(_SMALL_CONNECTOR_RECIPE),
-        encoder_config="recipes/configs/encoder_benchmark.yaml",
-        encoder={"bev_height": 48, "bev_width": 48, "frame_stride": 2},
-        modalities=("camera+lidar",),
-        head={"compute_dtype": "bfloat16_if_native"},
-        head_training={"max_epochs": 15, "patience": 4},
-        helper_counts=(0,),
-        generation_systems=(),
-        max_new_tokens=8,
-        eval_batch_size=16,
-        bootstrap_resamples=1000,
-    ),
     "paper": ExperimentPreset(
         name="paper",
         simulate_preset="paper",
@@ -337,6 +310,23 @@ PRESETS: dict[str, ExperimentPreset] = {
         bootstrap_resamples=2000,
     ),
 }
+
+# `make demo` (examples/demo.py): the benchmark preset at a slice of its size, for the helper-only story in minutes
+# on two cores. The same scene families, weathers, town, link budget, grid range and connector recipe and budget;
+# 30 episodes (17 train / 3 validation / 10 test), cameras of 64 x 64 instead of 128 x 128 (12.4 simulated
+# frames/s against the full benchmark's 8.0 on one 2-core machine), 48 x 48 cells of 6 m instead of 72 x 72 of
+# 4 m (the feature cache encodes 2x faster per frame, an LM step takes 1.08 s against 1.30 s;
+# docs/performance.md), one encoder, heads on every frame, every test question, and one masked evaluation (no
+# helpers) beside the full one. Too few test episodes to separate systems: `benchmark` does.
+PRESETS["demo"] = PRESETS["benchmark"].replace(
+    name="demo",
+    simulate_overrides={"num_episodes": 30, "cameras": {"width": 64, "height": 64}},
+    encoder={"bev_height": 48, "bev_width": 48, "frame_stride": 2},
+    modalities=("camera+lidar",),
+    head_frame_stride=1,
+    test_questions=None,
+    helper_counts=(0,),
+)
 
 
 def get_preset(name: str) -> ExperimentPreset:
