@@ -1,0 +1,112 @@
+"""Runs of one preset at several seeds, side by side: one row per `results.json`, then the mean and the spread.
+
+    python -m bev_connector.experiments.seeds results/benchmark/seed*/results.json
+    python -m bev_connector.experiments.seeds OUT/seed*/results.json --task los --stratum ego_visible
+
+Each row shows the training and encoder seeds, each system's balanced accuracy on one task within one evidence
+stratum (default: blockage where only a helper saw the blocker), the paired differences of BEV injection against
+the ego-only LLM and against itself with its helpers dropped on the same questions, and each system's macro-average
+accuracy over every test question. The spread between seeds is what a single run's interval does not show.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import sys
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from ..tasks import STRATA, TASKS
+from .report import SYSTEM_TITLES
+
+SYSTEMS = ("bev_injection", "ego_llm_img_lidar", "bev_injection_helpers_dropped")
+PAIRS = ("bev_injection - ego_llm_img_lidar", "bev_injection - bev_injection_helpers_dropped")
+
+
+def _evaluation(results: Mapping[str, Any], system: str) -> Mapping[str, Any] | None:
+    evaluations = results.get("systems", {}).get(system, {}).get("evaluations", {})
+    return evaluations.get("likelihood") or next(iter(evaluations.values()), None)
+
+
+def seed_row(results: Mapping[str, Any], task: str = "blockage", stratum: str = "helper_only") -> dict[str, Any]:
+    """The figures of one run (fractions; `None` where a system or pair is missing)."""
+    seeds = results.get("seeds", {})
+    row: dict[str, Any] = {"seed": seeds.get("training"), "encoder_seed": seeds.get("encoder")}
+    for system in SYSTEMS:
+        evaluation = _evaluation(results, system)
+        figures = (evaluation or {}).get("by_stratum", {}).get(stratum, {}).get(task, {})
+        row[system] = figures.get("balanced_accuracy")
+        overall = (evaluation or {}).get("metrics", {}).get("overall", {})
+        row[f"{system}/macro"] = overall.get("macro_accuracy")
+    for pair in PAIRS:
+        entry = results.get("paired", {}).get(pair, {})
+        row[pair] = entry.get("by_stratum", {}).get(stratum, {}).get(task, {}).get("balanced_accuracy")
+    return row
+
+
+def _defined(value: float | None) -> bool:
+    return value is not None and not math.isnan(float(value))
+
+
+def _percent(value: float | None) -> str:
+    return f"{100 * value:.1f}" if _defined(value) else "-"
+
+
+def _difference(figure: Mapping[str, Any] | None) -> str:
+    if not figure:
+        return "-"
+    low, high = figure["interval"]
+    return f"{100 * figure['difference']:+.1f} [{100 * low:+.1f}, {100 * high:+.1f}]"
+
+
+def _mean_sd(values: Sequence[float | None], signed: bool = False) -> str:
+    present = [float(v) for v in values if _defined(v)]
+    if not present:
+        return "-"
+    mean = f"{100 * statistics.mean(present):{'+' if signed else ''}.1f}"
+    return mean if len(present) == 1 else f"{mean} ± {100 * statistics.stdev(present):.1f}"
+
+
+def format_seed_table(
+    runs: Sequence[Mapping[str, Any]], task: str = "blockage", stratum: str = "helper_only"
+) -> str:
+    """Markdown: one row per run, sorted by (encoder seed, seed), then `mean ± SD` over the runs (sample SD)."""
+    rows = sorted((seed_row(r, task, stratum) for r in runs), key=lambda r: (r["encoder_seed"] or 0, r["seed"] or 0))
+    titles = [SYSTEM_TITLES.get(system, system) for system in SYSTEMS]
+    header = ["seed", "encoder seed", *(f"{t}, {task} bal-acc ({stratum})" for t in titles),
+              *(f"{' - '.join(SYSTEM_TITLES.get(s, s) for s in pair.split(' - '))} [95% CI]" for pair in PAIRS),
+              *(f"{t}, macro acc" for t in titles)]  # fmt: skip
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for row in rows:
+        cells = [str(row["seed"]), str(row["encoder_seed"]), *(_percent(row[s]) for s in SYSTEMS),
+                 *(_difference(row[p]) for p in PAIRS), *(_percent(row[f"{s}/macro"]) for s in SYSTEMS)]  # fmt: skip
+        lines.append("| " + " | ".join(cells) + " |")
+    differences = {p: [row[p]["difference"] if row[p] else None for row in rows] for p in PAIRS}
+    summary = [f"mean ± SD ({len(rows)} runs)", "", *(_mean_sd([row[s] for row in rows]) for s in SYSTEMS),
+               *(_mean_sd(differences[p], signed=True) for p in PAIRS), *(_mean_sd([row[f"{s}/macro"] for row in rows]) for s in SYSTEMS)]  # fmt: skip
+    lines.append("| " + " | ".join(summary) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("results", nargs="+", help="results.json files of `bev-connector experiments` runs")
+    parser.add_argument("--task", choices=TASKS, default="blockage", help="task of the stratum columns")
+    parser.add_argument("--stratum", choices=STRATA, default="helper_only", help="evidence stratum of those columns")
+    args = parser.parse_args(argv)
+    runs = []
+    for name in args.results:
+        path = Path(name)
+        if not path.is_file():
+            parser.error(f"results: {path} is not a file (expected the results.json of an experiments run)")
+        runs.append(json.loads(path.read_text()))
+    print(format_seed_table(runs, args.task, args.stratum))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
