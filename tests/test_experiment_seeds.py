@@ -51,15 +51,20 @@ def test_each_run_is_a_row_and_the_last_row_is_the_mean_and_sd_over_runs(tmp_pat
     lines = format_seed_table(runs).splitlines()
     assert len(lines) == 2 + 2 + 1
     assert lines[2].startswith("| 0 | 0 |") and lines[3].startswith("| 1 | 0 |")  # sorted by seed
+    header = [cell.strip() for cell in lines[0].strip("|").split("|")]
     summary = [cell.strip() for cell in lines[-1].strip("|").split("|")]
     assert summary[0] == "mean ± SD (2 runs)"
-    assert summary[2] == f"{100 * statistics.mean(values):.1f} ± {100 * statistics.stdev(values):.1f}"
+    column = header.index("BEV injection, blockage bal-acc (helper_only)")
+    assert summary[column] == f"{100 * statistics.mean(values):.1f} ± {100 * statistics.stdev(values):.1f}"
     difference = [float(row["bev_injection - ego_llm_img_lidar"]["difference"]) for row in rows]
-    assert summary[5] == f"{100 * statistics.mean(difference):+.1f} ± {100 * statistics.stdev(difference):.1f}"
-    # a run without the helpers-dropped system leaves its cells empty
+    column = header.index("BEV injection - ego LLM Img+LiDAR [95% CI]")
+    assert summary[column] == f"{100 * statistics.mean(difference):+.1f} ± {100 * statistics.stdev(difference):.1f}"
+    # no readout decoding in these runs, and a run without the helpers-dropped system: those cells stay empty
+    assert summary[header.index("BEV injection readout, blockage bal-acc (helper_only)")] == "-"
     del runs[0]["systems"]["bev_injection_helpers_dropped"], runs[0]["paired"]["bev_injection - bev_injection_helpers_dropped"]
     row = [cell.strip() for cell in format_seed_table(runs).splitlines()[3].strip("|").split("|")]
-    assert row[4] == "-" and row[6] == "-"
+    assert row[header.index("BEV injection, helpers dropped, blockage bal-acc (helper_only)")] == "-"
+    assert row[header.index("BEV injection - BEV injection, helpers dropped [95% CI]")] == "-"
     paths = []
     for index, run in enumerate(runs):
         paths.append(tmp_path / f"seed{index}.json")

@@ -4,7 +4,8 @@
     python -m bev_connector.experiments.seeds OUT/seed*/results.json --task los --stratum ego_visible
 
 Each row shows the training and encoder seeds, each system's balanced accuracy on one task within one evidence
-stratum (default: blockage where only a helper saw the blocker), the paired differences of BEV injection against
+stratum (default: blockage where only a helper saw the blocker), the same for the two connectors' own readout
+verdicts (no LLM), the paired differences of BEV injection against
 the ego-only LLM and against itself with its helpers dropped on the same questions, and each system's macro-average
 accuracy over every test question. The spread between seeds is what a single run's interval does not show.
 """
@@ -25,11 +26,19 @@ from .report import SYSTEM_TITLES
 
 SYSTEMS = ("bev_injection", "ego_llm_img_lidar", "bev_injection_helpers_dropped")
 PAIRS = ("bev_injection - ego_llm_img_lidar", "bev_injection - bev_injection_helpers_dropped")
+# the connectors' own verdicts (the readout logit, no LLM): a seed whose LLM ignored its verdict token shows here
+READOUTS = ("bev_injection", "ego_llm_img_lidar")
 
 
-def _evaluation(results: Mapping[str, Any], system: str) -> Mapping[str, Any] | None:
+def _evaluation(results: Mapping[str, Any], system: str, decoding: str = "likelihood") -> Mapping[str, Any] | None:
     evaluations = results.get("systems", {}).get(system, {}).get("evaluations", {})
+    if decoding != "likelihood":
+        return evaluations.get(decoding)
     return evaluations.get("likelihood") or next(iter(evaluations.values()), None)
+
+
+def _stratum_figure(evaluation: Mapping[str, Any] | None, stratum: str, task: str) -> float | None:
+    return (evaluation or {}).get("by_stratum", {}).get(stratum, {}).get(task, {}).get("balanced_accuracy")
 
 
 def seed_row(results: Mapping[str, Any], task: str = "blockage", stratum: str = "helper_only") -> dict[str, Any]:
@@ -38,10 +47,11 @@ def seed_row(results: Mapping[str, Any], task: str = "blockage", stratum: str = 
     row: dict[str, Any] = {"seed": seeds.get("training"), "encoder_seed": seeds.get("encoder")}
     for system in SYSTEMS:
         evaluation = _evaluation(results, system)
-        figures = (evaluation or {}).get("by_stratum", {}).get(stratum, {}).get(task, {})
-        row[system] = figures.get("balanced_accuracy")
+        row[system] = _stratum_figure(evaluation, stratum, task)
         overall = (evaluation or {}).get("metrics", {}).get("overall", {})
         row[f"{system}/macro"] = overall.get("macro_accuracy")
+    for system in READOUTS:
+        row[f"{system}/readout"] = _stratum_figure(_evaluation(results, system, "readout"), stratum, task)
     for pair in PAIRS:
         entry = results.get("paired", {}).get(pair, {})
         row[pair] = entry.get("by_stratum", {}).get(stratum, {}).get(task, {}).get("balanced_accuracy")
@@ -77,16 +87,19 @@ def format_seed_table(
     """Markdown: one row per run, sorted by (encoder seed, seed), then `mean ± SD` over the runs (sample SD)."""
     rows = sorted((seed_row(r, task, stratum) for r in runs), key=lambda r: (r["encoder_seed"] or 0, r["seed"] or 0))
     titles = [SYSTEM_TITLES.get(system, system) for system in SYSTEMS]
-    header = ["seed", "encoder seed", *(f"{t}, {task} bal-acc ({stratum})" for t in titles),
+    readouts = [f"{SYSTEM_TITLES.get(system, system)} readout" for system in READOUTS]
+    header = ["seed", "encoder seed", *(f"{t}, {task} bal-acc ({stratum})" for t in titles + readouts),
               *(f"{' - '.join(SYSTEM_TITLES.get(s, s) for s in pair.split(' - '))} [95% CI]" for pair in PAIRS),
               *(f"{t}, macro acc" for t in titles)]  # fmt: skip
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for row in rows:
         cells = [str(row["seed"]), str(row["encoder_seed"]), *(_percent(row[s]) for s in SYSTEMS),
+                 *(_percent(row[f"{s}/readout"]) for s in READOUTS),
                  *(_difference(row[p]) for p in PAIRS), *(_percent(row[f"{s}/macro"]) for s in SYSTEMS)]  # fmt: skip
         lines.append("| " + " | ".join(cells) + " |")
     differences = {p: [row[p]["difference"] if row[p] else None for row in rows] for p in PAIRS}
     summary = [f"mean ± SD ({len(rows)} runs)", "", *(_mean_sd([row[s] for row in rows]) for s in SYSTEMS),
+               *(_mean_sd([row[f"{s}/readout"] for row in rows]) for s in READOUTS),
                *(_mean_sd(differences[p], signed=True) for p in PAIRS), *(_mean_sd([row[f"{s}/macro"] for row in rows]) for s in SYSTEMS)]  # fmt: skip
     lines.append("| " + " | ".join(summary) + " |")
     return "\n".join(lines)
