@@ -18,6 +18,13 @@ from ..tasks import TASKS
 DRAW_SEED = 0
 
 
+def check_per_task(per_task: Mapping[str, int], field: str) -> None:
+    """Raise `ValueError` naming `field` unless `per_task` maps tasks of `TASKS` to positive integer counts."""
+    bad = {t: n for t, n in per_task.items() if t not in TASKS or not (isinstance(n, int) and n > 0)}
+    if bad:
+        raise ValueError(f"{field} must map tasks of {TASKS} to positive counts, got {bad}")
+
+
 def draw_test_questions(
     sample_ids: Sequence[str], tasks: Sequence[str], per_task: Mapping[str, int], seed: int = DRAW_SEED
 ) -> list[str]:
@@ -32,15 +39,14 @@ def draw_test_questions(
     """
     if len(sample_ids) != len(tasks):
         raise ValueError(f"sample_ids ({len(sample_ids)}) and tasks ({len(tasks)}) must have the same length")
-    bad = {t: n for t, n in per_task.items() if t not in TASKS or not (isinstance(n, int) and n > 0)}
-    if bad:
-        raise ValueError(f"per_task must map tasks of {TASKS} to positive counts, got {bad}")
+    check_per_task(per_task, "per_task")
     rng = np.random.default_rng(seed)
     keep = np.ones(len(sample_ids), dtype=bool)
+    task_of = np.asarray(tasks)
     for task in TASKS:  # a fixed task order, so the draw does not depend on the mapping's order
         if task not in per_task:
             continue
-        rows = np.flatnonzero(np.asarray(tasks) == task)
+        rows = np.flatnonzero(task_of == task)
         if len(rows) > per_task[task]:
             keep[rows] = False
             keep[rng.choice(rows, size=per_task[task], replace=False)] = True

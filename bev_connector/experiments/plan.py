@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from ..eval.baselines import EGO_LLM_BASELINES
-from ..tasks import TASKS
+from ..eval.test_questions import check_per_task
 
 MODALITY_OF_CACHE = {"camera+lidar": "camera+lidar", "camera": "camera", "lidar": "lidar"}
 # The non-LLM sequence heads: the paper's three on the ego's windows, and an LSTM on the ego's windows beside the
@@ -138,9 +138,7 @@ class ExperimentPreset:
         if not (isinstance(self.head_frame_stride, int) and self.head_frame_stride >= 1):
             raise ValueError(f"head_frame_stride must be an integer >= 1, got {self.head_frame_stride!r}")
         if self.test_questions is not None:
-            bad = {t: n for t, n in self.test_questions.items() if t not in TASKS or not (isinstance(n, int) and n > 0)}
-            if bad:
-                raise ValueError(f"test_questions must map tasks of {TASKS} to positive counts, got {bad}")
+            check_per_task(self.test_questions, "test_questions")
 
     def cache_name(self, modality: str) -> str:
         """The feature cache of `modality` under this preset's encoder seed (see `encoder_seed`)."""
@@ -157,7 +155,7 @@ class ExperimentPreset:
 # tests run the same connector path.
 _SMALL_CONNECTOR_RECIPE = {"helper_fusion": "max", "use_readout_token": True, "readout_asked_task": True}
 
-# The `small` preset's training budget and recipe (the comment at that preset says why), kept by `benchmark`.
+# The `small` preset's training budget and recipe (the comment at that preset says why).
 _SMALL_TRAINING = {
     "max_steps": 160,
     "learning_rate": 1e-3,
@@ -268,32 +266,6 @@ PRESETS: dict[str, ExperimentPreset] = {
         eval_batch_size=16,
         bootstrap_resamples=1000,
     ),
-    "benchmark": ExperimentPreset(
-        name="benchmark",
-        simulate_preset="benchmark",
-        simulate_workers=2,
-        backbone="smollm2",
-        recipe_config="recipes/configs/smollm2.yaml",
-        # the `small` preset's connector recipe unchanged (alignment, joint probe loss, weighted verdict, readout
-        # token), so that what moves between the two tables is the data
-        training=dict(_SMALL_TRAINING),
-        connector=dict(_SMALL_CONNECTOR_RECIPE),
-        # +-144 m in 4 m cells: the RSU and the `beyond_range` blockers lie up to about 131 m from the ego
-        encoder_config="recipes/configs/encoder_benchmark.yaml",
-        encoder={},
-        head={"compute_dtype": "bfloat16_if_native"},
-        head_training={"max_epochs": 15, "patience": 4},
-        # the heads' windows of every train / validation frame would not fit in 24 GB with the fused helpers
-        head_frame_stride=4,
-        helper_counts=(0, 1, 3, 5),
-        generation_systems=(),  # likelihood only: free generation of 3 800 questions per system is hours here
-        # every blockage question (the helper-only positives are the benchmark's point), a seeded draw of the
-        # two frequent tasks: per-task figures stay unbiased, and a CPU evaluates a system in minutes
-        test_questions={"los": 800, "availability": 800},
-        max_new_tokens=8,
-        eval_batch_size=16,
-        bootstrap_resamples=1000,
-    ),
     "paper": ExperimentPreset(
         name="paper",
         simulate_preset="paper",
@@ -310,6 +282,25 @@ PRESETS: dict[str, ExperimentPreset] = {
         bootstrap_resamples=2000,
     ),
 }
+
+# `benchmark`: the `small` preset's backbone and connector recipe unchanged (alignment, joint probe loss, weighted
+# verdict, readout token), so that what moves between the two tables is the data
+PRESETS["benchmark"] = PRESETS["small"].replace(
+    name="benchmark",
+    simulate_preset="benchmark",
+    simulate_overrides={},
+    # +-144 m in 4 m cells: the RSU and the `beyond_range` blockers lie up to about 131 m from the ego
+    encoder_config="recipes/configs/encoder_benchmark.yaml",
+    encoder={},
+    head_training={"max_epochs": 15, "patience": 4},
+    # the heads' windows of every train / validation frame would not fit in 24 GB with the fused helpers
+    head_frame_stride=4,
+    helper_counts=(0, 1, 3, 5),
+    generation_systems=(),  # likelihood only: free generation of 3 800 questions per system is hours here
+    # every blockage question (the helper-only positives are the benchmark's point), a seeded draw of the two
+    # frequent tasks: per-task figures stay unbiased, and a CPU evaluates a system in minutes
+    test_questions={"los": 800, "availability": 800},
+)
 
 # `make demo` (examples/demo.py): the benchmark preset at a slice of its size, for the helper-only story in minutes
 # on two cores. The same scene families, weathers, town, link budget, grid range and connector recipe and budget;
