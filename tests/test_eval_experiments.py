@@ -301,3 +301,29 @@ def test_a_drawn_set_of_test_questions_is_what_every_system_is_scored_on(experim
     with pytest.raises(ValueError, match="not in split"):
         config = BevConnectorConfig.from_pretrained(tmp_path / "drawn" / "runs" / "bev_injection" / "connector")
         BevInstructionDataset(out / "dataset", "test", None, config, sample_ids=["0/0/nowhere/0"])
+
+
+def test_the_perception_oracle_replaces_the_encoder_for_every_system(experiment, tmp_path):
+    import shutil
+
+    from bev_connector.experiments.cli import configure, preset_from_args
+
+    out, _ = experiment
+    dataset = tmp_path / "dataset"
+    shutil.copytree(out / "dataset", dataset, ignore=shutil.ignore_patterns("bev_cache"))
+    parser = __import__("argparse").ArgumentParser()
+    configure(parser)
+    preset = preset_from_args(parser.parse_args(["--preset", "smoke", "--out", "x", "--features", "visible_ground_truth"]))
+    assert preset.modalities == ("camera+lidar",)
+    runner = ExperimentRunner(preset, tmp_path / "oracle", dataset, progress=False,
+                              systems=["bev_injection", "collaborative_lstm"])  # fmt: skip
+    results = runner.run()
+    assert results["setup"]["features"].startswith("perception oracle")
+    assert not (tmp_path / "oracle" / "encoders").exists()  # no encoder was trained
+    assert sorted(p.name for p in (dataset / "bev_cache").iterdir()) == ["visible-ground-truth"]
+    config = BevConnectorConfig.from_pretrained(tmp_path / "oracle" / "runs" / "bev_injection" / "connector")
+    assert (config.bev_channels, config.modality) == (4, "lidar")  # one-hot classes, seen by LiDAR
+    for name in ("bev_injection", "collaborative_lstm", "oracle_shared_visible"):
+        assert results["systems"][name]["evaluations"], name
+    with pytest.raises(ValueError, match="modalities"):
+        get_preset("smoke").replace(features="visible_ground_truth")

@@ -127,6 +127,38 @@ def test_oracle_extrapolates_at_constant_velocity_and_the_visible_oracle_knows_o
     assert oracle_cut(scene, 2, 2, known={7})
 
 
+def test_the_shared_visible_oracle_knows_what_a_helper_saw_and_the_ego_did_not():
+    scene = dataclasses.replace(_crossing_scene(), shared_hits=[{} for _ in range(8)])
+    scene.shared_hits[1] = {7: 12}  # a shared helper's sweep hit the truck at frame 1; the ego's never did
+    assert references._visible(scene, 2, 3, 10, "ego") == set()
+    assert references._visible(scene, 2, 3, 10, "shared") == {7}
+    assert references._visible(scene, 2, 3, 13, "shared") == set()  # 12 points are below a threshold of 13
+    assert references._visible(scene, 4, 3, 10, "shared") == set()  # frame 1 has left the window t-2..t
+    assert oracle_cut(scene, 2, 2, known=references._visible(scene, 2, 3, 10, "shared"))
+    with pytest.raises(ValueError, match="visible_to"):
+        references.oracle_records("unused", "test", visible_only=True, visible_to="rsu")
+
+
+def test_shared_hits_hold_the_egos_and_each_shared_helpers_points(dataset):
+    from bev_connector.encoder.inputs import load_split_table
+
+    (geometry,) = load_geometry(dataset, [0], with_lidar=True).values()
+    rows = load_split_table(dataset, "agent_frames").select_columns(
+        ["episode_id", "frame_index", "agent_index", "shared", "lidar_object_ids"]
+    )[:]  # fmt: skip
+    expected = [dict() for _ in range(len(geometry.label_los))]
+    for e, t, a, shared, ids in zip(*rows.values(), strict=True):
+        if e != 0 or not (a == 0 or shared):
+            continue
+        for object_id in ids:
+            if object_id >= 0:
+                expected[t][object_id] = expected[t].get(object_id, 0) + 1
+    assert geometry.shared_hits == expected
+    assert any(len(s) > len(e) for s, e in zip(geometry.shared_hits, geometry.ego_hits, strict=True))
+    for shared_frame, ego_frame in zip(geometry.shared_hits, geometry.ego_hits, strict=True):
+        assert all(shared_frame[i] >= c for i, c in ego_frame.items())
+
+
 def test_segment_box_test_on_hand_cases():
     box = np.array([[0.0, 0.0, 1.0, 2.0, 2.0, 2.0, 0.0]])
     assert segment_hits_boxes(np.array([-5.0, 0, 1]), np.array([5.0, 0, 1]), box).tolist() == [True]

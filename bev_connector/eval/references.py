@@ -29,6 +29,9 @@ columns of the simulated dataset (docs/data_format.md) and runs in seconds on th
   of an ego that perceives what it sees perfectly. Only stored geometry is read, never a label; what it cannot
   know is what the ray tracer adds beyond boxes (diffraction around a corner counts as NLoS in both) and any
   manoeuvre that breaks constant velocity (braking, turning, a vehicle that enters the scene after t).
+  With `visible_to="shared"` it knows the objects that the ego's or any helper's LiDAR hit, counting a helper's
+  sweep only at the frames it was shared (`agent_frames.shared`): the limit of perfect collaborative perception.
+  Between the two visible oracles lies what the helpers can add; above the shared one, only what nobody saw.
 """
 
 from __future__ import annotations
@@ -143,6 +146,8 @@ class EpisodeGeometry:
         static_boxes: `[K, 7]`; static_ids: `[K]`.
         ego_vehicle_id: the ego's id in `vehicle_ids` (its own box never cuts its link), or -1 if unknown.
         ego_hits: `T` dicts `{object id: LiDAR points of the ego on it at that frame}` (`None` when not loaded).
+        shared_hits: the same summed over the ego and every helper whose frame was shared (`None` when not
+            loaded).
     """
 
     label_los: np.ndarray
@@ -154,6 +159,7 @@ class EpisodeGeometry:
     static_ids: np.ndarray
     ego_vehicle_id: int = -1
     ego_hits: list[dict[int, int]] | None = None
+    shared_hits: list[dict[int, int]] | None = None
 
 
 def _table(dataset_dir: str | Path, name: str) -> Any:
@@ -166,7 +172,7 @@ def load_geometry(
     dataset_dir: str | Path, episodes: Sequence[int], with_lidar: bool = False
 ) -> dict[int, EpisodeGeometry]:
     """`{episode_id: EpisodeGeometry}` of the given episodes, from the `frames`, `episodes` (and with
-    `with_lidar`, the ego rows of `agent_frames`) tables."""
+    `with_lidar`, the LiDAR object ids of `agent_frames`) tables."""
     wanted = {int(e) for e in episodes}
     frames = _table(dataset_dir, "frames")
     ids = np.asarray(frames["episode_id"])
@@ -199,27 +205,32 @@ def load_geometry(
             static_ids=static[episode][1],
         )
     if with_lidar:
-        _attach_ego_lidar(dataset_dir, result)
+        _attach_lidar(dataset_dir, result)
     return result
 
 
-def _attach_ego_lidar(dataset_dir: str | Path, geometry: dict[int, EpisodeGeometry]) -> None:
-    """Fill `ego_vehicle_id` and `ego_hits` from the ego's rows of `agent_frames` (only their ids are read)."""
+def _attach_lidar(dataset_dir: str | Path, geometry: dict[int, EpisodeGeometry]) -> None:
+    """Fill `ego_vehicle_id`, `ego_hits` and `shared_hits` from the ego's rows of `agent_frames` and the shared
+    helpers' (only their object ids are read)."""
     agent_frames = _table(dataset_dir, "agent_frames")
-    meta = agent_frames.select_columns(["episode_id", "agent_index"]).with_format("numpy")[:]
-    rows = np.flatnonzero((meta["agent_index"] == 0) & np.isin(meta["episode_id"], list(geometry)))
-    ego = agent_frames.select(rows).select_columns(
-        ["episode_id", "frame_index", "vehicle_id", "lidar_object_ids"]
+    meta = agent_frames.select_columns(["episode_id", "agent_index", "shared"]).with_format("numpy")[:]
+    wanted = np.isin(meta["episode_id"], list(geometry)) & ((meta["agent_index"] == 0) | meta["shared"])
+    table = agent_frames.select(np.flatnonzero(wanted)).select_columns(
+        ["episode_id", "frame_index", "agent_index", "vehicle_id", "lidar_object_ids"]
     ).with_format("numpy")  # fmt: skip
     for episode in geometry.values():
         episode.ego_hits = [{} for _ in range(len(episode.label_los))]
-    for row in ego:
-        episode = geometry[int(row["episode_id"])]
-        episode.ego_vehicle_id = int(row["vehicle_id"])
+        episode.shared_hits = [{} for _ in range(len(episode.label_los))]
+    for row in table:
+        episode, t = geometry[int(row["episode_id"])], int(row["frame_index"])
         object_ids, counts = np.unique(np.asarray(row["lidar_object_ids"]).reshape(-1), return_counts=True)
-        episode.ego_hits[int(row["frame_index"])] = {
-            int(i): int(c) for i, c in zip(object_ids, counts, strict=True) if i >= 0
-        }
+        hits = {int(i): int(c) for i, c in zip(object_ids, counts, strict=True) if i >= 0}
+        if int(row["agent_index"]) == 0:
+            episode.ego_vehicle_id = int(row["vehicle_id"])
+            episode.ego_hits[t] = hits
+        total = episode.shared_hits[t]
+        for object_id, count in hits.items():
+            total[object_id] = total.get(object_id, 0) + count
 
 
 def _geometry_for(
@@ -303,12 +314,17 @@ def segment_hits_boxes(start: np.ndarray, end: np.ndarray, boxes: np.ndarray) ->
     return segments_cross_boxes(np.asarray(start, np.float64), np.asarray(end, np.float64), boxes)
 
 
-def _visible(episode: EpisodeGeometry, t: int, num_frames: int, min_points: int) -> set[int]:
-    """Object ids the ego's LiDAR hit with >= `min_points` points over the causal window `t-T+1..t`."""
-    assert episode.ego_hits is not None
+VISIBLE_TO = ("ego", "shared")
+
+
+def _visible(episode: EpisodeGeometry, t: int, num_frames: int, min_points: int, visible_to: str = "ego") -> set[int]:
+    """Object ids hit with >= `min_points` LiDAR points over the causal window `t-T+1..t`, by the ego's LiDAR
+    (`visible_to="ego"`) or by the ego's and the shared helpers' (`"shared"`)."""
+    hits = episode.ego_hits if visible_to == "ego" else episode.shared_hits
+    assert hits is not None
     totals: dict[int, int] = {}
     for frame in range(max(0, t - num_frames + 1), t + 1):
-        for object_id, count in episode.ego_hits[frame].items():
+        for object_id, count in hits[frame].items():
             totals[object_id] = totals.get(object_id, 0) + count
     return {object_id for object_id, count in totals.items() if count >= min_points}
 
@@ -349,11 +365,14 @@ def oracle_records(
     num_frames: int = 3,
     min_points: int = 1,
     horizon: int | None = None,
+    visible_to: str = "ego",
 ) -> list[EvalRecord]:
     """The questions of `split` answered by the constant-velocity geometric oracle (module docstring).
 
     Args:
-        visible_only: know only the objects the ego's LiDAR hit in the window (the ego-perception limit).
+        visible_only: know only the objects seen in the window (see `visible_to`).
+        visible_to: with `visible_only`, whose LiDAR counts: `"ego"` (the ego-perception limit) or `"shared"`
+            (the ego's and the shared helpers': the limit of perfect collaborative perception).
         num_frames: the causal window `T` over which a sighting counts (the connectors' default, 3 frames).
         min_points: LiDAR points on an object, summed over the window, for it to count as seen.
         horizon: the blockage look-ahead in frames; `None` reads the dataset's (`simulation.json`), else 3.
@@ -362,6 +381,8 @@ def oracle_records(
         One record per question: LoS = not cut at t; availability = not cut at t and in free-space range
         (`free_space_range_m`); blockage = cut at some t+1..t+horizon.
     """
+    if visible_to not in VISIBLE_TO:
+        raise ValueError(f"visible_to must be one of {VISIBLE_TO}, got {visible_to!r}")
     rows = sample_rows(dataset_dir, split)
     geometry = _geometry_for(dataset_dir, rows, with_lidar=True)
     steps = _horizon(dataset_dir) if horizon is None else int(horizon)
@@ -370,7 +391,7 @@ def oracle_records(
     def predict(i: int) -> int:
         episode = geometry[int(rows["episode_id"][i])]
         t, task = int(rows["frame_index"][i]), rows["task"][i]
-        known = _visible(episode, t, num_frames, min_points) if visible_only else None
+        known = _visible(episode, t, num_frames, min_points, visible_to) if visible_only else None
         if task == "los":
             return int(not oracle_cut(episode, t, 0, known))
         if task == "availability":
@@ -400,6 +421,10 @@ REFERENCES: dict[str, tuple[str, Callable[..., list[EvalRecord]]]] = {
     "oracle_ego_visible": (
         "the same oracle knowing only the objects the ego's LiDAR hit in the causal window",
         lambda d, split="test": oracle_records(d, split, visible_only=True),
+    ),
+    "oracle_shared_visible": (
+        "the same oracle knowing the objects the ego's or a shared helper's LiDAR hit in the causal window",
+        lambda d, split="test": oracle_records(d, split, visible_only=True, visible_to="shared"),
     ),
 }
 

@@ -11,7 +11,7 @@ from ..redaction import command_line
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    from .plan import FIG3_MODES, PRESETS
+    from .plan import FEATURES, FIG3_MODES, PRESETS
 
     parser.add_argument("--preset", choices=sorted(PRESETS), default="small", help="scale of the experiments")
     parser.add_argument("--out", required=True, help="output folder; a rerun into the same folder resumes")
@@ -31,6 +31,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="seed of the frozen BEV encoders' pre-training (default 0); seed s > 0 writes its own feature "
         "caches, DATASET/bev_cache/<modality>-encoder-seed<s>",
+    )
+    parser.add_argument(
+        "--features",
+        choices=FEATURES,
+        default=None,
+        help="what the systems read: 'encoder' (default, the frozen encoders' features) or "
+        "'visible_ground_truth' (a perception oracle: each agent's true boxes of the objects its own LiDAR hit; "
+        "no encoder is trained, only the camera+lidar systems run); use a new --out",
     )
     parser.add_argument(
         "--helper-counts",
@@ -90,6 +98,10 @@ def preset_from_args(args: argparse.Namespace) -> Any:
         changes["seed"] = args.seed
     if args.encoder_seed is not None:
         changes["encoder_seed"] = args.encoder_seed
+    if args.features is not None:
+        changes["features"] = args.features
+        if args.features == "visible_ground_truth":
+            changes["modalities"] = ("camera+lidar",)
     if args.helper_counts is not None:
         changes["helper_counts"] = tuple(int(k) for k in args.helper_counts.split(","))
     if args.training:

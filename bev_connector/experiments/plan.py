@@ -31,6 +31,10 @@ MODALITY_OF_CACHE = {"camera+lidar": "camera+lidar", "camera": "camera", "lidar"
 HEAD_KINDS = ("lstm", "gru", "transformer", "collaborative_lstm")
 COLLABORATIVE_PREFIX = "collaborative_"
 FIG3_MODES = ("eval_mask", "train_per_count")
+# What the connectors and heads read: the frozen encoders' features, or the perception oracle of
+# `bev_connector.encoder.visible_ground_truth` (each agent's true class map of the objects its LiDAR hit), which
+# takes the encoder out of the comparison
+FEATURES = ("encoder", "visible_ground_truth")
 
 
 @dataclass(frozen=True)
@@ -94,6 +98,9 @@ class ExperimentPreset:
             spread (the features, the connector trained on them) are measured separately. The cache of
             encoder seed 0 is `DATASET/bev_cache/<modality>`, of seed `s > 0` `<modality>-encoder-seed<s>`.
         system_prompt: system message for chat templates (the same at training and evaluation).
+        features: `encoder` (each modality's frozen encoder) or `visible_ground_truth` (the perception oracle:
+            no encoder is trained, every system reads the cache `DATASET/bev_cache/visible-ground-truth`; only
+            the camera+lidar systems run, since the oracle has no per-sensor variants).
     """
 
     name: str
@@ -122,8 +129,16 @@ class ExperimentPreset:
     seed: int = 0
     encoder_seed: int = 0
     system_prompt: str | None = None
+    features: str = "encoder"
 
     def __post_init__(self) -> None:
+        if self.features not in FEATURES:
+            raise ValueError(f"features must be one of {FEATURES}, got {self.features!r}")
+        if self.features == "visible_ground_truth" and tuple(self.modalities) != ("camera+lidar",):
+            raise ValueError(
+                "features='visible_ground_truth' replaces the camera+lidar encoder only: set "
+                f"modalities=('camera+lidar',), got {self.modalities}"
+            )
         if self.fig3_mode not in FIG3_MODES:
             raise ValueError(f"fig3_mode must be one of {FIG3_MODES}, got {self.fig3_mode!r}")
         unknown = [m for m in self.modalities if m not in MODALITY_OF_CACHE]
@@ -141,7 +156,11 @@ class ExperimentPreset:
             check_per_task(self.test_questions, "test_questions")
 
     def cache_name(self, modality: str) -> str:
-        """The feature cache of `modality` under this preset's encoder seed (see `encoder_seed`)."""
+        """The feature cache of `modality` under this preset's features and encoder seed (see `encoder_seed`)."""
+        if self.features == "visible_ground_truth":
+            from ..encoder.visible_ground_truth import DEFAULT_NAME
+
+            return DEFAULT_NAME
         return modality if self.encoder_seed == 0 else f"{modality}-encoder-seed{self.encoder_seed}"
 
     def replace(self, **changes: Any) -> ExperimentPreset:

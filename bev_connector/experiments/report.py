@@ -42,6 +42,7 @@ REFERENCE_TITLES = {
     "shortcuts": "shortcut rules",
     "oracle": "oracle (true boxes, const. velocity)",
     "oracle_ego_visible": "oracle, ego-visible objects",
+    "oracle_shared_visible": "oracle, objects seen by ego or helpers",
 }
 # systems the paper has no column for, printed after its columns in Table I
 EXTRA_SYSTEM_TITLES = {
@@ -498,7 +499,8 @@ def format_report(results: Mapping[str, Any]) -> str:
             "stratum: `ego_visible` questions are decided by an object the ego's own LiDAR hit in its window, "
             "`helper_only` ones by an object only a shared helper's LiDAR hit (docs/simulator.md). A system that "
             "uses the helpers should gain in the helper-only columns; the ego-visible oracle bounds what perfect "
-            "ego-only perception can do there.",
+            "ego-only perception can do there, the oracle of objects seen by the ego or a helper what perfect "
+            "collaborative perception can.",
             "",
             headline,
             "",
@@ -519,7 +521,8 @@ def format_report(results: Mapping[str, Any]) -> str:
             "blockage = NLoS at t-1 or t-2); an oracle that moves every true box on at constant velocity and "
             "calls the link cut when the RSU-ego segment crosses a box (available: not cut and within the link "
             "budget's free-space range), and the same "
-            "oracle knowing only the objects the ego's LiDAR hit in its window.",
+            "oracle knowing only the objects the ego's LiDAR hit in its window, or the ego's or a shared "
+            "helper's.",
             "",
             format_accuracy_table(results, decoding),
             "",

@@ -185,6 +185,8 @@ class ExperimentRunner:
         self.commands.setdefault("pretrain_encoder", {})
         self.commands.setdefault("encode", {})
         self.commands.setdefault("caches", {})
+        if self.preset.features == "visible_ground_truth":
+            return self._prepare_visible_ground_truth()
         for modality in self.modalities:
             name = self.preset.cache_name(modality)
             folder = cache_dir(self.dataset_dir, name)
@@ -227,6 +229,27 @@ class ExperimentRunner:
                 self.commands["pretrain_encoder"][modality] = reused
                 self.commands["encode"][modality] = reused
         return caches
+
+    def _prepare_visible_ground_truth(self) -> dict[str, str]:
+        """The perception oracle's cache in place of the camera+lidar encoder's (`features`)."""
+        from ..encoder.cache import cache_dir
+        from ..encoder.visible_ground_truth import write_visible_ground_truth_cache
+        from .steps import check_cache_current, encoder_grid_config
+
+        name = self.preset.cache_name("camera+lidar")
+        folder = cache_dir(self.dataset_dir, name)
+        config = encoder_grid_config(self._repo_file(self.preset.encoder_config), self.preset.encoder)
+        self.log(f"encoders: none; the perception oracle's cache {folder}")
+        self._timed(
+            "encode/visible_ground_truth",
+            lambda: write_visible_ground_truth_cache(self.dataset_dir, config, name, progress=self.progress),
+        )
+        check_cache_current(self.dataset_dir, folder)
+        info = json.loads((folder / "cache.json").read_text())
+        self.commands["pretrain_encoder"]["camera+lidar"] = "(none: visible ground truth)"
+        self.commands["encode"]["camera+lidar"] = info.get("encoder")
+        self.commands["caches"]["camera+lidar"] = {k: info.get(k) for k in ("encoder", "modality", "rows", "shape")}
+        return {"camera+lidar": name}
 
     # ------------------------------------------------------------------------------------------ 3. runs
     def recipe_argv(self, run: RunSpec, cache_name: str) -> list[str]:
@@ -561,6 +584,9 @@ class ExperimentRunner:
         return {
             "backbone (frozen)": f"{args.backbone} ({resolve_dtype(args.backbone_dtype)}, "
             f"{args.attn_implementation or 'sdpa'} attention)",
+            "features": "frozen BEV encoders' features"
+            if preset.features == "encoder"
+            else "perception oracle: each agent's true boxes of the objects its own LiDAR hit (no encoder)",
             "test split": "held-out test episodes; model selection on the validation split only",
             "LLM decodings": "likelihood = best-scoring candidate verdict; generation = greedy text parsed by "
             "parse_answer (unparsed = wrong)",

@@ -160,6 +160,7 @@ REFERENCE_SYSTEMS = {
     "shortcuts": "shortcuts",
     "oracle": "oracle",
     "oracle_ego_visible": "oracle_ego_visible",
+    "oracle_shared_visible": "oracle_shared_visible",
 }
 
 
@@ -235,6 +236,19 @@ def check_cache_current(dataset_dir: str | Path, folder: str | Path) -> None:
             f"the feature cache {folder} was written for other agent frames (rows, fingerprint {cached}) than "
             f"the dataset now holds {current}: delete it (or re-encode with `bev-connector encode --overwrite`)"
         )
+
+
+def encoder_grid_config(encoder_config: str | None, overrides: Mapping[str, Any]) -> Any:
+    """The `BevEncoderConfig` of an encoder recipe's grid, range and classes (its YAML under the preset's
+    overrides), without training one: the grid of the perception oracle's cache."""
+    import yaml
+
+    from ..encoder.configuration_bev_encoder import BevEncoderConfig
+
+    values = yaml.safe_load(Path(encoder_config).read_text()) if encoder_config else {}
+    values = {**(values or {}), **overrides}
+    fields = ("bev_range_m", "bev_height", "bev_width", "semantic_classes", "class_mapping")
+    return BevEncoderConfig(**{key: values[key] for key in fields if key in values})
 
 
 def dataset_fingerprint(dataset_dir: str | Path) -> str | None:
