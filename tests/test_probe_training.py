@@ -22,7 +22,7 @@ from bev_connector.data.collator import METADATA_KEYS, BevDataCollator
 from bev_connector.data.dataset import open_feature_cache
 from bev_connector.tasks import TASKS
 from bev_connector.training.arguments import ConnectorTrainingArguments, parse_recipe_args
-from bev_connector.training.probe_training import LabelProbe, align_connector
+from bev_connector.training.probe_training import LabelProbe, align_connector, probe_scores
 from bev_connector.training.recipe import build_datasets, build_model, prepare_run, run_training
 from bev_connector.training.trainer import PROBE_STATE_FILE, ConnectorTrainer
 
@@ -79,6 +79,70 @@ def test_alignment_fits_the_training_labels_and_moves_only_the_connector(smoke, 
         assert torch.equal(value, backbone_before[name]), name
     assert any(not torch.equal(v, connector_before[k]) for k, v in model.connector.state_dict().items())
     assert not any("probe" in name for name in model.state_dict())  # the probe is not kept
+
+
+class _Flipped(Dataset):
+    """A dataset's items with every label flipped: the better the probe fits the base, the worse it scores here."""
+
+    def __init__(self, base: Dataset) -> None:
+        self.base = base
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+    def __getitem__(self, index: int) -> dict:
+        item = self.base[index]
+        return {**item, "class_label": 1 - item["class_label"]}
+
+
+def test_alignment_scored_on_validation_keeps_the_best_connector_not_the_last(smoke, tmp_path):
+    model_args, data_args, connector_args, training_args = _args(smoke, tmp_path)
+    cache = open_feature_cache(data_args.dataset_dir, data_args.cache_name)
+    torch.manual_seed(0)
+    model, tokenizer = build_model(model_args, connector_args.overrides(), cache)
+    datasets = build_datasets(data_args, tokenizer, model.connector.config, cache, seed=0)
+    collator = BevDataCollator(pad_token_id=int(tokenizer.pad_token_id), keep_metadata=True)
+    train = _Relabelled(datasets["train"])
+    probe = LabelProbe(model.connector.config, len(TASKS))
+    # scored on the flipped labels, the connector gets worse as it learns the training labels: the first
+    # scoring is the best one, and the connector that comes back must be that one
+    result = align_connector(model, train, collator, steps=120, tasks=TASKS, batch_size=8, seed=0,
+                             eval_dataset=_Flipped(train), eval_every=40, probe=probe)  # fmt: skip
+    steps = [step for step, _ in result.validation_history]
+    means = [sum(scores.values()) / len(scores) for _, scores in result.validation_history]
+    assert steps == [40, 80, 120] and means[-1] < means[0]
+    assert result.best_step == steps[means.index(max(means))] == 40
+    restored = probe_scores(model, probe, _Flipped(train), collator, 16, TASKS)
+    assert {task: f["balanced_accuracy"] for task, f in restored.items()} == result.validation_history[0][1]
+    assert {task: f["accuracy"] for task, f in restored.items()} == result.validation_accuracy
+    assert result.summary()["best_step"] == 40
+    with pytest.raises(ValueError, match="eval_every"):
+        align_connector(model, train, collator, steps=2, tasks=TASKS, eval_every=1)
+
+
+def test_probe_scores_give_accuracy_and_the_mean_recall_of_the_classes(smoke, tmp_path):
+    model_args, data_args, connector_args, training_args = _args(smoke, tmp_path)
+    cache = open_feature_cache(data_args.dataset_dir, data_args.cache_name)
+    torch.manual_seed(0)
+    model, tokenizer = build_model(model_args, connector_args.overrides(), cache)
+    datasets = build_datasets(data_args, tokenizer, model.connector.config, cache, seed=0)
+    collator = BevDataCollator(pad_token_id=int(tokenizer.pad_token_id), keep_metadata=True)
+    train = _Relabelled(datasets["train"])
+    probe = LabelProbe(model.connector.config, len(TASKS))
+    scores = probe_scores(model, probe, train, collator, 8, TASKS)
+    # recomputed here from the probe's verdicts, one item at a time
+    verdicts: dict[str, list[tuple[int, int]]] = {task: [] for task in TASKS}
+    with torch.no_grad():
+        for i in range(len(train)):
+            batch = collator([train[i]])
+            logit = probe(model.build_inputs(**{k: v for k, v in batch.items() if k not in METADATA_KEYS})[1],
+                          batch["task_index"])  # fmt: skip
+            verdicts[TASKS[int(batch["task_index"])]].append((int(logit.item() > 0), int(batch["class_label"])))
+    for task, pairs in verdicts.items():
+        accuracy = sum(p == y for p, y in pairs) / len(pairs)
+        recalls = [sum(p == y for p, y in pairs if y == c) / sum(y == c for _, y in pairs) for c in (0, 1)]
+        assert scores[task]["accuracy"] == pytest.approx(accuracy, abs=1e-4)
+        assert scores[task]["balanced_accuracy"] == pytest.approx(sum(recalls) / 2, abs=1e-4)
 
 
 class _LosOnly(Dataset):
@@ -139,14 +203,18 @@ def test_the_probe_head_is_checked():
 
 def test_the_recipe_aligns_first_records_it_and_skips_it_on_resume(smoke, tmp_path, capsys):
     out = tmp_path / "aligned"
-    result = run_training(*_args(smoke, out, "--alignment_steps", "4", "--max_steps", "3"))
+    result = run_training(
+        *_args(smoke, out, "--alignment_steps", "4", "--max_steps", "3", "--alignment_eval_steps", "2")
+    )
     assert result.alignment is not None and result.alignment.steps == 4
     summary = json.loads((out / "all_results.json").read_text())["alignment"]
     assert summary["steps"] == 4 and set(summary["validation_probe_accuracy"]) <= set(TASKS)
+    assert summary["best_step"] in (2, 4) and list(summary["validation_balanced_accuracy"]) == ["2", "4"]
     # printed when the stage ends, before the LM stage's logs
     printed = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith('{"alignment"')]
     assert printed == [{"alignment": summary}]
     assert "First 4 steps of label-probe alignment without the LLM" in ModelCard.load(out / "README.md").text
+    assert f"the connector of step {summary['best_step']} kept" in ModelCard.load(out / "README.md").text
     assert "per-task probe head" in ModelCard.load(out / "README.md").text
     assert set(load_file(out / "model.safetensors")) == set(result.model.connector.state_dict())
 
@@ -170,6 +238,8 @@ def test_the_recipe_aligns_first_records_it_and_skips_it_on_resume(smoke, tmp_pa
 
     with pytest.raises(ValueError, match="alignment_steps must be >= 0, got -1"):
         run_training(*_args(smoke, tmp_path / "bad", "--alignment_steps", "-1"))
+    with pytest.raises(ValueError, match="alignment_eval_steps must be >= 0, got -2"):
+        run_training(*_args(smoke, tmp_path / "bad", "--alignment_eval_steps", "-2"))
 
 
 def test_joint_loss_is_the_lm_loss_plus_the_weighted_probe_loss(smoke, tmp_path):

@@ -178,7 +178,16 @@ class ConnectorTrainingArguments(TrainingArguments):
         },
     )
     alignment_learning_rate: float = field(
-        default=1e-3, metadata={"help": "Constant AdamW learning rate of stage 1 (alignment_steps)."}
+        default=1e-3,
+        metadata={"help": "Peak AdamW learning rate of stage 1 (alignment_steps; 5 % warm-up, cosine decay)."},
+    )
+    alignment_eval_steps: int = field(
+        default=0,
+        metadata={
+            "help": "Every this many stage-1 steps (and at the last), score the label probe on the evaluation "
+            "split (max_eval_samples questions) and keep the connector of the best mean balanced accuracy over "
+            "the tasks; 0 keeps the last step's."
+        },
     )
     probe_head: str = field(
         default="per_task",
@@ -214,6 +223,8 @@ class ConnectorTrainingArguments(TrainingArguments):
         super().__post_init__()
         if self.alignment_steps < 0:
             raise ValueError(f"alignment_steps must be >= 0, got {self.alignment_steps}")
+        if self.alignment_eval_steps < 0:
+            raise ValueError(f"alignment_eval_steps must be >= 0, got {self.alignment_eval_steps}")
         if self.probe_head not in PROBE_HEADS:
             raise ValueError(f"probe_head must be one of {PROBE_HEADS}, got {self.probe_head!r}")
         if self.lm_stage_trainable not in LM_STAGE_TRAINABLE:

@@ -96,13 +96,18 @@ class AlignmentResult:
         steps: optimizer steps taken.
         seconds: wall time.
         loss_history: `(step, mean training loss over the steps since the previous entry)`.
-        validation_accuracy: the probe's accuracy per task name on the evaluation dataset (empty without one).
+        validation_accuracy: the probe's accuracy per task name on the evaluation dataset (empty without one),
+            of the connector kept (the best one with `eval_every`).
+        validation_history: with `eval_every`, `(step, {task: balanced accuracy})` of each scoring.
+        best_step: with `eval_every`, the step whose connector was kept.
     """
 
     steps: int
     seconds: float
     loss_history: list[tuple[int, float]] = field(default_factory=list)
     validation_accuracy: dict[str, float] = field(default_factory=dict)
+    validation_history: list[tuple[int, dict[str, float]]] = field(default_factory=list)
+    best_step: int | None = None
 
     def summary(self) -> dict[str, Any]:
         """A JSON-ready summary (final training loss, validation accuracy per task, time)."""
@@ -111,6 +116,11 @@ class AlignmentResult:
             "seconds": round(self.seconds, 1),
             "final_train_loss": self.loss_history[-1][1] if self.loss_history else None,
             "validation_probe_accuracy": self.validation_accuracy,
+            **(
+                {"best_step": self.best_step, "validation_balanced_accuracy": dict(self.validation_history)}
+                if self.validation_history
+                else {}
+            ),
         }
 
 
@@ -130,6 +140,37 @@ def _probe_logits(
     return probe(output, batch["task_index"]), output
 
 
+def probe_scores(
+    model: nn.Module,
+    probe: LabelProbe,
+    dataset: Dataset,
+    collator: Any,
+    batch_size: int,
+    tasks: Sequence[str],
+) -> dict[str, dict[str, float]]:
+    """The probe's `accuracy` and `balanced_accuracy` (mean recall of the classes present) per task name on
+    `dataset` (tasks without samples are left out)."""
+    hits = torch.zeros(len(tasks), 2)  # [task, label]: correct verdicts
+    total = torch.zeros(len(tasks), 2)
+    with torch.no_grad():
+        for batch in DataLoader(dataset, batch_size=batch_size, collate_fn=collator):
+            predicted = (_probe_logits(model, probe, batch)[0] > 0).long().cpu()
+            task_index, label = batch["task_index"].cpu(), batch["class_label"].cpu().long()
+            cell = task_index * 2 + label
+            hits.view(-1).index_add_(0, cell, (predicted == label).float())
+            total.view(-1).index_add_(0, cell, torch.ones_like(cell, dtype=torch.float))
+    scores = {}
+    for i, task in enumerate(tasks):
+        if total[i].sum() == 0:
+            continue
+        present = total[i] > 0
+        scores[task] = {
+            "accuracy": round(float(hits[i].sum() / total[i].sum()), 4),
+            "balanced_accuracy": round(float((hits[i][present] / total[i][present]).mean()), 4),
+        }
+    return scores
+
+
 def probe_accuracy(
     model: nn.Module,
     probe: LabelProbe,
@@ -139,16 +180,8 @@ def probe_accuracy(
     tasks: Sequence[str],
 ) -> dict[str, float]:
     """The probe's accuracy per task name on `dataset` (tasks without samples are left out)."""
-    correct = torch.zeros(len(tasks))
-    total = torch.zeros(len(tasks))
-    with torch.no_grad():
-        for batch in DataLoader(dataset, batch_size=batch_size, collate_fn=collator):
-            predicted = (_probe_logits(model, probe, batch)[0] > 0).long().cpu()
-            task_index = batch["task_index"].cpu()
-            hits = (predicted == batch["class_label"].cpu()).float()
-            correct.index_add_(0, task_index, hits)
-            total.index_add_(0, task_index, torch.ones_like(hits))
-    return {task: round(float(correct[i] / total[i]), 4) for i, task in enumerate(tasks) if total[i] > 0}
+    scores = probe_scores(model, probe, dataset, collator, batch_size, tasks)
+    return {task: figures["accuracy"] for task, figures in scores.items()}
 
 
 def align_connector(
@@ -168,6 +201,7 @@ def align_connector(
     schedule: str = "cosine",
     probe_head: str = "per_task",
     progress: bool = True,
+    eval_every: int = 0,
 ) -> AlignmentResult:
     """Train `model.connector` with a `LabelProbe` for `steps` AdamW steps; the LLM is not run.
 
@@ -179,6 +213,9 @@ def align_connector(
         tasks: the task names, indexed by `task_index`.
         learning_rate, weight_decay, batch_size, seed: AdamW and data-order settings.
         eval_dataset: where to report the probe's accuracy at the end, if given.
+        eval_every: every this many steps (and at the last), score the probe on `eval_dataset` and keep the
+            connector (and probe) of the best mean balanced accuracy over the tasks, restored at the end: the
+            stage's length is then chosen on validation, not fixed in advance. 0 keeps the last step's.
         log_every: steps per entry of `loss_history`.
         probe: the `LabelProbe` to train; a new one (seeded) when None. Pass one to keep it afterwards, e.g. for
             joint training (`ConnectorTrainer(label_probe=...)`).
@@ -193,6 +230,8 @@ def align_connector(
         raise ValueError(f"alignment steps must be > 0, got {steps}")
     if len(train_dataset) == 0:
         raise ValueError("alignment needs a non-empty training dataset")
+    if eval_every < 0 or (eval_every and (eval_dataset is None or len(eval_dataset) == 0)):
+        raise ValueError(f"eval_every must be >= 0 and needs a non-empty eval_dataset, got {eval_every}")
     connector = model.connector
     config = connector.config
     torch.manual_seed(seed)
@@ -212,6 +251,20 @@ def align_connector(
     result = AlignmentResult(steps=0, seconds=0.0)
     start = time.perf_counter()
     running, count = 0.0, 0
+    best: tuple[float, dict[str, torch.Tensor], dict[str, torch.Tensor], dict[str, float]] | None = None
+
+    def score(step: int) -> None:
+        nonlocal best
+        connector.eval()
+        scores = probe_scores(model, probe, eval_dataset, collator, 2 * batch_size, tasks)
+        connector.train()
+        result.validation_history.append((step, {task: f["balanced_accuracy"] for task, f in scores.items()}))
+        mean = sum(f["balanced_accuracy"] for f in scores.values()) / len(scores)
+        if best is None or mean > best[0]:
+            snapshot = [{k: v.detach().clone() for k, v in m.state_dict().items()} for m in (connector, probe)]
+            best = (mean, *snapshot, {task: f["accuracy"] for task, f in scores.items()})
+            result.best_step = step
+
     progress = tqdm(total=steps, desc="align connector (no LLM)", disable=not progress)
     while result.steps < steps:
         for batch in loader:
@@ -235,11 +288,18 @@ def align_connector(
                 result.loss_history.append((result.steps, round(running / count, 4)))
                 progress.set_postfix(loss=f"{running / count:.3f}")
                 running, count = 0.0, 0
+            if eval_every and (result.steps % eval_every == 0 or result.steps == steps):
+                score(result.steps)
+                progress.set_postfix(loss=f"{running / max(count, 1):.3f}", best_step=result.best_step)
             if result.steps >= steps:
                 break
     progress.close()
     connector.eval()
-    if eval_dataset is not None and len(eval_dataset) > 0:
+    if best is not None:
+        connector.load_state_dict(best[1])
+        probe.load_state_dict(best[2])
+        result.validation_accuracy = best[3]
+    elif eval_dataset is not None and len(eval_dataset) > 0:
         result.validation_accuracy = probe_accuracy(
             model, probe, eval_dataset, collator, 2 * batch_size, tasks
         )

@@ -181,8 +181,14 @@ def _training_summary(
         ""
         if alignment is None
         else f"First {alignment.steps} steps of label-probe alignment without the LLM (peak learning rate "
-        f"{training_args.alignment_learning_rate:g}, {probe_head} probe head), "
-        "then the language-model loss. "
+        f"{training_args.alignment_learning_rate:g}, {probe_head} probe head"
+        + (
+            f"; the connector of step {alignment.best_step} kept, the best of every "
+            f"{training_args.alignment_eval_steps} on the evaluation split's mean balanced accuracy"
+            if alignment.best_step is not None
+            else ""
+        )
+        + "), then the language-model loss. "
     )
     lm_stage_trainable = getattr(training_args, "lm_stage_trainable", "connector")
     if lm_stage_trainable != "connector":
@@ -295,6 +301,7 @@ def run_training(
             batch_size=training_args.per_device_train_batch_size, seed=training_args.seed,
             eval_dataset=datasets["eval"], probe=probe, probe_head=probe_head,
             progress=not training_args.disable_tqdm,
+            eval_every=int(getattr(training_args, "alignment_eval_steps", 0)),
         )  # fmt: skip
         if int(os.environ.get("RANK", "0")) == 0:
             # the stage's probe accuracy now, not only in all_results.json when the LM stage ends
