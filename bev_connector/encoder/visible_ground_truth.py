@@ -34,9 +34,9 @@ from .rasterize import semantic_map
 from .window import FramesMeta
 
 DEFAULT_NAME = "visible-ground-truth"
-# Points on an object in one sweep for it to count as seen. The evidence strata count 10 points summed over the
-# 3-frame window (docs/simulator.md); about a third of that per sweep keeps an object the strata call seen.
-DEFAULT_MIN_POINTS = 4
+# Points on an object in one sweep for it to count as seen: the evidence strata's threshold (docs/simulator.md),
+# so the deciding object of a helper-only question is in no map of the ego's
+DEFAULT_MIN_POINTS = 10
 
 
 def _seen_ids(object_ids: np.ndarray, min_points: int) -> np.ndarray:
