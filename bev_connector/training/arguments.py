@@ -179,7 +179,7 @@ class ConnectorTrainingArguments(TrainingArguments):
     )
     alignment_learning_rate: float = field(
         default=1e-3,
-        metadata={"help": "Peak AdamW learning rate of stage 1 (alignment_steps; 5 % warm-up, cosine decay)."},
+        metadata={"help": "Peak AdamW learning rate of stage 1 (alignment_steps; warm-up over its first twentieth, then cosine decay)."},
     )
     alignment_eval_steps: int = field(
         default=0,
