@@ -143,11 +143,10 @@ def test_shared_hits_hold_the_egos_and_each_shared_helpers_points(dataset):
     from bev_connector.encoder.inputs import load_split_table
 
     (geometry,) = load_geometry(dataset, [0], with_lidar=True).values()
-    rows = load_split_table(dataset, "agent_frames").select_columns(
-        ["episode_id", "frame_index", "agent_index", "shared", "lidar_object_ids"]
-    )[:]  # fmt: skip
+    columns = ("episode_id", "frame_index", "agent_index", "shared", "lidar_object_ids")
+    rows = load_split_table(dataset, "agent_frames").select_columns(list(columns))[:]
     expected = [dict() for _ in range(len(geometry.label_los))]
-    for e, t, a, shared, ids in zip(*rows.values(), strict=True):
+    for e, t, a, shared, ids in zip(*(rows[name] for name in columns), strict=True):
         if e != 0 or not (a == 0 or shared):
             continue
         for object_id in ids:

@@ -120,19 +120,17 @@ def write_visible_ground_truth_cache(
             f"{out_dir} holds a feature cache of fingerprint {existing}, and this one has {fingerprint}: delete "
             "it or choose another name"
         )
-    frames = load_split_table(dataset_dir, "frames").select_columns(
-        ["episode_id", "frame_index", "vehicle_boxes", "vehicle_ids", "vehicle_classes"]
-    )[:]  # fmt: skip
+    columns = ("episode_id", "frame_index", "vehicle_boxes", "vehicle_ids", "vehicle_classes")
+    frames = load_split_table(dataset_dir, "frames").select_columns(list(columns))[:]
     vehicles = {
         (int(e), int(t)): (np.asarray(b, np.float64).reshape(-1, 7), np.asarray(i, np.int64), list(c))
-        for e, t, b, i, c in zip(*frames.values(), strict=True)
+        for e, t, b, i, c in zip(*(frames[name] for name in columns), strict=True)
     }
-    episodes = load_split_table(dataset_dir, "episodes").select_columns(
-        ["episode_id", "static_boxes", "static_ids", "static_classes"]
-    )[:]  # fmt: skip
+    columns = ("episode_id", "static_boxes", "static_ids", "static_classes")
+    episodes = load_split_table(dataset_dir, "episodes").select_columns(list(columns))[:]
     statics = {
         int(e): (np.asarray(b, np.float64).reshape(-1, 7), np.asarray(i, np.int64), list(c))
-        for e, b, i, c in zip(*episodes.values(), strict=True)
+        for e, b, i, c in zip(*(episodes[name] for name in columns), strict=True)
     }
     partial = out_dir.with_name(out_dir.name + ".partial")
     shutil.rmtree(partial, ignore_errors=True)
