@@ -127,6 +127,18 @@ def test_oracle_extrapolates_at_constant_velocity_and_the_visible_oracle_knows_o
     assert oracle_cut(scene, 2, 2, known={7})
 
 
+def test_an_oracle_on_cells_knows_positions_and_velocities_only_to_the_cell():
+    scene = _crossing_scene()
+    # exact: at t = 2 the truck (y = -7.5, 2 m per frame) first cuts the link at t+2
+    assert [oracle_cut(scene, 2, k) for k in (1, 2)] == [False, True]
+    # on 4 m cells it sits at y = -6 (t = 2) after y = -10 (t = 1): 4 m per frame, so it cuts at t+1 already
+    assert [oracle_cut(scene, 2, k, cell_m=4.0) for k in (1, 2)] == [True, True]
+    snapped = references.snap_to_cells(scene.vehicle_boxes[2], 4.0)
+    np.testing.assert_allclose(snapped[1, :3], [10.0, -6.0, 2.0])  # x = 10 already a cell centre; z kept
+    np.testing.assert_array_equal(snapped[:, 3:], scene.vehicle_boxes[2][:, 3:])  # sizes and headings kept
+    assert references.snap_to_cells(scene.vehicle_boxes[2], None) is scene.vehicle_boxes[2]
+
+
 def test_the_shared_visible_oracle_knows_what_a_helper_saw_and_the_ego_did_not():
     scene = dataclasses.replace(_crossing_scene(), shared_hits=[{} for _ in range(8)])
     scene.shared_hits[1] = {7: 12}  # a shared helper's sweep hit the truck at frame 1; the ego's never did
@@ -226,3 +238,16 @@ def test_the_command_prints_a_table_per_stratum_and_writes_every_report(dataset,
     for stratum in strata:
         assert f"train questions of evidence stratum `{stratum}`" in printed
     assert saved["references"]["shortcuts"]["num_samples"] == len(references.sample_rows(dataset, "train")["label"])
+
+
+def test_the_command_adds_the_oracles_on_cells_when_asked(dataset, tmp_path, capsys):
+    out = tmp_path / "cells.json"
+    assert references.main([str(dataset), "--split", "train", "--json", str(out), "--cell-m", "4"]) == 0
+    added = {f"{name}_cells_4m" for name in ("oracle", "oracle_ego_visible", "oracle_shared_visible")}
+    printed = capsys.readouterr().out
+    saved = json.loads(out.read_text())["references"]
+    assert set(saved) == set(REFERENCES) | added
+    assert saved["oracle_cells_4m"]["description"] == REFERENCES["oracle"][0]
+    assert all(f"| {name} |" in printed for name in added)
+    with pytest.raises(SystemExit):
+        references.main([str(dataset), "--cell-m", "0"])

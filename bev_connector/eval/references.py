@@ -329,17 +329,32 @@ def _visible(episode: EpisodeGeometry, t: int, num_frames: int, min_points: int,
     return {object_id for object_id, count in totals.items() if count >= min_points}
 
 
-def oracle_cut(episode: EpisodeGeometry, t: int, steps: int, known: set[int] | None = None) -> bool:
+def snap_to_cells(boxes: np.ndarray, cell_m: float | None) -> np.ndarray:
+    """Boxes `[M, 7]` with their centres' x, y moved to the centre of their cell on a world-aligned grid of
+    `cell_m` metres (the position a BEV map of that resolution holds); unchanged for `None`."""
+    if cell_m is None:
+        return boxes
+    snapped = np.array(boxes, np.float64, copy=True)
+    snapped[:, :2] = (np.floor(snapped[:, :2] / cell_m) + 0.5) * cell_m
+    return snapped
+
+
+def oracle_cut(
+    episode: EpisodeGeometry, t: int, steps: int, known: set[int] | None = None, cell_m: float | None = None
+) -> bool:
     """Whether the RSU -> ego segment is cut `steps` frames after t under a constant-velocity forecast.
 
     Every vehicle's box at t moves on by `steps` times its displacement t-1 -> t (none for a vehicle absent at
     t-1, or at t = 0), and so does the ego's antenna; static boxes stay. With `known`, only the objects whose
-    ids are in it count. The ego's own box never cuts its link.
+    ids are in it count. With `cell_m`, the vehicles' positions at t-1 and t, so their velocities too, are only
+    known to the cell (`snap_to_cells`): what a perfect map of that resolution tells. The ego's own box never
+    cuts its link.
     """
-    boxes, ids = episode.vehicle_boxes[t], episode.vehicle_ids[t]
+    boxes, ids = snap_to_cells(episode.vehicle_boxes[t], cell_m), episode.vehicle_ids[t]
     antenna = episode.ego_antenna[t]
     if steps and t >= 1:
-        previous = dict(zip(episode.vehicle_ids[t - 1].tolist(), episode.vehicle_boxes[t - 1], strict=True))
+        previous_boxes = snap_to_cells(episode.vehicle_boxes[t - 1], cell_m)
+        previous = dict(zip(episode.vehicle_ids[t - 1].tolist(), previous_boxes, strict=True))
         velocity = np.zeros((len(ids), 3))
         for row, vehicle in enumerate(ids.tolist()):
             if vehicle in previous:  # a vehicle absent at t-1 gets no velocity
@@ -366,6 +381,7 @@ def oracle_records(
     min_points: int = 1,
     horizon: int | None = None,
     visible_to: str = "ego",
+    cell_m: float | None = None,
 ) -> list[EvalRecord]:
     """The questions of `split` answered by the constant-velocity geometric oracle (module docstring).
 
@@ -373,6 +389,7 @@ def oracle_records(
         visible_only: know only the objects seen in the window (see `visible_to`).
         visible_to: with `visible_only`, whose LiDAR counts: `"ego"` (the ego-perception limit) or `"shared"`
             (the ego's and the shared helpers': the limit of perfect collaborative perception).
+        cell_m: know the vehicles' positions only to a cell of this many metres (`oracle_cut`); `None`: exactly.
         num_frames: the causal window `T` over which a sighting counts (the connectors' default, 3 frames).
         min_points: LiDAR points on an object, summed over the window, for it to count as seen.
         horizon: the blockage look-ahead in frames; `None` reads the dataset's (`simulation.json`), else 3.
@@ -393,11 +410,11 @@ def oracle_records(
         t, task = int(rows["frame_index"][i]), rows["task"][i]
         known = _visible(episode, t, num_frames, min_points, visible_to) if visible_only else None
         if task == "los":
-            return int(not oracle_cut(episode, t, 0, known))
+            return int(not oracle_cut(episode, t, 0, known, cell_m))
         if task == "availability":
             distance = float(np.linalg.norm(episode.ego_antenna[t] - episode.rsu[t]))
-            return int(distance <= reach_m and not oracle_cut(episode, t, 0, known))
-        return int(any(oracle_cut(episode, t, k, known) for k in range(1, steps + 1)))
+            return int(distance <= reach_m and not oracle_cut(episode, t, 0, known, cell_m))
+        return int(any(oracle_cut(episode, t, k, known, cell_m) for k in range(1, steps + 1)))
 
     return _records(rows, predict)
 
@@ -429,9 +446,17 @@ REFERENCES: dict[str, tuple[str, Callable[..., list[EvalRecord]]]] = {
 }
 
 
-def reference_records(dataset_dir: str | Path, split: str = "test") -> dict[str, list[EvalRecord]]:
-    """`{reference name: records}` of every reference in `REFERENCES` on `split`."""
-    return {name: function(dataset_dir, split) for name, (_, function) in REFERENCES.items()}
+def reference_records(
+    dataset_dir: str | Path, split: str = "test", cell_m: float | None = None
+) -> dict[str, list[EvalRecord]]:
+    """`{reference name: records}` of every reference in `REFERENCES` on `split`; with `cell_m`, also the three
+    oracles with the vehicles' positions known only to cells of that size (`<name>_cells_<cell_m>m`)."""
+    records = {name: function(dataset_dir, split) for name, (_, function) in REFERENCES.items()}
+    if cell_m is not None:
+        for name, visible in (("oracle", {}), ("oracle_ego_visible", {"visible_only": True}),
+                              ("oracle_shared_visible", {"visible_only": True, "visible_to": "shared"})):  # fmt: skip
+            records[f"{name}_cells_{cell_m:g}m"] = oracle_records(dataset_dir, split, cell_m=cell_m, **visible)
+    return records
 
 
 def _cell(figures: Mapping[str, Any], task: str) -> str:
@@ -467,7 +492,7 @@ def format_reference_table(
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """`python -m bev_connector.eval.references DATASET [--split test] [--json OUT]`: print the references'
+    """`python -m bev_connector.eval.references DATASET [--split test] [--json OUT] [--cell-m M]`: print the references'
     tables (all questions, per stratum, per weather); with `--json`, also write each reference's
     `evaluate_records` report (episode-bootstrap intervals, breakdowns) to OUT."""
     import argparse
@@ -479,12 +504,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("dataset", help="a `bev-connector simulate` folder")
     parser.add_argument("--split", default="test", choices=SPLITS)
     parser.add_argument("--json", metavar="OUT", help="also write every reference's full report to this file")
+    parser.add_argument(
+        "--cell-m",
+        type=float,
+        default=None,
+        help="also run the oracles knowing the vehicles' positions only to cells of this many metres (e.g. 4, "
+        "the benchmark grid's): how much a BEV map of that resolution can tell",
+    )
     args = parser.parse_args(argv)
-    records = reference_records(args.dataset, args.split)
+    if args.cell_m is not None and not args.cell_m > 0:
+        parser.error(f"--cell-m must be > 0 metres, got {args.cell_m}")
+    records = reference_records(args.dataset, args.split, args.cell_m)
     print(format_reference_table(args.dataset, args.split, records))
     if args.json:
         reports = {
-            name: {"description": REFERENCES[name][0], **evaluate_records(answered)}
+            name: {"description": REFERENCES[name.split("_cells_")[0]][0], **evaluate_records(answered)}
             for name, answered in records.items()
         }
         atomic_write_json(args.json, {"dataset": str(args.dataset), "split": args.split, "references": reports}, indent=1)
