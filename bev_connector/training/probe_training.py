@@ -290,7 +290,8 @@ def align_connector(
                 running, count = 0.0, 0
             if eval_every and (result.steps % eval_every == 0 or result.steps == steps):
                 score(result.steps)
-                progress.set_postfix(loss=f"{running / max(count, 1):.3f}", best_step=result.best_step)
+                last_loss = result.loss_history[-1][1] if result.loss_history else float("nan")
+                progress.set_postfix(loss=f"{last_loss:.3f}", best_step=result.best_step)
             if result.steps >= steps:
                 break
     progress.close()
