@@ -251,3 +251,21 @@ def test_the_command_adds_the_oracles_on_cells_when_asked(dataset, tmp_path, cap
     assert all(f"| {name} |" in printed for name in added)
     with pytest.raises(SystemExit):
         references.main([str(dataset), "--cell-m", "0"])
+
+
+def test_the_blocker_travel_example_measures_each_positives_blocker(dataset):
+    import importlib.util
+
+    from bev_connector.encoder.inputs import load_split_table
+
+    path = references.Path(__file__).resolve().parents[1] / "examples" / "analysis" / "blocker_travel.py"
+    spec = importlib.util.spec_from_file_location("blocker_travel", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    speed, travel = module.blocker_motion(str(dataset), "train")
+    frames = load_split_table(dataset, "frames").select_columns(["label_blockage", "steps_to_blockage"])[:]
+    positives = [s for label, s in zip(frames["label_blockage"], frames["steps_to_blockage"], strict=True) if label]
+    assert 0 < len(speed) <= len(positives)
+    assert np.all(speed > 0) and np.all(speed < 3.0)  # m per frame at 10 Hz: below 30 m/s
+    np.testing.assert_allclose(travel / speed, np.round(travel / speed))  # whole frames to the cut
+    assert set(np.round(travel / speed).astype(int)) <= set(positives)
