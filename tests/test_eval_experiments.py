@@ -157,6 +157,19 @@ def test_the_connector_with_its_helpers_dropped_is_a_system_paired_with_itself(e
     assert "BEV injection, helpers dropped" in (out / "report.md").read_text()
 
 
+def test_the_two_connectors_readout_verdicts_are_paired_without_their_llms(experiment):
+    out, results = experiment
+    pair = results["paired"]["bev_injection_readout - ego_llm_img_lidar_readout"]
+    assert pair["decoding"] == "readout"
+    evaluations = [json.loads((out / "runs" / name / "evaluation.json").read_text())
+                   for name in ("bev_injection", "ego_llm_img_lidar")]  # fmt: skip
+    verdicts = [{r["sample_id"]: r["prediction"] for r in e["readout"]["records"]} for e in evaluations]
+    assert set(verdicts[0]) == set(verdicts[1])
+    assert pair["overall"]["questions"] == len(verdicts[0])
+    assert pair["overall"]["disagreements"] == sum(verdicts[0][k] != verdicts[1][k] for k in verdicts[0])
+    assert "BEV injection's readout verdict (no LLM) - ego LLM Img+LiDAR's readout verdict" in (out / "report.md").read_text()
+
+
 def test_a_rerun_resumes_without_recomputing(experiment):
     out, results = experiment
     weights = out / "runs" / "bev_injection" / "connector" / "model.safetensors"

@@ -49,6 +49,8 @@ EXTRA_SYSTEM_TITLES = {
     "collaborative_lstm": "collaborative LSTM (fused helpers)",
     "lm_loss_only": "BEV injection, LM loss only (paper recipe)",
     "bev_injection_helpers_dropped": "BEV injection, helpers dropped",
+    "bev_injection_readout": "BEV injection's readout verdict (no LLM)",
+    "ego_llm_img_lidar_readout": "ego LLM Img+LiDAR's readout verdict (no LLM)",
 }
 SYSTEM_TITLES = {**PAPER_SYSTEM_TITLES, **EXTRA_SYSTEM_TITLES, **REFERENCE_TITLES}
 STRATUM_ORDER = STRATA
@@ -561,7 +563,7 @@ def format_report(results: Mapping[str, Any]) -> str:
     paired = format_paired(results)
     if paired is not None:
         lines += [
-            "## Paired differences (likelihood decoding)",
+            "## Paired differences (likelihood decoding; readout for the readout verdicts)",
             "",
             "Accuracy points of A minus B on the same test questions, with a 95 % interval from a paired "
             "bootstrap over test episodes (one episode draw per replicate, both systems scored on it). "

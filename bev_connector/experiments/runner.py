@@ -62,7 +62,11 @@ PAIRED_COMPARISONS = (
     ("bev_injection", "collaborative_lstm"),
     ("collaborative_lstm", "lstm"),
     ("bev_injection", "lm_loss_only"),
+    # the connectors' own verdicts (readout logit, no LLM): the comparison of what the two connectors know, apart
+    # from how well each LLM stage learned to read it
+    ("bev_injection_readout", "ego_llm_img_lidar_readout"),
 )
+READOUT_SUFFIX = "_readout"
 
 
 def _write_json(path: Path, content: Any) -> None:
@@ -528,11 +532,14 @@ class ExperimentRunner:
     ) -> dict[str, Any]:
         """Paired episode-bootstrap differences of `PAIRED_COMPARISONS` (BEV injection against the ego-only LLM,
         itself with its helpers masked, the ego-only and the collaborative LSTM head and the paper's LM-loss
-        recipe; the collaborative head against the ego-only one), on the
-        same test questions (likelihood decoding): `{"A - B": paired_bootstrap(A, B)}`, plus one per stratum when
+        recipe; the collaborative head against the ego-only one; the two connectors' readout verdicts), on the
+        same test questions (likelihood decoding, readout for the readouts): `{"A - B": paired_bootstrap(A, B)}`, plus one per stratum when
         the questions carry strata."""
         records = {name: result["likelihood"] for name, result in evaluations.items() if "likelihood" in result}
         records.update({kind: head["records"] for kind, head in heads.items()})
+        records.update(
+            {f"{name}{READOUT_SUFFIX}": result["readout"] for name, result in evaluations.items() if "readout" in result}
+        )
         dropped = evaluations.get("bev_injection", {}).get("helpers", {}).get("0")
         if dropped is not None:
             records[HELPERS_DROPPED] = dropped
@@ -545,7 +552,8 @@ class ExperimentRunner:
                 x, y, num_resamples=self.preset.bootstrap_resamples, seed=self.preset.seed
             )
             try:
-                entry = {"a": a, "b": b, "decoding": "likelihood", **bootstrap(first, second)}
+                decoding = "readout" if a.endswith(READOUT_SUFFIX) else "likelihood"
+                entry = {"a": a, "b": b, "decoding": decoding, **bootstrap(first, second)}
             except ValueError as error:  # not the same questions (e.g. a run restricted to other samples)
                 self.notes.append(f"no paired difference {a} - {b}: {error}")
                 continue
