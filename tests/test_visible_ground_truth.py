@@ -100,3 +100,15 @@ def test_the_same_cache_is_kept_and_another_one_is_refused(dataset, cache):
         write_visible_ground_truth_cache(dataset, GRID, "vgt", min_points=3, progress=False)
     with pytest.raises(ValueError, match="min_points"):
         write_visible_ground_truth_cache(dataset, GRID, "vgt2", min_points=0, progress=False)
+
+
+def test_the_true_poses_variant_differs_only_in_the_poses_the_warp_reads(dataset, cache):
+    truth = BevFeatureCache(
+        write_visible_ground_truth_cache(dataset, GRID, "vgt-true", min_points=2, progress=False, true_poses=True)
+    )
+    rows = load_split_table(dataset, "agent_frames").select_columns(["pose", "pose_true"]).with_format("numpy")[:]
+    np.testing.assert_array_equal(truth.frames_meta.pose, rows["pose_true"])
+    np.testing.assert_array_equal(cache.frames_meta.pose, rows["pose"])
+    assert not np.array_equal(rows["pose"], rows["pose_true"])  # the simulator's GPS/IMU noise
+    np.testing.assert_array_equal(np.asarray(truth.features), np.asarray(cache.features))
+    assert truth.info["fingerprint"] != cache.info["fingerprint"] and truth.info["encoder"].endswith("true poses")

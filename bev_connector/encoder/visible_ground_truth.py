@@ -14,6 +14,10 @@ The folder has the layout of an encoder's cache (`bev_connector.encoder.cache`):
 `[N_agent_frames, C, H, W]` with `C = len(semantic_classes)` (channel k is 1 where the class map holds class k),
 `index.json`, `meta.npz`, `config.json` (a `BevEncoderConfig` fixing grid, range and classes) and `cache.json`
 (modality `lidar`: the sightings are LiDAR hits). It is written into `NAME.partial/` and renamed when complete.
+
+With `true_poses`, the cache also records every agent's true pose (`pose_true`) where an encoder's cache records
+the measured one (`pose`, with the simulator's GPS/IMU noise), so the connector warps the helpers' maps into the
+ego's frame without localisation error: the limit of perfect localisation as well as perfect perception.
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ from .rasterize import semantic_map
 from .window import FramesMeta
 
 DEFAULT_NAME = "visible-ground-truth"
+TRUE_POSES_NAME = "visible-ground-truth-true-poses"
 # Points on an object in one sweep for it to count as seen: the evidence strata's threshold (docs/simulator.md),
 # so the deciding object of a helper-only question is in no map of the ego's
 DEFAULT_MIN_POINTS = 10
@@ -81,6 +86,7 @@ def write_visible_ground_truth_cache(
     min_points: int = DEFAULT_MIN_POINTS,
     batch_size: int = 256,
     progress: bool = True,
+    true_poses: bool = False,
 ) -> Path:
     """Write the perception-oracle cache (module docstring) of a simulated dataset folder and return its path.
 
@@ -91,6 +97,7 @@ def write_visible_ground_truth_cache(
         name: the cache folder's name under `DIR/bev_cache/`.
         min_points: LiDAR points on an object in one sweep for that agent to see it (>= 1).
         batch_size: agent frames read at a time.
+        true_poses: record the true poses for the warp instead of the measured ones (module docstring).
 
     A complete cache of the same fingerprint is kept as it is; one of another fingerprint is refused (the
     message names both), as for an encoder's cache.
@@ -107,7 +114,8 @@ def write_visible_ground_truth_cache(
         "rows": len(agent_frames),
         "dataset_fingerprint": getattr(agent_frames, "_fingerprint", None),
         "encoder_config": config.to_diff_dict(),
-        "encoder_weights_sha256": f"visible-ground-truth(min_points={min_points})",
+        "encoder_weights_sha256": f"visible-ground-truth(min_points={min_points}"
+        + (", true poses)" if true_poses else ")"),
         "modality": "lidar",
         "shape": list(shape),
     }
@@ -157,10 +165,14 @@ def write_visible_ground_truth_cache(
     del features
     keys = agent_frames.select_columns(["key"])["key"]
     atomic_write_text(partial / "index.json", json.dumps({str(k): i for i, k in enumerate(keys)}))
-    np.savez(partial / "meta.npz", **FramesMeta.from_agent_frames(agent_frames).as_columns())
+    meta = FramesMeta.from_agent_frames(agent_frames).as_columns()
+    if true_poses:
+        meta["pose"] = np.asarray(agent_frames.select_columns(["pose_true"]).with_format("numpy")[:]["pose_true"])
+    np.savez(partial / "meta.npz", **meta)
     config.to_json_file(str(partial / "config.json"))
     record = {
-        **identity, "fingerprint": fingerprint, "encoder": f"visible ground truth, >= {min_points} LiDAR points",
+        **identity, "fingerprint": fingerprint,
+        "encoder": f"visible ground truth, >= {min_points} LiDAR points" + (", true poses" if true_poses else ""),
         "dtype": "float16",
     }  # fmt: skip
     atomic_write_json(partial / "cache.json", record, indent=2)

@@ -38,7 +38,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="what the systems read: 'encoder' (default, the frozen encoders' features) or "
         "'visible_ground_truth' (a perception oracle: each agent's true boxes of the objects its own LiDAR hit; "
-        "no encoder is trained, only the camera+lidar systems run); use a new --out",
+        "no encoder is trained, only the camera+lidar systems run) or 'visible_ground_truth_true_poses' (the "
+        "same, the helpers warped with their true poses); use a new --out",
     )
     parser.add_argument(
         "--helper-counts",
@@ -100,7 +101,7 @@ def preset_from_args(args: argparse.Namespace) -> Any:
         changes["encoder_seed"] = args.encoder_seed
     if args.features is not None:
         changes["features"] = args.features
-        if args.features == "visible_ground_truth":
+        if args.features != "encoder":
             changes["modalities"] = ("camera+lidar",)
     if args.helper_counts is not None:
         changes["helper_counts"] = tuple(int(k) for k in args.helper_counts.split(","))

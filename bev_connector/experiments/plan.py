@@ -34,7 +34,7 @@ FIG3_MODES = ("eval_mask", "train_per_count")
 # What the connectors and heads read: the frozen encoders' features, or the perception oracle of
 # `bev_connector.encoder.visible_ground_truth` (each agent's true class map of the objects its LiDAR hit), which
 # takes the encoder out of the comparison
-FEATURES = ("encoder", "visible_ground_truth")
+FEATURES = ("encoder", "visible_ground_truth", "visible_ground_truth_true_poses")
 
 
 @dataclass(frozen=True)
@@ -100,7 +100,9 @@ class ExperimentPreset:
         system_prompt: system message for chat templates (the same at training and evaluation).
         features: `encoder` (each modality's frozen encoder) or `visible_ground_truth` (the perception oracle:
             no encoder is trained, every system reads the cache `DATASET/bev_cache/visible-ground-truth`; only
-            the camera+lidar systems run, since the oracle has no per-sensor variants).
+            the camera+lidar systems run, since the oracle has no per-sensor variants), or
+            `visible_ground_truth_true_poses` (the same, warped with the agents' true poses:
+            `DATASET/bev_cache/visible-ground-truth-true-poses`).
     """
 
     name: str
@@ -134,9 +136,9 @@ class ExperimentPreset:
     def __post_init__(self) -> None:
         if self.features not in FEATURES:
             raise ValueError(f"features must be one of {FEATURES}, got {self.features!r}")
-        if self.features == "visible_ground_truth" and tuple(self.modalities) != ("camera+lidar",):
+        if self.features != "encoder" and tuple(self.modalities) != ("camera+lidar",):
             raise ValueError(
-                "features='visible_ground_truth' replaces the camera+lidar encoder only: set "
+                f"features={self.features!r} replaces the camera+lidar encoder only: set "
                 f"modalities=('camera+lidar',), got {self.modalities}"
             )
         if self.fig3_mode not in FIG3_MODES:
@@ -157,10 +159,10 @@ class ExperimentPreset:
 
     def cache_name(self, modality: str) -> str:
         """The feature cache of `modality` under this preset's features and encoder seed (see `encoder_seed`)."""
-        if self.features == "visible_ground_truth":
-            from ..encoder.visible_ground_truth import DEFAULT_NAME
+        if self.features != "encoder":
+            from ..encoder.visible_ground_truth import DEFAULT_NAME, TRUE_POSES_NAME
 
-            return DEFAULT_NAME
+            return TRUE_POSES_NAME if self.features.endswith("_true_poses") else DEFAULT_NAME
         return modality if self.encoder_seed == 0 else f"{modality}-encoder-seed{self.encoder_seed}"
 
     def replace(self, **changes: Any) -> ExperimentPreset:

@@ -189,7 +189,7 @@ class ExperimentRunner:
         self.commands.setdefault("pretrain_encoder", {})
         self.commands.setdefault("encode", {})
         self.commands.setdefault("caches", {})
-        if self.preset.features == "visible_ground_truth":
+        if self.preset.features != "encoder":
             return self._prepare_visible_ground_truth()
         for modality in self.modalities:
             name = self.preset.cache_name(modality)
@@ -246,7 +246,10 @@ class ExperimentRunner:
         self.log(f"encoders: none; the perception oracle's cache {folder}")
         self._timed(
             "encode/visible_ground_truth",
-            lambda: write_visible_ground_truth_cache(self.dataset_dir, config, name, progress=self.progress),
+            lambda: write_visible_ground_truth_cache(
+                self.dataset_dir, config, name, progress=self.progress,
+                true_poses=self.preset.features.endswith("_true_poses"),
+            ),  # fmt: skip
         )
         check_cache_current(self.dataset_dir, folder)
         info = json.loads((folder / "cache.json").read_text())
@@ -594,7 +597,8 @@ class ExperimentRunner:
             f"{args.attn_implementation or 'sdpa'} attention)",
             "features": "frozen BEV encoders' features"
             if preset.features == "encoder"
-            else "perception oracle: each agent's true boxes of the objects its own LiDAR hit (no encoder)",
+            else "perception oracle: each agent's true boxes of the objects its own LiDAR hit (no encoder)"
+            + ("; helpers warped with their true poses" if preset.features.endswith("_true_poses") else ""),
             "test split": "held-out test episodes; model selection on the validation split only",
             "LLM decodings": "likelihood = best-scoring candidate verdict; generation = greedy text parsed by "
             "parse_answer (unparsed = wrong)",
