@@ -95,14 +95,19 @@ class _Flipped(Dataset):
         return {**item, "class_label": 1 - item["class_label"]}
 
 
-def test_alignment_scored_on_validation_keeps_the_best_connector_not_the_last(smoke, tmp_path):
-    model_args, data_args, connector_args, training_args = _args(smoke, tmp_path)
+def _relabelled_setup(smoke: Path, output_dir: Path):
+    """A seeded tiny model on the smoke cache, its `_Relabelled` training split and the collator."""
+    model_args, data_args, connector_args, _ = _args(smoke, output_dir)
     cache = open_feature_cache(data_args.dataset_dir, data_args.cache_name)
     torch.manual_seed(0)
     model, tokenizer = build_model(model_args, connector_args.overrides(), cache)
     datasets = build_datasets(data_args, tokenizer, model.connector.config, cache, seed=0)
     collator = BevDataCollator(pad_token_id=int(tokenizer.pad_token_id), keep_metadata=True)
-    train = _Relabelled(datasets["train"])
+    return model, _Relabelled(datasets["train"]), collator
+
+
+def test_alignment_scored_on_validation_keeps_the_best_connector_not_the_last(smoke, tmp_path):
+    model, train, collator = _relabelled_setup(smoke, tmp_path)
     probe = LabelProbe(model.connector.config, len(TASKS))
     # scored on the flipped labels, the connector gets worse as it learns the training labels: the first
     # scoring is the best one, and the connector that comes back must be that one
@@ -121,13 +126,7 @@ def test_alignment_scored_on_validation_keeps_the_best_connector_not_the_last(sm
 
 
 def test_probe_scores_give_accuracy_and_the_mean_recall_of_the_classes(smoke, tmp_path):
-    model_args, data_args, connector_args, training_args = _args(smoke, tmp_path)
-    cache = open_feature_cache(data_args.dataset_dir, data_args.cache_name)
-    torch.manual_seed(0)
-    model, tokenizer = build_model(model_args, connector_args.overrides(), cache)
-    datasets = build_datasets(data_args, tokenizer, model.connector.config, cache, seed=0)
-    collator = BevDataCollator(pad_token_id=int(tokenizer.pad_token_id), keep_metadata=True)
-    train = _Relabelled(datasets["train"])
+    model, train, collator = _relabelled_setup(smoke, tmp_path)
     probe = LabelProbe(model.connector.config, len(TASKS))
     scores = probe_scores(model, probe, train, collator, 8, TASKS)
     # recomputed here from the probe's verdicts, one item at a time
