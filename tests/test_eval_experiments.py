@@ -48,8 +48,9 @@ def test_every_table_and_figure_is_produced(experiment):
         assert name in systems, name
         evaluation = next(iter(systems[name]["evaluations"].values()))
         assert set(evaluation["metrics"]) >= {"los", "availability", "overall"}
-    # the LLM systems are decoded both ways in the smoke preset, and their readout token's verdict is scored too
-    assert set(systems["bev_injection"]["evaluations"]) == {"likelihood", "generation", "readout"}
+    # the LLM systems are decoded both ways in the smoke preset, their readout token's verdict is scored too, and
+    # the likelihood verdict is re-decided at the training prior
+    assert set(systems["bev_injection"]["evaluations"]) == {"likelihood", "generation", "readout", "prior_adjusted"}
     assert [p["num_helpers"] for p in results["fig3"]["points"]] == list(get_preset("smoke").helper_counts)
     assert set(results["fig4"]["systems"]) == {"bev_injection", "ego_llm_img_lidar"}
     assert "rain" in results["fig4"]["systems"]["bev_injection"]  # the zero-shot weather of the smoke split
@@ -168,6 +169,37 @@ def test_the_two_connectors_readout_verdicts_are_paired_without_their_llms(exper
     assert pair["overall"]["questions"] == len(verdicts[0])
     assert pair["overall"]["disagreements"] == sum(verdicts[0][k] != verdicts[1][k] for k in verdicts[0])
     assert "BEV injection's readout verdict (no LLM) - ego LLM Img+LiDAR's readout verdict" in (out / "report.md").read_text()
+
+
+def test_prior_adjusted_verdicts_are_the_stored_margins_at_the_training_priors_log_odds(experiment):
+    out, results = experiment
+    train = load_samples(out / "dataset", "train")
+    likelihood = json.loads((out / "runs" / "bev_injection" / "evaluation.json").read_text())["likelihood"]
+    assert likelihood["records"] and all(r["score"] is not None for r in likelihood["records"])
+    adjusted = results["systems"]["bev_injection"]["evaluations"]["prior_adjusted"]
+    for task in ("los", "availability", "blockage"):
+        labels = [label for t, label in zip(train["task"], train["label"], strict=True) if t == task]
+        if not labels:
+            continue
+        prior = (sum(labels) + 1) / (len(labels) + 2)
+        threshold = math.log(prior / (1 - prior))
+        task_records = [r for r in likelihood["records"] if r["task"] == task]
+        figures = adjusted["metrics"][task]
+        # recall and the support pin the adjusted verdicts down: the positives answered Yes at that threshold
+        positives = [r for r in task_records if r["label"] == 1]
+        if positives:
+            expected = sum(r["score"] > threshold for r in positives) / len(positives)
+            assert figures["recall"] == pytest.approx(expected), task
+        negatives = [r for r in task_records if r["label"] == 0]
+        no_right = sum(r["score"] <= threshold for r in negatives)
+        right = no_right + (len(positives) * figures["recall"] if positives else 0)
+        assert figures["accuracy"] == pytest.approx(right / len(task_records)), task
+    pair = results["paired"]["bev_injection_prior_adjusted - ego_llm_img_lidar_prior_adjusted"]
+    assert pair["decoding"] == "prior_adjusted"
+    assert "bev_injection_prior_adjusted - bev_injection_helpers_dropped_prior_adjusted" in results["paired"]
+    assert "prior_adjusted" in results["systems"]["bev_injection_helpers_dropped"]["evaluations"]
+    report = (out / "report.md").read_text()
+    assert "BEV injection, prior-adjusted verdict - ego LLM Img+LiDAR, prior-adjusted verdict" in report
 
 
 def test_a_rerun_resumes_without_recomputing(experiment):

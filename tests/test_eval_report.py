@@ -170,6 +170,23 @@ def test_auc_table_lists_the_scored_systems_only():
     results["decodings"] = ["likelihood", "generation"]  # generation has no scores: the table is not repeated
     assert format_report(results).count("### Ranking: ROC AUC") == 1
     assert "### Ranking" not in format_report(_results())
+    # with strata, each task's AUC again within each stratum: here right in one and backwards in the other
+    import dataclasses
+
+    def stratified_record(record: EvalRecord) -> EvalRecord:
+        helper_only = int(record.sample_id.split("/")[1]) // 6 % 2  # both labels of every task in each stratum
+        sign = 1.0 if helper_only else -1.0
+        return dataclasses.replace(record, stratum=("ego_visible", "helper_only")[helper_only],
+                                   score=sign * (2.0 * record.label - 1.0))  # fmt: skip
+
+    stratified = [stratified_record(r) for r in scored]
+    results["systems"]["gru"]["evaluations"]["head"] = evaluate_records(stratified, num_resamples=30)
+    table = format_auc_table(results).splitlines()
+    header = [cell.strip() for cell in table[0].strip("|").split("|")]
+    row = [cell.strip() for cell in table[2].strip("|").split("|")]
+    for task in ("LoS/NLoS", "availability", "blockage"):
+        assert row[header.index(f"{task} AUC, ego_visible")].startswith("0.0"), (task, row)
+        assert row[header.index(f"{task} AUC, helper_only")].startswith("100.0"), (task, row)
 
 
 def _with_references(results):

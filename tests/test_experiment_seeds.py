@@ -21,8 +21,9 @@ def _records(wrong_every: int) -> list[EvalRecord]:
         task = ("los", "blockage")[index % 2]
         label = (index // 2) % 2
         wrong = index % wrong_every == 0
-        records.append(EvalRecord(f"{index % 4}/{index}/{task}/0", index % 4, task, "noon", label,
-                                  1 - label if wrong else label, stratum=STRATA[(index // 4) % 2]))  # fmt: skip
+        prediction = 1 - label if wrong else label
+        records.append(EvalRecord(f"{index % 4}/{index}/{task}/0", index % 4, task, "noon", label, prediction,
+                                  score=prediction - 0.5, stratum=STRATA[(index // 4) % 2]))  # fmt: skip
     return records
 
 
@@ -59,6 +60,12 @@ def test_each_run_is_a_row_and_the_last_row_is_the_mean_and_sd_over_runs(tmp_pat
     difference = [float(row["bev_injection - ego_llm_img_lidar"]["difference"]) for row in rows]
     column = header.index("BEV injection - ego LLM Img+LiDAR [95% CI]")
     assert summary[column] == f"{100 * statistics.mean(difference):+.1f} ± {100 * statistics.stdev(difference):.1f}"
+    aucs = [r["systems"]["bev_injection"]["evaluations"]["likelihood"]["by_stratum"]["helper_only"]["blockage"]["auc"]
+            for r in sorted(runs, key=lambda r: r["seeds"]["training"])]  # fmt: skip
+    assert min(aucs) < max(aucs)  # the two runs differ, so the SD is not 0
+    assert summary[header.index("BEV injection, blockage AUC (helper_only)")] == (
+        f"{100 * statistics.mean(aucs):.1f} ± {100 * statistics.stdev(aucs):.1f}"
+    )
     # no readout decoding in these runs, and a run without the helpers-dropped system: those cells stay empty
     assert summary[header.index("BEV injection readout, blockage bal-acc (helper_only)")] == "-"
     del runs[0]["systems"]["bev_injection_helpers_dropped"], runs[0]["paired"]["bev_injection - bev_injection_helpers_dropped"]

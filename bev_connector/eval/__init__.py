@@ -4,6 +4,7 @@
 - `scoring`: decode answers by candidate log-likelihood or by parsing free generation.
 - `baselines`: ego-only LLM connector configs; LSTM / GRU / Transformer heads trained from scratch.
 - `evaluate`: evaluate a trained connector on a split.
+- `prior_adjustment`: likelihood verdicts re-decided at the training prior's log-odds (logit adjustment).
 - `head_inputs`: the sequence heads' inputs, the ego's windows alone or beside the fused helpers'.
 - `predict`: answer one instruction for one sample (`bev-connector ask`).
 
@@ -28,6 +29,7 @@ _LAZY = {
     "train_sequence_head": "baselines",
     "EGO_LLM_BASELINES": "baselines",
     "evaluate_connector": "evaluate",
+    "prior_adjusted_records": "prior_adjustment",
     "predict": "predict",
     "Prediction": "predict",
     "load_sample": "predict",

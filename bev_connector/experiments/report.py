@@ -51,6 +51,9 @@ EXTRA_SYSTEM_TITLES = {
     "bev_injection_helpers_dropped": "BEV injection, helpers dropped",
     "bev_injection_readout": "BEV injection's readout verdict (no LLM)",
     "ego_llm_img_lidar_readout": "ego LLM Img+LiDAR's readout verdict (no LLM)",
+    "bev_injection_prior_adjusted": "BEV injection, prior-adjusted verdict",
+    "ego_llm_img_lidar_prior_adjusted": "ego LLM Img+LiDAR, prior-adjusted verdict",
+    "bev_injection_helpers_dropped_prior_adjusted": "BEV injection, helpers dropped, prior-adjusted verdict",
 }
 SYSTEM_TITLES = {**PAPER_SYSTEM_TITLES, **EXTRA_SYSTEM_TITLES, **REFERENCE_TITLES}
 STRATUM_ORDER = STRATA
@@ -315,6 +318,7 @@ def format_auc_table(results: Mapping[str, Any], decoding: str = "likelihood") -
     score shows whether a system ranks the cases at all, whatever its threshold.
     """
     rows = []
+    strata = [stratum for stratum in HEADLINE_STRATA if _has_stratum(results, stratum)]
     for name in results.get("systems", {}):
         evaluation = system_evaluation(results, name, decoding)
         if evaluation is None:
@@ -322,11 +326,27 @@ def format_auc_table(results: Mapping[str, Any], decoding: str = "likelihood") -
         values = [evaluation["metrics"].get(task, {}).get("auc") for task in TASKS]
         if all(value is None or math.isnan(value) for value in values):
             continue
-        rows.append(_row([SYSTEM_TITLES.get(name, name), *(cell(evaluation, task, "auc", None) for task in TASKS)]))
+        cells = [cell(evaluation, task, "auc", None) for task in TASKS]
+        for task in TASKS:
+            for stratum in strata:  # the same ranking among the questions of one evidence stratum
+                figures = evaluation.get("by_stratum", {}).get(stratum, {}).get(task) or {}
+                bounds = evaluation.get("by_stratum_intervals", {}).get(stratum, {}).get(task, {})
+                cells.append(cell({"metrics": {task: figures}, "intervals": {task: bounds}}, task, "auc", None))
+        rows.append(_row([SYSTEM_TITLES.get(name, name), *cells]))
     if not rows:
         return None
-    header = _row(["system", *(f"{TASK_TITLES[task]} AUC" for task in TASKS)])
-    return "\n".join([header, _row(["---"] * (1 + len(TASKS))), *rows])
+    titles = [f"{TASK_TITLES[task]} AUC" for task in TASKS]
+    titles += [f"{TASK_TITLES[task]} AUC, {stratum}" for task in TASKS for stratum in strata]
+    return "\n".join([_row(["system", *titles]), _row(["---"] * (1 + len(titles))), *rows])
+
+
+def _has_stratum(results: Mapping[str, Any], stratum: str) -> bool:
+    """Whether any system's evaluation has questions of `stratum` (datasets without strata have none)."""
+    return any(
+        stratum in (evaluation.get("by_stratum") or {})
+        for entry in results.get("systems", {}).values()
+        for evaluation in entry.get("evaluations", {}).values()
+    )
 
 
 def format_table2(results: Mapping[str, Any], decoding: str = "likelihood") -> str:
@@ -507,6 +527,20 @@ def format_report(results: Mapping[str, Any]) -> str:
             headline,
             "",
         ]
+    adjusted = format_headline_table(results, "prior_adjusted")
+    if adjusted is not None:
+        lines += [
+            "## What the helpers add (prior-adjusted likelihood decoding)",
+            "",
+            "The same table with each LLM's verdict taken at its task's training prior, not at even odds: Yes "
+            "when `log p(Yes) - log p(No)` exceeds `log(pi / (1 - pi))`, `pi` being the share of Yes among the "
+            "training questions of that task (logit adjustment; the threshold is fixed by the training data, "
+            "not chosen on any evaluated split). It asks whether the LLM's margin carries the evidence that its "
+            "even-odds verdict loses to the prior. The heads and references are as above.",
+            "",
+            adjusted,
+            "",
+        ]
     decodings = results.get("decodings", ["likelihood"])
     for decoding in decodings:
         lines += [
@@ -549,7 +583,9 @@ def format_report(results: Mapping[str, Any]) -> str:
                 "### Ranking: ROC AUC of each system's score",
                 "",
                 "The score is the verdict margin `log p(Yes) - log p(No)` for the LLMs and the logit margin for "
-                "the heads; 50 is chance, whatever the threshold.",
+                "the heads; 50 is chance, whatever the threshold. Overall, then among the questions of each "
+                "evidence stratum: a system can rank the hidden cases well and still answer them at its prior "
+                "(compare the prior-adjusted verdicts above).",
                 "",
                 auc_table,
                 "",
@@ -563,7 +599,7 @@ def format_report(results: Mapping[str, Any]) -> str:
     paired = format_paired(results)
     if paired is not None:
         lines += [
-            "## Paired differences (likelihood decoding; readout for the readout verdicts)",
+            "## Paired differences (likelihood decoding unless a system names another)",
             "",
             "Accuracy points of A minus B on the same test questions, with a 95 % interval from a paired "
             "bootstrap over test episodes (one episode draw per replicate, both systems scored on it). "

@@ -65,8 +65,12 @@ PAIRED_COMPARISONS = (
     # the connectors' own verdicts (readout logit, no LLM): the comparison of what the two connectors know, apart
     # from how well each LLM stage learned to read it
     ("bev_injection_readout", "ego_llm_img_lidar_readout"),
+    # the two LLMs' verdicts at the training prior's log-odds (eval.prior_adjustment)
+    ("bev_injection_prior_adjusted", "ego_llm_img_lidar_prior_adjusted"),
+    ("bev_injection_prior_adjusted", f"{HELPERS_DROPPED}_prior_adjusted"),
 )
-READOUT_SUFFIX = "_readout"
+# a system name with one of these suffixes means that LLM system under another decoding than likelihood
+DECODING_SUFFIXES = {"_readout": "readout", "_prior_adjusted": "prior_adjusted"}
 
 
 def _write_json(path: Path, content: Any) -> None:
@@ -123,6 +127,7 @@ class ExperimentRunner:
         self.commands: dict[str, Any] = {"experiments": self.command}
         self.timings: dict[str, float] = {}
         self.notes: list[str] = []
+        self._priors: dict[tuple[str, ...] | None, dict[str, float]] = {}  # training label priors per weather set
         self.runs = plan_runs(self.preset)
         self.head_kinds = list(HEAD_KINDS)
         if systems is not None:
@@ -376,7 +381,25 @@ class ExperimentRunner:
                 _write_json(path, self._evaluate_run(run, caches[run.cache]))
                 self.timings[f"evaluate/{run.name}"] = round(time.perf_counter() - start, 3)
             evaluations[run.name] = _load_evaluation(path)
+            self._add_prior_adjusted(run, evaluations[run.name])
         return evaluations
+
+    def _add_prior_adjusted(self, run: RunSpec, evaluation: dict[str, Any]) -> None:
+        """The likelihood verdicts re-decided at the training prior's log-odds (`eval.prior_adjustment`), derived
+        from the stored margins: no LLM pass, so finished runs gain it on re-assembly."""
+        from ..eval.prior_adjustment import PRIOR_ADJUSTED, prior_adjusted_records, training_label_priors
+
+        if "likelihood" not in evaluation:
+            return
+        weathers = run.data.get("train_weathers")
+        key = tuple(weathers) if weathers else None
+        if key not in self._priors:
+            self._priors[key] = training_label_priors(self.dataset_dir, "train", weathers=weathers)
+        priors = self._priors[key]
+        evaluation[PRIOR_ADJUSTED] = prior_adjusted_records(evaluation["likelihood"], priors)
+        evaluation[f"helpers_{PRIOR_ADJUSTED}"] = {
+            count: prior_adjusted_records(records, priors) for count, records in evaluation["helpers"].items()
+        }
 
     def _evaluate_run(self, run: RunSpec, cache_name: str) -> dict[str, Any]:
         from ..eval.evaluate import evaluate_connector
@@ -452,6 +475,7 @@ class ExperimentRunner:
     ) -> dict[str, Any]:
         """Every figure of the experiment as one JSON-ready dict (see `bev_connector.experiments.report`)."""
         from ..eval.evaluate import DECODINGS
+        from ..eval.prior_adjustment import PRIOR_ADJUSTED
         from ..eval.references import sample_fields
         from ..training.recipe import RESULTS_FILE as TRAIN_RESULTS
         from .steps import dataset_summary, probe_accuracies, reference_systems
@@ -471,7 +495,7 @@ class ExperimentRunner:
                 "cache": run.cache,
                 "connector_overrides": run.connector,
                 "data": run.data,
-                "evaluations": {d: evaluate(result[d]) for d in DECODINGS if d in result},
+                "evaluations": {d: evaluate(result[d]) for d in (*DECODINGS, PRIOR_ADJUSTED) if d in result},
             }
             probe = probe_accuracies(self.run_dir(run) / "connector" / TRAIN_RESULTS)
             if probe is not None:
@@ -484,6 +508,9 @@ class ExperimentRunner:
                 "cache": "camera+lidar",
                 "evaluations": {"likelihood": evaluate(dropped)},
             }
+            adjusted = evaluations["bev_injection"].get(f"helpers_{PRIOR_ADJUSTED}", {}).get("0")
+            if adjusted is not None:
+                systems[HELPERS_DROPPED]["evaluations"][PRIOR_ADJUSTED] = evaluate(adjusted)
         for kind, head in heads.items():
             systems[kind] = {
                 "kind": "head",
@@ -535,17 +562,18 @@ class ExperimentRunner:
     ) -> dict[str, Any]:
         """Paired episode-bootstrap differences of `PAIRED_COMPARISONS` (BEV injection against the ego-only LLM,
         itself with its helpers masked, the ego-only and the collaborative LSTM head and the paper's LM-loss
-        recipe; the collaborative head against the ego-only one; the two connectors' readout verdicts), on the
-        same test questions (likelihood decoding, readout for the readouts): `{"A - B": paired_bootstrap(A, B)}`, plus one per stratum when
+        recipe; the collaborative head against the ego-only one; the two connectors' readout verdicts and their
+        LLMs' prior-adjusted verdicts), on the same test questions (likelihood decoding unless the pair names
+        another): `{"A - B": paired_bootstrap(A, B)}`, plus one per stratum when
         the questions carry strata."""
         records = {name: result["likelihood"] for name, result in evaluations.items() if "likelihood" in result}
         records.update({kind: head["records"] for kind, head in heads.items()})
-        records.update(
-            {f"{name}{READOUT_SUFFIX}": result["readout"] for name, result in evaluations.items() if "readout" in result}
-        )
-        dropped = evaluations.get("bev_injection", {}).get("helpers", {}).get("0")
-        if dropped is not None:
-            records[HELPERS_DROPPED] = dropped
+        for suffix, decoding in DECODING_SUFFIXES.items():
+            records.update({f"{name}{suffix}": r[decoding] for name, r in evaluations.items() if decoding in r})
+        for key, suffix in (("helpers", ""), ("helpers_prior_adjusted", "_prior_adjusted")):
+            dropped = evaluations.get("bev_injection", {}).get(key, {}).get("0")
+            if dropped is not None:
+                records[f"{HELPERS_DROPPED}{suffix}"] = dropped
         paired: dict[str, Any] = {}
         for a, b in PAIRED_COMPARISONS:
             if a not in records or b not in records:
@@ -555,7 +583,7 @@ class ExperimentRunner:
                 x, y, num_resamples=self.preset.bootstrap_resamples, seed=self.preset.seed
             )
             try:
-                decoding = "readout" if a.endswith(READOUT_SUFFIX) else "likelihood"
+                decoding = next((d for suffix, d in DECODING_SUFFIXES.items() if a.endswith(suffix)), "likelihood")
                 entry = {"a": a, "b": b, "decoding": decoding, **bootstrap(first, second)}
             except ValueError as error:  # not the same questions (e.g. a run restricted to other samples)
                 self.notes.append(f"no paired difference {a} - {b}: {error}")

@@ -5,7 +5,8 @@
 
 Each row shows the training and encoder seeds, each system's balanced accuracy on one task within one evidence
 stratum (default: blockage where only a helper saw the blocker), the same for the two connectors' own readout
-verdicts (no LLM), the paired differences of BEV injection against
+verdicts (no LLM) and the two LLMs' ROC AUC there (their margins' ranking, whatever the threshold), the paired
+differences of BEV injection against
 the ego-only LLM and against itself with its helpers dropped on the same questions, and each system's macro-average
 accuracy over every test question. The spread between seeds is what a single run's interval does not show.
 """
@@ -37,8 +38,10 @@ def _evaluation(results: Mapping[str, Any], system: str, decoding: str = "likeli
     return evaluations.get("likelihood") or next(iter(evaluations.values()), None)
 
 
-def _stratum_figure(evaluation: Mapping[str, Any] | None, stratum: str, task: str) -> float | None:
-    return (evaluation or {}).get("by_stratum", {}).get(stratum, {}).get(task, {}).get("balanced_accuracy")
+def _stratum_figure(
+    evaluation: Mapping[str, Any] | None, stratum: str, task: str, metric: str = "balanced_accuracy"
+) -> float | None:
+    return (evaluation or {}).get("by_stratum", {}).get(stratum, {}).get(task, {}).get(metric)
 
 
 def seed_row(results: Mapping[str, Any], task: str = "blockage", stratum: str = "helper_only") -> dict[str, Any]:
@@ -52,6 +55,7 @@ def seed_row(results: Mapping[str, Any], task: str = "blockage", stratum: str = 
         row[f"{system}/macro"] = overall.get("macro_accuracy")
     for system in READOUTS:
         row[f"{system}/readout"] = _stratum_figure(_evaluation(results, system, "readout"), stratum, task)
+        row[f"{system}/auc"] = _stratum_figure(_evaluation(results, system), stratum, task, "auc")
     for pair in PAIRS:
         entry = results.get("paired", {}).get(pair, {})
         row[pair] = entry.get("by_stratum", {}).get(stratum, {}).get(task, {}).get("balanced_accuracy")
@@ -89,17 +93,19 @@ def format_seed_table(
     titles = [SYSTEM_TITLES.get(system, system) for system in SYSTEMS]
     readouts = [f"{SYSTEM_TITLES.get(system, system)} readout" for system in READOUTS]
     header = ["seed", "encoder seed", *(f"{t}, {task} bal-acc ({stratum})" for t in titles + readouts),
+              *(f"{SYSTEM_TITLES.get(s, s)}, {task} AUC ({stratum})" for s in READOUTS),
               *(f"{' - '.join(SYSTEM_TITLES.get(s, s) for s in pair.split(' - '))} [95% CI]" for pair in PAIRS),
               *(f"{t}, macro acc" for t in titles)]  # fmt: skip
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for row in rows:
         cells = [str(row["seed"]), str(row["encoder_seed"]), *(_percent(row[s]) for s in SYSTEMS),
-                 *(_percent(row[f"{s}/readout"]) for s in READOUTS),
+                 *(_percent(row[f"{s}/readout"]) for s in READOUTS), *(_percent(row[f"{s}/auc"]) for s in READOUTS),
                  *(_difference(row[p]) for p in PAIRS), *(_percent(row[f"{s}/macro"]) for s in SYSTEMS)]  # fmt: skip
         lines.append("| " + " | ".join(cells) + " |")
     differences = {p: [row[p]["difference"] if row[p] else None for row in rows] for p in PAIRS}
     summary = [f"mean ± SD ({len(rows)} runs)", "", *(_mean_sd([row[s] for row in rows]) for s in SYSTEMS),
                *(_mean_sd([row[f"{s}/readout"] for row in rows]) for s in READOUTS),
+               *(_mean_sd([row[f"{s}/auc"] for row in rows]) for s in READOUTS),
                *(_mean_sd(differences[p], signed=True) for p in PAIRS), *(_mean_sd([row[f"{s}/macro"] for row in rows]) for s in SYSTEMS)]  # fmt: skip
     lines.append("| " + " | ".join(summary) + " |")
     return "\n".join(lines)
