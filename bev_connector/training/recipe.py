@@ -438,4 +438,17 @@ def main(argv: list[str] | None = None, prog: str = "python recipes/train.py", d
     overwrite = pop_flag(argv, "--overwrite")
     # a bare --debug; `--debug underflow_overflow` is TrainingArguments.debug and stays
     debug = pop_flag(argv, "--debug", keep_if_valued=True) or debug or debug_requested()
-    return run_reporting_errors(lambda: _train(argv, prog, overwrite), error_prog(prog), debug)
+    try:
+        return run_reporting_errors(lambda: _train(argv, prog, overwrite), error_prog(prog), debug)
+    finally:
+        close_process_group()
+
+
+def close_process_group() -> None:
+    """Destroy the DDP process group before the interpreter exits (what `Accelerator.end_training` does, which the
+    Trainer never calls): left to the static destructors, Gloo's threads at times aborted a finished 2-process CPU
+    run with "terminate called without an active exception"."""
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        dist.destroy_process_group()
