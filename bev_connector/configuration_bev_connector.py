@@ -158,6 +158,12 @@ class BevConnectorConfig(PretrainedConfig):
             embeddings weighs the per-task verdicts (the training recipe's label probe trains it on the samples'
             task). The frozen LLM then reads the same direction whatever is asked, instead of having to pick a
             task's direction from the question. Needs the instruction at every call.
+        readout_from_answers (`bool`, defaults to `False`):
+            With `readout_asked_task`: start `F_read` at the frozen LLM's own input embeddings of the answer
+            words, `w = (E[Yes] - E[No]) / 2` and `b = (E[Yes] + E[No]) / 2`, so a verdict of +1 is injected as the
+            embedding of "Yes" and -1 as that of "No" (`attach()` reads them through the tokenizer; both stay
+            trainable). Otherwise `w` and `b` start random, and the LM stage has to discover which direction of
+            the token carries the verdict before the LLM can pass it on.
         modality (`str`, defaults to `"camera+lidar"`):
             Which sensors the frozen encoder used for the BEV features this connector reads: `"camera+lidar"`,
             `"camera"` or `"lidar"`. Recorded so that features and connector match.
@@ -204,6 +210,7 @@ class BevConnectorConfig(PretrainedConfig):
         use_readout_token: bool = False,
         num_readout_tasks: int = 3,
         readout_asked_task: bool = False,
+        readout_from_answers: bool = False,
         modality: str = "camera+lidar",
         dropout: float = 0.0,
         initializer_range: float = 0.02,
@@ -243,6 +250,7 @@ class BevConnectorConfig(PretrainedConfig):
         self.use_readout_token = use_readout_token
         self.num_readout_tasks = num_readout_tasks
         self.readout_asked_task = readout_asked_task
+        self.readout_from_answers = readout_from_answers
         self.modality = modality
         self.dropout = _as_float("dropout", dropout)
         self.initializer_range = _as_float("initializer_range", initializer_range)
@@ -348,6 +356,11 @@ class BevConnectorConfig(PretrainedConfig):
             raise ValueError(
                 "BevConnectorConfig.readout_asked_task=True needs use_readout_token=True (it selects what the "
                 "readout token embeds)"
+            )
+        if self.readout_from_answers and not self.readout_asked_task:
+            raise ValueError(
+                "BevConnectorConfig.readout_from_answers=True needs readout_asked_task=True (one verdict along one "
+                "direction, which the answer embeddings then span)"
             )
         if not self.bev_range_m > 0:
             raise ValueError(f"BevConnectorConfig.bev_range_m must be > 0 metres, got {self.bev_range_m!r}")

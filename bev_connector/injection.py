@@ -801,6 +801,37 @@ def _check_hidden_size(
         )
 
 
+def readout_from_answer_embeddings(
+    connector: BevInjectionConnector, input_embeddings: torch.Tensor, tokenizer: PreTrainedTokenizerBase
+) -> None:
+    """Set the readout token's `w` and `b` so that a verdict of +1 / -1 is the LLM's input embedding of the first
+    token of "Yes" / "No" (`CANDIDATE_ANSWERS`), as the answer starts in the assistant turn.
+
+    Args:
+        connector: a connector with `readout_asked_task` (its `ReadoutEmbedding` maps one verdict to `[D]`).
+        input_embeddings: `[V, D]`, the frozen LLM's input embedding table.
+        tokenizer: the LLM's tokenizer.
+    """
+    from .tasks import CANDIDATE_ANSWERS
+
+    words = {label: {answers[label] for answers in CANDIDATE_ANSWERS.values()} for label in (0, 1)}
+    if any(len(w) != 1 for w in words.values()):
+        raise ValueError(f"readout_from_answers needs one answer word per label for every task, got {words}")
+    ids = {}
+    for label, (word,) in words.items():
+        tokens = tokenizer(word, add_special_tokens=False)["input_ids"]
+        if not tokens:
+            raise ValueError(f"the tokenizer maps the answer {word!r} to no token")
+        ids[label] = tokens[0]
+    if ids[0] == ids[1]:
+        raise ValueError(f"the answers {words[1]} and {words[0]} start with the same token ({ids[1]})")
+    yes, no = (input_embeddings[ids[label]].detach().float() for label in (1, 0))
+    embedding = connector.readout_token.embedding
+    with torch.no_grad():
+        embedding.weight[:, 0] = ((yes - no) / 2).to(embedding.weight)
+        embedding.bias.copy_(((yes + no) / 2).to(embedding.bias))
+
+
 def attach(
     model: PreTrainedModel,
     connector: BevInjectionConnector | None = None,
@@ -848,6 +879,12 @@ def attach(
         config = BevConnectorConfig(**{**config_overrides, "llm_hidden_size": hidden})
         embed_weight = backbones.base_model_of(model).get_input_embeddings().weight
         connector = BevInjectionConnector(config).to(embed_weight.device)
+        if config.readout_from_answers:
+            if tokenizer is None:
+                raise ValueError(
+                    "attach(readout_from_answers=True) reads the answer words' embeddings: pass tokenizer="
+                )
+            readout_from_answer_embeddings(connector, embed_weight, tokenizer)
     else:
         if config_overrides:
             raise ValueError(

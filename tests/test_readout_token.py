@@ -100,6 +100,33 @@ def test_the_readout_settings_are_checked():
         LabelProbe(config, 2)
 
 
+def test_a_readout_from_answers_injects_the_llms_own_yes_and_no_embeddings():
+    from bev_connector import attach
+    from bev_connector.backbones.tiny_models import build_tiny_backbone
+
+    llm, tokenizer = build_tiny_backbone("llama")
+    fields = dict(bev_channels=8, bev_height=16, bev_width=16, num_frames=2, max_agents=3, num_query_tokens=4,
+                  ego_token_grid=2, qformer_hidden_size=32, qformer_intermediate_size=64, use_readout_token=True,
+                  readout_asked_task=True)  # fmt: skip
+    model = attach(llm, tokenizer=tokenizer, readout_from_answers=True, **fields)
+    table = llm.get_input_embeddings().weight
+    first = {word: tokenizer(word, add_special_tokens=False)["input_ids"][0] for word in ("Yes", "No")}
+    embedding = model.connector.readout_token.embedding
+    torch.testing.assert_close(embedding(torch.tensor([[1.0]]))[0], table[first["Yes"]].detach())
+    torch.testing.assert_close(embedding(torch.tensor([[-1.0]]))[0], table[first["No"]].detach())
+    # a verdict in between lies on the segment from "No" to "Yes"; the weights stay trainable
+    middle = embedding(torch.tensor([[0.5]]))[0]
+    torch.testing.assert_close(middle, (0.75 * table[first["Yes"]] + 0.25 * table[first["No"]]).detach())
+    assert embedding.weight.requires_grad and embedding.bias.requires_grad
+    # the default keeps a random start, far from both words
+    random_start = attach(build_tiny_backbone("llama")[0], tokenizer=tokenizer, **fields).connector.readout_token
+    assert not torch.allclose(random_start.embedding(torch.tensor([[1.0]]))[0], table[first["Yes"]].detach())
+    with pytest.raises(ValueError, match="pass tokenizer="):
+        attach(build_tiny_backbone("llama")[0], readout_from_answers=True, **fields)
+    with pytest.raises(ValueError, match="readout_from_answers=True needs readout_asked_task=True"):
+        BevConnectorConfig(use_readout_token=True, readout_from_answers=True)
+
+
 def test_alignment_trains_the_readout_logits_the_token_embeds(smoke, tmp_path):  # noqa: F811
     model_args, data_args, connector_args, _ = _args(smoke, tmp_path, "--use_readout_token", "true")
     cache = open_feature_cache(data_args.dataset_dir, data_args.cache_name)
