@@ -202,6 +202,24 @@ def test_prior_adjusted_verdicts_are_the_stored_margins_at_the_training_priors_l
     assert "BEV injection, prior-adjusted verdict - ego LLM Img+LiDAR, prior-adjusted verdict" in report
 
 
+def test_the_roc_curves_are_those_of_the_helper_only_blockages_each_systems_auc_there(experiment):
+    out, results = experiment
+    roc = results["roc"]
+    assert (roc["task"], roc["stratum"]) == ("blockage", "helper_only")
+    for name, curve in roc["curves"].items():
+        system = name.removesuffix("_readout")
+        decoding = "readout" if name.endswith("_readout") else None
+        evaluations = results["systems"][system]["evaluations"]
+        evaluation = evaluations[decoding] if decoding else next(iter(evaluations.values()))
+        figures = evaluation["by_stratum"]["helper_only"]["blockage"]
+        assert curve["auc"] == pytest.approx(figures["auc"]), name
+        assert curve["point"][1] == pytest.approx(figures["recall"]), name  # its verdicts' true-positive rate
+    bev = results["systems"]["bev_injection"]["evaluations"]["likelihood"]["by_stratum"].get("helper_only", {})
+    has_both = 0 < bev.get("blockage", {}).get("positives", 0) < bev.get("blockage", {}).get("support", 0)
+    assert ("bev_injection" in roc["curves"]) == has_both
+    assert (out / "roc_helper_only_blockage.png").is_file() == bool(roc["curves"])
+
+
 def test_a_rerun_resumes_without_recomputing(experiment):
     out, results = experiment
     weights = out / "runs" / "bev_injection" / "connector" / "model.safetensors"

@@ -350,3 +350,54 @@ def test_a_huge_count_of_bootstrap_draws_is_printed_as_its_order_of_magnitude():
     results["paired"]["bev_injection - ego_llm_img_lidar"]["bootstrap"]["distinct_draws"] = distinct_draws(84)
     assert distinct_draws(84) == math.comb(167, 84)
     assert format_paired(results).endswith("Distinct bootstrap draws of the test episodes: 1.1e+49.")
+
+
+def test_the_roc_figure_is_drawn_from_the_results_curves_only(tmp_path):
+    from bev_connector.experiments.report import ROC_FIGURE, plot_roc
+
+    results = _results()
+    assert plot_roc(results, tmp_path / "none.png") is None and not (tmp_path / "none.png").exists()
+    results["roc"] = {"task": "blockage", "stratum": "helper_only", "curves": {
+        "bev_injection": {"fpr": [0.0, 0.1, 1.0], "tpr": [0.0, 0.8, 1.0], "auc": 0.85, "point": [0.0, 0.02],
+                          "prior_adjusted_point": [0.1, 0.8]},
+        "lstm": {"fpr": [0.0, 1.0], "tpr": [0.0, 1.0], "auc": 0.5, "point": [0.0, 0.0]},
+    }}  # fmt: skip
+    paths = write_report(results, tmp_path)
+    assert paths["roc"] == tmp_path / ROC_FIGURE and paths["roc"].stat().st_size > 10_000
+    assert paths["report"].read_text().count(f"]({ROC_FIGURE})") == 1
+
+
+def test_the_runner_draws_roc_curves_of_the_helper_only_blockages_with_each_systems_operating_point(tmp_path):
+    import dataclasses
+
+    from bev_connector.eval.metrics import roc_auc
+    from bev_connector.experiments.runner import ExperimentRunner
+
+    records = []
+    for index in range(40):
+        task = ("blockage", "los")[index % 2]
+        label = int(index % 8 < 3)
+        score = (1.0 if label else -1.0) * (index % 5) / 4 - 0.3  # ranks the classes partly, verdicts at > 0
+        records.append(EvalRecord(f"{index % 4}/{index}/{task}/0", index % 4, task, "noon", label,
+                                  int(score > 0), score))  # fmt: skip
+    fields = {r.sample_id: {"stratum": ("helper_only", "ego_visible")[int(r.sample_id.split("/")[1]) // 20],
+                            "scene_family": None} for r in records}  # fmt: skip
+    adjusted = [dataclasses.replace(r, prediction=int(r.score > -0.5)) for r in records]
+    unscored = [dataclasses.replace(r, score=None) for r in records]
+    runner = ExperimentRunner("small", tmp_path, progress=False)
+    evaluations = {"bev_injection": {"likelihood": records, "prior_adjusted": adjusted, "readout": records,
+                                     "helpers": {}},
+                   "ego_llm_img_lidar": {"likelihood": unscored, "helpers": {}}}  # fmt: skip
+    roc = runner._roc(evaluations, {"lstm": {"records": records}}, fields)
+    assert set(roc["curves"]) == {"bev_injection", "bev_injection_readout", "lstm"}  # the unscored one is left out
+    chosen = [r for r in records if r.task == "blockage" and r.sample_id.split("/")[1] in
+              {str(i) for i in range(20)}]  # fmt: skip
+    curve = roc["curves"]["bev_injection"]
+    assert curve["auc"] == pytest.approx(roc_auc([r.label for r in chosen], [r.score for r in chosen]))
+    positives = [r for r in chosen if r.label == 1]
+    negatives = [r for r in chosen if r.label == 0]
+    assert curve["point"] == [sum(r.score > 0 for r in negatives) / len(negatives),
+                              sum(r.score > 0 for r in positives) / len(positives)]  # fmt: skip
+    assert curve["prior_adjusted_point"] == [sum(r.score > -0.5 for r in negatives) / len(negatives),
+                                             sum(r.score > -0.5 for r in positives) / len(positives)]  # fmt: skip
+    assert "prior_adjusted_point" not in roc["curves"]["lstm"]

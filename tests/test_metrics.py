@@ -17,6 +17,7 @@ from bev_connector.eval.metrics import (
     records_from_dicts,
     records_to_dicts,
     roc_auc,
+    roc_curve,
 )
 
 
@@ -215,3 +216,23 @@ def test_evaluate_records_report_and_round_trip():
     low, high = report["intervals"]["overall"]["macro_accuracy"]
     assert low <= report["metrics"]["overall"]["macro_accuracy"] <= high
     assert records_from_dicts(records_to_dicts(records)) == records
+
+
+def test_the_roc_curve_encloses_the_auc_moves_ties_together_and_is_thinned_at_its_ends():
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    labels = rng.integers(0, 2, 400)
+    scores = np.round(rng.normal(labels * 1.0), 1)  # rounded: many ties
+    curve = roc_curve(labels, scores, max_points=10**6)
+    assert curve["fpr"][0] == curve["tpr"][0] == 0.0 and curve["fpr"][-1] == curve["tpr"][-1] == 1.0
+    assert np.all(np.diff(curve["fpr"]) >= 0) and np.all(np.diff(curve["tpr"]) >= 0)
+    assert len(curve["fpr"]) == len(np.unique(scores)) + 1  # one point per distinct score, plus the origin
+    assert np.trapezoid(curve["tpr"], curve["fpr"]) == pytest.approx(roc_auc(labels, scores))
+    thin = roc_curve(labels, scores, max_points=5)
+    assert len(thin["fpr"]) == 5 and thin["fpr"][0] == 0.0 and thin["tpr"][-1] == 1.0
+    assert roc_curve([0, 1, 1], [0.2, 0.9, 0.5]) == {"fpr": [0.0, 0.0, 0.0, 1.0], "tpr": [0.0, 0.5, 1.0, 1.0]}
+    with pytest.raises(ValueError, match="both classes"):
+        roc_curve([1, 1], [0.1, 0.2])
+    with pytest.raises(ValueError, match="finite values"):
+        roc_curve([0, 1], [0.1, float("nan")])

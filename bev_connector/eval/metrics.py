@@ -172,6 +172,39 @@ def roc_auc(labels: Sequence[int], scores: Sequence[float]) -> float:
     return (rank_sum - positives * (positives + 1) / 2.0) / (positives * negatives)
 
 
+def roc_curve(labels: Sequence[int], scores: Sequence[float], max_points: int = 101) -> dict[str, list[float]]:
+    """The ROC curve of `scores`: false- and true-positive rates as the threshold falls from above the highest
+    score to below the lowest, one point per distinct score (ties move together), thinned to at most
+    `max_points` points (the two ends always kept) so a results file stays small.
+
+    Args:
+        labels: `[N]` truths in {0, 1}, both classes present.
+        scores: `[N]` finite scores, higher meaning "more likely 1".
+        max_points: most points returned (>= 2).
+
+    Returns:
+        `{"fpr": [P], "tpr": [P]}`, both from 0 to 1, non-decreasing.
+    """
+    truth = _as_labels(labels, "labels")
+    values = np.asarray(scores, dtype=np.float64).reshape(-1)
+    if values.shape != truth.shape or not np.isfinite(values).all():
+        raise ValueError(f"scores must be {truth.size} finite values, one per label, got shape {values.shape}")
+    if max_points < 2:
+        raise ValueError(f"max_points must be >= 2, got {max_points}")
+    positives, negatives = int(truth.sum()), int(truth.size - truth.sum())
+    if positives == 0 or negatives == 0:
+        raise ValueError("a ROC curve needs both classes among the labels")
+    order = np.argsort(-values, kind="stable")
+    sorted_values, sorted_truth = values[order], truth[order]
+    last_of_tie = np.r_[np.flatnonzero(np.diff(sorted_values)), sorted_values.size - 1]
+    tpr = np.r_[0.0, np.cumsum(sorted_truth)[last_of_tie] / positives]
+    fpr = np.r_[0.0, np.cumsum(1 - sorted_truth)[last_of_tie] / negatives]
+    if fpr.size > max_points:
+        keep = np.unique(np.round(np.linspace(0, fpr.size - 1, max_points)).astype(int))
+        fpr, tpr = fpr[keep], tpr[keep]
+    return {"fpr": [float(v) for v in fpr], "tpr": [float(v) for v in tpr]}
+
+
 def _binary_metrics_arrays(truth: np.ndarray, predicted: np.ndarray) -> dict[str, float]:
     """`binary_metrics` on validated int64 arrays, -1 standing for `None`."""
     if truth.size == 0:

@@ -450,6 +450,48 @@ def plot_fig3(results: Mapping[str, Any], path: str | Path) -> Path | None:
     return path
 
 
+ROC_FIGURE = "roc_helper_only_blockage.png"
+
+
+def plot_roc(results: Mapping[str, Any], path: str | Path) -> Path | None:
+    """ROC curves of the scored systems on one task within one stratum (`results["roc"]`), each with the
+    operating point of its own verdicts (a dot) and, for the LLMs, of the prior-adjusted ones (a cross): a curve
+    far above the diagonal with its dot in the lower-left corner ranks the cases and still answers "No"."""
+    roc = results.get("roc") or {}
+    curves = roc.get("curves") or {}
+    if not curves:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axis = plt.subplots(figsize=(8.6, 4.4), dpi=120)
+    axis.plot([0, 1], [0, 1], color="0.6", linestyle=":", linewidth=1)
+    for index, (name, curve) in enumerate(curves.items()):
+        color = f"C{index % 10}"
+        title = SYSTEM_TITLES.get(name, name)
+        axis.plot(curve["fpr"], curve["tpr"], color=color, linewidth=1.4, label=f"{title} (AUC {100 * curve['auc']:.1f})")
+        axis.plot(*curve["point"], "o", color=color, markersize=6)
+        if "prior_adjusted_point" in curve:
+            axis.plot(*curve["prior_adjusted_point"], "x", color=color, markersize=7, markeredgewidth=2)
+    axis.set_xlabel("false-positive rate")
+    axis.set_ylabel("true-positive rate")
+    axis.set_xlim(0, 1)
+    axis.set_ylim(0, 1.01)
+    task = TASK_TITLES.get(roc.get("task", ""), roc.get("task", ""))
+    stratum = str(roc.get("stratum", "")).replace("_", "-")
+    axis.set_title(f"{task}, {stratum} questions\no: its verdicts, x: prior-adjusted verdicts", fontsize=9)
+    axis.set_aspect("equal")
+    axis.grid(alpha=0.3)
+    axis.legend(fontsize=6.5, loc="center left", bbox_to_anchor=(1.02, 0.5))
+    figure.tight_layout()
+    path = Path(path)
+    figure.savefig(path)
+    plt.close(figure)
+    return path
+
+
 def plot_fig4(results: Mapping[str, Any], path: str | Path) -> Path | None:
     """Grouped bars: macro-average accuracy per test weather, noon-trained systems, paper values as markers."""
     fig4 = results.get("fig4")
@@ -590,6 +632,11 @@ def format_report(results: Mapping[str, Any]) -> str:
                 auc_table,
                 "",
             ]
+        if decoding == "likelihood" and (results.get("roc") or {}).get("curves"):
+            lines += [
+                f"![ROC on the {results['roc']['stratum']} {results['roc']['task']} questions]({ROC_FIGURE})",
+                "",
+            ]
         lines += [
             f"## Table II: ablations ({decoding} decoding)",
             "",
@@ -647,13 +694,16 @@ def format_report(results: Mapping[str, Any]) -> str:
 
 
 def write_report(results: Mapping[str, Any], out_dir: str | Path) -> dict[str, Path]:
-    """Write `report.md`, `fig3_helpers.png` and `fig4_weather.png` into `out_dir`; return their paths."""
+    """Write `report.md`, `fig3_helpers.png`, `fig4_weather.png` and the ROC figure into `out_dir`; return their
+    paths."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = {"report": out_dir / "report.md"}
     paths["report"].write_text(format_report(results))
-    for name, plot in (("fig3", plot_fig3), ("fig4", plot_fig4)):
-        written = plot(results, out_dir / ("fig3_helpers.png" if name == "fig3" else "fig4_weather.png"))
+    figures = (("fig3", plot_fig3, "fig3_helpers.png"), ("fig4", plot_fig4, "fig4_weather.png"),
+               ("roc", plot_roc, ROC_FIGURE))  # fmt: skip
+    for name, plot, file_name in figures:
+        written = plot(results, out_dir / file_name)
         if written is not None:
             paths[name] = written
     return paths

@@ -43,8 +43,11 @@ from ..eval.metrics import (
     paired_bootstrap,
     records_from_dicts,
     records_to_dicts,
+    roc_auc,
+    roc_curve,
     with_sample_fields,
 )
+from ..eval.prior_adjustment import PRIOR_ADJUSTED
 from ..eval.test_questions import keep_questions
 from ..recipe_configs import resolve_recipe_config
 from ..redaction import command_line
@@ -69,6 +72,8 @@ PAIRED_COMPARISONS = (
     ("bev_injection_prior_adjusted", "ego_llm_img_lidar_prior_adjusted"),
     ("bev_injection_prior_adjusted", f"{HELPERS_DROPPED}_prior_adjusted"),
 )
+# the ROC figure's questions: the blockages that only a helper saw coming, the package's question
+ROC_TASK, ROC_STRATUM = "blockage", "helper_only"
 # a system name with one of these suffixes means that LLM system under another decoding than likelihood
 DECODING_SUFFIXES = {"_readout": "readout", "_prior_adjusted": "prior_adjusted"}
 
@@ -387,7 +392,7 @@ class ExperimentRunner:
     def _add_prior_adjusted(self, run: RunSpec, evaluation: dict[str, Any]) -> None:
         """The likelihood verdicts re-decided at the training prior's log-odds (`eval.prior_adjustment`), derived
         from the stored margins: no LLM pass, so finished runs gain it on re-assembly."""
-        from ..eval.prior_adjustment import PRIOR_ADJUSTED, prior_adjusted_records, training_label_priors
+        from ..eval.prior_adjustment import prior_adjusted_records, training_label_priors
 
         if "likelihood" not in evaluation:
             return
@@ -475,7 +480,6 @@ class ExperimentRunner:
     ) -> dict[str, Any]:
         """Every figure of the experiment as one JSON-ready dict (see `bev_connector.experiments.report`)."""
         from ..eval.evaluate import DECODINGS
-        from ..eval.prior_adjustment import PRIOR_ADJUSTED
         from ..eval.references import sample_fields
         from ..training.recipe import RESULTS_FILE as TRAIN_RESULTS
         from .steps import dataset_summary, probe_accuracies, reference_systems
@@ -535,6 +539,7 @@ class ExperimentRunner:
             "setup": self._setup(),
             "systems": systems,
             "paired": self._paired(evaluations, heads, fields),
+            "roc": self._roc(evaluations, heads, fields),
             "fig3": self._fig3(evaluations),
             "fig4": self._fig4(evaluations),
             "dataset": dataset,
@@ -637,6 +642,39 @@ class ExperimentRunner:
             "bootstrap_resamples": preset.bootstrap_resamples,
             "bootstrap unit": "episode",
         }
+
+    def _roc(
+        self,
+        evaluations: dict[str, dict[str, Any]],
+        heads: dict[str, dict[str, Any]],
+        fields: dict[str, dict[str, str | None]],
+    ) -> dict[str, Any]:
+        """ROC curves of `ROC_TASK` within `ROC_STRATUM` (the helper-only blockages) for every scored system: the
+        LLMs' margins, the connectors' readout logits, the helpers-dropped connector and the heads, each with the
+        operating point of its own verdicts (and, for the LLMs, of the prior-adjusted ones). Empty without strata
+        or without both classes there."""
+        sources: dict[str, tuple[list[EvalRecord], list[EvalRecord] | None]] = {}
+        for name, result in evaluations.items():
+            if "likelihood" in result:
+                sources[name] = (result["likelihood"], result.get(PRIOR_ADJUSTED))
+            if "readout" in result:
+                sources[f"{name}_readout"] = (result["readout"], None)
+        dropped = evaluations.get("bev_injection", {}).get("helpers", {}).get("0")
+        if dropped is not None:
+            sources[HELPERS_DROPPED] = (dropped, None)
+        sources.update({kind: (head["records"], None) for kind, head in heads.items()})
+        curves = {}
+        for name, (records, adjusted) in sources.items():
+            chosen = [r for r in with_sample_fields(records, fields) if r.task == ROC_TASK and r.stratum == ROC_STRATUM]
+            labels = [r.label for r in chosen]
+            if not chosen or any(r.score is None for r in chosen) or len(set(labels)) < 2:
+                continue
+            curve = roc_curve(labels, [r.score for r in chosen])
+            curves[name] = {**curve, "auc": roc_auc(labels, [r.score for r in chosen]), "point": _operating_point(chosen)}
+            if adjusted is not None:
+                kept = {r.sample_id for r in chosen}
+                curves[name]["prior_adjusted_point"] = _operating_point([r for r in adjusted if r.sample_id in kept])
+        return {"task": ROC_TASK, "stratum": ROC_STRATUM, "curves": curves}
 
     def _fig3(self, evaluations: dict[str, dict[str, Any]]) -> dict[str, Any]:
         preset = self.preset
@@ -770,6 +808,13 @@ class ExperimentRunner:
             data = {k: v for k, v in run.data.items() if k != "eval_weathers"}
             return dataclasses.replace(run, data=data)
         return run
+
+
+def _operating_point(records: Sequence[EvalRecord]) -> list[float]:
+    """`[false-positive rate, true-positive rate]` of the records' verdicts (an undecoded answer counts as wrong)."""
+    positives = [r for r in records if r.label == 1]
+    negatives = [r for r in records if r.label == 0]
+    return [sum(r.prediction == 1 for r in negatives) / len(negatives), sum(r.prediction == 1 for r in positives) / len(positives)]
 
 
 def _macro_point(records: Sequence[EvalRecord], preset: ExperimentPreset, **extra: Any) -> dict[str, Any]:
