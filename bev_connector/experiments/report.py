@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from ..eval.metrics import PAPER_TASK_METRICS
+from ..eval.prior_adjustment import PRIOR_ADJUSTED
 from ..tasks import STRATA, TASKS
 from .paper_numbers import FIG4, TABLE1, TABLE1_SYSTEMS, TABLE2, TABLE2_COLUMNS, TABLE2_SYSTEMS
 from .paper_numbers import SYSTEM_TITLES as PAPER_SYSTEM_TITLES
@@ -410,16 +411,32 @@ def format_fig4(results: Mapping[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def plot_fig3(results: Mapping[str, Any], path: str | Path) -> Path | None:
-    """Line plot of macro-average accuracy (with its interval) and per-task accuracy against helpers."""
-    fig3 = results.get("fig3")
-    if not fig3 or not fig3.get("points"):
-        return None
+def _pyplot() -> Any:
+    """`matplotlib.pyplot` on the non-interactive backend (reports are written on machines without a display)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    return plt
+
+
+def _save(figure: Any, path: str | Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    figure.tight_layout()
+    path = Path(path)
+    figure.savefig(path)
+    plt.close(figure)
+    return path
+
+
+def plot_fig3(results: Mapping[str, Any], path: str | Path) -> Path | None:
+    """Line plot of macro-average accuracy (with its interval) and per-task accuracy against helpers."""
+    fig3 = results.get("fig3")
+    if not fig3 or not fig3.get("points"):
+        return None
+    plt = _pyplot()
     points = fig3["points"]
     counts = [point["num_helpers"] for point in points]
     macro = [100 * point["macro_accuracy"] for point in points]
@@ -443,11 +460,7 @@ def plot_fig3(results: Mapping[str, Any], path: str | Path) -> Path | None:
     axis.grid(alpha=0.3)
     # beside the axes: inside, the legend would cover whichever curve sits in its corner
     axis.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))
-    figure.tight_layout()
-    path = Path(path)
-    figure.savefig(path)
-    plt.close(figure)
-    return path
+    return _save(figure, path)
 
 
 ROC_FIGURE = "roc_helper_only_blockage.png"
@@ -461,11 +474,7 @@ def plot_roc(results: Mapping[str, Any], path: str | Path) -> Path | None:
     curves = roc.get("curves") or {}
     if not curves:
         return None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     figure, axis = plt.subplots(figsize=(8.6, 4.4), dpi=120)
     axis.plot([0, 1], [0, 1], color="0.6", linestyle=":", linewidth=1)
     for index, (name, curve) in enumerate(curves.items()):
@@ -485,11 +494,7 @@ def plot_roc(results: Mapping[str, Any], path: str | Path) -> Path | None:
     axis.set_aspect("equal")
     axis.grid(alpha=0.3)
     axis.legend(fontsize=6.5, loc="center left", bbox_to_anchor=(1.02, 0.5))
-    figure.tight_layout()
-    path = Path(path)
-    figure.savefig(path)
-    plt.close(figure)
-    return path
+    return _save(figure, path)
 
 
 def plot_fig4(results: Mapping[str, Any], path: str | Path) -> Path | None:
@@ -497,11 +502,7 @@ def plot_fig4(results: Mapping[str, Any], path: str | Path) -> Path | None:
     fig4 = results.get("fig4")
     if not fig4 or not fig4.get("systems"):
         return None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     systems = list(fig4["systems"])
     weathers = sorted({weather for by_weather in fig4["systems"].values() for weather in by_weather})
     width = 0.8 / len(systems)
@@ -532,11 +533,7 @@ def plot_fig4(results: Mapping[str, Any], path: str | Path) -> Path | None:
     axis.set_title("Trained on noon, tested zero-shot per weather", fontsize=9)
     axis.legend(fontsize=7)
     axis.grid(axis="y", alpha=0.3)
-    figure.tight_layout()
-    path = Path(path)
-    figure.savefig(path)
-    plt.close(figure)
-    return path
+    return _save(figure, path)
 
 
 def format_report(results: Mapping[str, Any]) -> str:
@@ -569,7 +566,7 @@ def format_report(results: Mapping[str, Any]) -> str:
             headline,
             "",
         ]
-    adjusted = format_headline_table(results, "prior_adjusted")
+    adjusted = format_headline_table(results, PRIOR_ADJUSTED)
     if adjusted is not None:
         lines += [
             "## What the helpers add (prior-adjusted likelihood decoding)",

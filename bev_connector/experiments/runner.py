@@ -75,7 +75,7 @@ PAIRED_COMPARISONS = (
 # the ROC figure's questions: the blockages that only a helper saw coming, the package's question
 ROC_TASK, ROC_STRATUM = "blockage", "helper_only"
 # a system name with one of these suffixes means that LLM system under another decoding than likelihood
-DECODING_SUFFIXES = {"_readout": "readout", "_prior_adjusted": "prior_adjusted"}
+DECODING_SUFFIXES = {"_readout": "readout", f"_{PRIOR_ADJUSTED}": PRIOR_ADJUSTED}
 
 
 def _write_json(path: Path, content: Any) -> None:
@@ -571,14 +571,7 @@ class ExperimentRunner:
         LLMs' prior-adjusted verdicts), on the same test questions (likelihood decoding unless the pair names
         another): `{"A - B": paired_bootstrap(A, B)}`, plus one per stratum when
         the questions carry strata."""
-        records = {name: result["likelihood"] for name, result in evaluations.items() if "likelihood" in result}
-        records.update({kind: head["records"] for kind, head in heads.items()})
-        for suffix, decoding in DECODING_SUFFIXES.items():
-            records.update({f"{name}{suffix}": r[decoding] for name, r in evaluations.items() if decoding in r})
-        for key, suffix in (("helpers", ""), ("helpers_prior_adjusted", "_prior_adjusted")):
-            dropped = evaluations.get("bev_injection", {}).get(key, {}).get("0")
-            if dropped is not None:
-                records[f"{HELPERS_DROPPED}{suffix}"] = dropped
+        records = _record_sets(evaluations, heads)
         paired: dict[str, Any] = {}
         for a, b in PAIRED_COMPARISONS:
             if a not in records or b not in records:
@@ -653,18 +646,13 @@ class ExperimentRunner:
         LLMs' margins, the connectors' readout logits, the helpers-dropped connector and the heads, each with the
         operating point of its own verdicts (and, for the LLMs, of the prior-adjusted ones). Empty without strata
         or without both classes there."""
-        sources: dict[str, tuple[list[EvalRecord], list[EvalRecord] | None]] = {}
-        for name, result in evaluations.items():
-            if "likelihood" in result:
-                sources[name] = (result["likelihood"], result.get(PRIOR_ADJUSTED))
-            if "readout" in result:
-                sources[f"{name}_readout"] = (result["readout"], None)
-        dropped = evaluations.get("bev_injection", {}).get("helpers", {}).get("0")
-        if dropped is not None:
-            sources[HELPERS_DROPPED] = (dropped, None)
-        sources.update({kind: (head["records"], None) for kind, head in heads.items()})
+        sets = _record_sets(evaluations, heads)
+        adjusted_suffix = f"_{PRIOR_ADJUSTED}"
         curves = {}
-        for name, (records, adjusted) in sources.items():
+        for name, records in sets.items():
+            if name.endswith(adjusted_suffix):  # the same margins as `name` without it: a point on that curve
+                continue
+            adjusted = sets.get(f"{name}{adjusted_suffix}")
             chosen = [r for r in with_sample_fields(records, fields) if r.task == ROC_TASK and r.stratum == ROC_STRATUM]
             labels = [r.label for r in chosen]
             if not chosen or any(r.score is None for r in chosen) or len(set(labels)) < 2:
@@ -808,6 +796,21 @@ class ExperimentRunner:
             data = {k: v for k, v in run.data.items() if k != "eval_weathers"}
             return dataclasses.replace(run, data=data)
         return run
+
+
+def _record_sets(evaluations: dict[str, dict[str, Any]], heads: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """Every scored record set by system name: each LLM run's likelihood records under its own name and its other
+    decodings under `DECODING_SUFFIXES`, the heads' records, and BEV injection with its helpers masked
+    (`HELPERS_DROPPED`, likelihood and prior-adjusted)."""
+    records = {name: result["likelihood"] for name, result in evaluations.items() if "likelihood" in result}
+    records.update({kind: head["records"] for kind, head in heads.items()})
+    for suffix, decoding in DECODING_SUFFIXES.items():
+        records.update({f"{name}{suffix}": r[decoding] for name, r in evaluations.items() if decoding in r})
+    for key, suffix in (("helpers", ""), (f"helpers_{PRIOR_ADJUSTED}", f"_{PRIOR_ADJUSTED}")):
+        dropped = evaluations.get("bev_injection", {}).get(key, {}).get("0")
+        if dropped is not None:
+            records[f"{HELPERS_DROPPED}{suffix}"] = dropped
+    return records
 
 
 def _operating_point(records: Sequence[EvalRecord]) -> list[float]:
