@@ -81,3 +81,28 @@ def test_each_run_is_a_row_and_the_last_row_is_the_mean_and_sd_over_runs(tmp_pat
     with pytest.raises(SystemExit):
         main([str(tmp_path / "missing.json")])
     assert "is not a file" in capsys.readouterr().err
+
+
+def test_runs_of_different_recipes_get_their_own_blocks_and_are_never_averaged_together():
+    command = ("python recipes/train.py --dataset_dir D --cache_name camera+lidar{enc} --output_dir O{seed} --seed {seed} "
+               "--alignment_steps 1600{extra}")  # fmt: skip
+    runs = []
+    variants = ((0, 3, "", ""), (1, 4, "", "-encoder-seed1"), (0, 2, " --readout_from_answers True", ""))
+    for seed, every, extra, enc in variants:
+        run = _run(seed, every, 5)
+        run["commands"] = {"train": {"bev_injection": command.format(seed=seed, extra=extra, enc=enc)}}
+        runs.append(run)
+    lines = format_seed_table(runs).splitlines()
+    # the encoder seed in the cache's name and the seed do not split a recipe; readout_from_answers does
+    assert [line.split("|")[1].strip() for line in lines[2:]] == [
+        "**(no flags of its own)**", "0", "1", "mean ± SD (2 runs)", "**readout_from_answers=True**", "0", "mean ± SD (1 runs)",
+    ]  # fmt: skip
+    values = [seed_row(run)["bev_injection"] for run in runs[:2]]
+    column = [cell.strip() for cell in lines[0].strip("|").split("|")].index(
+        "BEV injection, blockage bal-acc (helper_only)"
+    )
+    assert lines[5].split("|")[1 + column].strip() == (
+        f"{100 * statistics.mean(values):.1f} ± {100 * statistics.stdev(values):.1f}"
+    )
+    # one recipe: no heading row
+    assert len(format_seed_table(runs[:2]).splitlines()) == 2 + 2 + 1

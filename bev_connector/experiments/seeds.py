@@ -9,6 +9,10 @@ verdicts (no LLM) and the two LLMs' ROC AUC there (their margins' ranking, whate
 differences of BEV injection against
 the ego-only LLM and against itself with its helpers dropped on the same questions, and each system's macro-average
 accuracy over every test question. The spread between seeds is what a single run's interval does not show.
+
+Runs of different recipes (the training flags of BEV injection's recorded command, the seeds, folders and cache's
+encoder seed aside) are never averaged together: each recipe gets its own rows and `mean ± SD` row, headed by the
+flags it does not share with every other run given.
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import statistics
 import sys
 from collections.abc import Mapping, Sequence
@@ -29,6 +34,8 @@ SYSTEMS = ("bev_injection", "ego_llm_img_lidar", "bev_injection_helpers_dropped"
 PAIRS = ("bev_injection - ego_llm_img_lidar", "bev_injection - bev_injection_helpers_dropped")
 # the connectors' own verdicts (the readout logit, no LLM): a seed whose LLM ignored its verdict token shows here
 READOUTS = ("bev_injection", "ego_llm_img_lidar")
+# flags of the recorded training command that name a run, not its recipe
+_RUN_FLAGS = frozenset({"seed", "output_dir", "dataset_dir", "disable_tqdm", "resume_from_checkpoint"})
 
 
 def _evaluation(results: Mapping[str, Any], system: str, decoding: str = "likelihood") -> Mapping[str, Any] | None:
@@ -62,6 +69,29 @@ def seed_row(results: Mapping[str, Any], task: str = "blockage", stratum: str = 
     return row
 
 
+def recipe_flags(results: Mapping[str, Any]) -> dict[str, str]:
+    """BEV injection's training flags as recorded in `results["commands"]`, without those that name the run
+    (seed, folders) and without the encoder seed in the cache's name (varied within a recipe, as the seed is)."""
+    command = results.get("commands", {}).get("train", {}).get("bev_injection", "")
+    flags = {}
+    for part in command.split(" --")[1:]:
+        key, _, value = part.partition(" ")
+        if key not in _RUN_FLAGS:
+            flags[key] = re.sub(r"-encoder-seed\d+$", "", value.strip())
+    return flags
+
+
+def _recipe_groups(runs: Sequence[Mapping[str, Any]]) -> list[tuple[str, list[Mapping[str, Any]]]]:
+    """The runs grouped by recipe, each group named by the flags that set it apart ("" when all runs share one)."""
+    flags = [recipe_flags(run) for run in runs]
+    shared = set.intersection(*(set(f.items()) for f in flags)) if flags else set()
+    groups: dict[str, list[Mapping[str, Any]]] = {}
+    for run, own in zip(runs, flags, strict=True):
+        name = ", ".join(f"{k}={v}" for k, v in sorted(set(own.items()) - shared))
+        groups.setdefault(name, []).append(run)
+    return sorted(groups.items())
+
+
 def _defined(value: float | None) -> bool:
     return value is not None and not math.isnan(float(value))
 
@@ -88,8 +118,8 @@ def _mean_sd(values: Sequence[float | None], signed: bool = False) -> str:
 def format_seed_table(
     runs: Sequence[Mapping[str, Any]], task: str = "blockage", stratum: str = "helper_only"
 ) -> str:
-    """Markdown: one row per run, sorted by (encoder seed, seed), then `mean ± SD` over the runs (sample SD)."""
-    rows = sorted((seed_row(r, task, stratum) for r in runs), key=lambda r: (r["encoder_seed"] or 0, r["seed"] or 0))
+    """Markdown: one row per run, sorted by (encoder seed, seed), then `mean ± SD` over the runs (sample SD); one
+    such block per recipe, headed by a row naming the recipe's own flags where the runs differ in recipe."""
     titles = [SYSTEM_TITLES.get(system, system) for system in SYSTEMS]
     readouts = [f"{SYSTEM_TITLES.get(system, system)} readout" for system in READOUTS]
     header = ["seed", "encoder seed", *(f"{t}, {task} bal-acc ({stratum})" for t in titles + readouts),
@@ -97,6 +127,17 @@ def format_seed_table(
               *(f"{' - '.join(SYSTEM_TITLES.get(s, s) for s in pair.split(' - '))} [95% CI]" for pair in PAIRS),
               *(f"{t}, macro acc" for t in titles)]  # fmt: skip
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    groups = _recipe_groups(runs)
+    for recipe, members in groups:
+        if len(groups) > 1:
+            lines.append("| " + " | ".join([f"**{recipe or '(no flags of its own)'}**"] + [""] * (len(header) - 1)) + " |")
+        lines += _group_lines(members, task, stratum)
+    return "\n".join(lines)
+
+
+def _group_lines(runs: Sequence[Mapping[str, Any]], task: str, stratum: str) -> list[str]:
+    rows = sorted((seed_row(r, task, stratum) for r in runs), key=lambda r: (r["encoder_seed"] or 0, r["seed"] or 0))
+    lines = []
     for row in rows:
         cells = [str(row["seed"]), str(row["encoder_seed"]), *(_percent(row[s]) for s in SYSTEMS),
                  *(_percent(row[f"{s}/readout"]) for s in READOUTS), *(_percent(row[f"{s}/auc"]) for s in READOUTS),
@@ -108,7 +149,7 @@ def format_seed_table(
                *(_mean_sd([row[f"{s}/auc"] for row in rows]) for s in READOUTS),
                *(_mean_sd(differences[p], signed=True) for p in PAIRS), *(_mean_sd([row[f"{s}/macro"] for row in rows]) for s in SYSTEMS)]  # fmt: skip
     lines.append("| " + " | ".join(summary) + " |")
-    return "\n".join(lines)
+    return lines
 
 
 def main(argv: Sequence[str] | None = None) -> int:
