@@ -390,3 +390,21 @@ def test_the_perception_oracle_replaces_the_encoder_for_every_system(experiment,
         assert results["systems"][name]["evaluations"], name
     with pytest.raises(ValueError, match="modalities"):
         get_preset("smoke").replace(features="visible_ground_truth")
+
+
+def test_a_rerun_with_other_training_flags_refuses_to_reuse_the_trained_connectors(experiment, tmp_path):
+    """A finished connector is reused only when this invocation would train it the same way."""
+    out, results = experiment
+    record = json.loads((out / "runs" / "bev_injection" / "connector" / "all_results.json").read_text())
+    assert record["fingerprint"] and record["command"] == results["commands"]["train"]["bev_injection"]
+    changed = get_preset("smoke").replace(training={**get_preset("smoke").training, "learning_rate": 3e-3})
+    with pytest.raises(ValueError, match="runs: bev_injection: .* trained with other flags .*fingerprint"):
+        run_experiments(changed, out, progress=False)
+    # a connector trained before fingerprints were recorded: checked against the folder's recorded command
+    from bev_connector.experiments.runner import check_trained_as_planned
+
+    legacy, planned = {"fingerprint": None}, results["commands"]["train"]["bev_injection"]
+    check_trained_as_planned("bev_injection", tmp_path, legacy, "f", planned, planned + " --disable_tqdm True")
+    check_trained_as_planned("bev_injection", tmp_path, legacy, "f", planned, None)  # nothing to check against
+    with pytest.raises(ValueError, match="trained by: .*--learning_rate 0.003"):
+        check_trained_as_planned("bev_injection", tmp_path, legacy, "f", planned, planned + " --learning_rate 0.003")

@@ -10,7 +10,9 @@ Stages (each caches its output under `OUT/`, so a rerun resumes where the last o
    camera, lidar), then its feature cache `DATASET/bev_cache/<modality>/`. A complete cache already in the dataset
    folder is reused as it is (its encoder is recorded in the results).
 3. **runs** `OUT/runs/<system>/connector/`: every connector of `plan_runs(preset)`, trained by the training recipe
-   (`run_training`, the function behind `recipes/train.py`), model selection on the validation split only.
+   (`run_training`, the function behind `recipes/train.py`), model selection on the validation split only. A
+   finished connector is reused only if this invocation would train it with the same flags
+   (`check_trained_as_planned`).
 4. **evaluation** `OUT/runs/<system>/evaluation.json`: the test split, answers decoded by candidate likelihood
    (every system) and by parsed generation (the preset's `generation_systems`); Fig. 3's helper counts.
 5. **heads** `OUT/heads/<kind>.json`: LSTM / GRU / Transformer heads, one per task, on the ego's cached windows.
@@ -49,6 +51,7 @@ from ..eval.metrics import (
 )
 from ..eval.prior_adjustment import PRIOR_ADJUSTED
 from ..eval.test_questions import keep_questions
+from ..output_guard import finished_record, run_fingerprint
 from ..recipe_configs import resolve_recipe_config
 from ..redaction import command_line
 from .plan import COLLABORATIVE_PREFIX, HEAD_KINDS, ExperimentPreset, RunSpec, get_preset, plan_runs
@@ -339,18 +342,37 @@ class ExperimentRunner:
         from ..training.recipe import RESULTS_FILE as TRAIN_RESULTS
         from ..training.recipe import run_training
 
+        recorded_commands = self._recorded_train_commands()
         self.commands.setdefault("train", {})
         for run in tqdm(self.runs, desc="train connectors", disable=not self.progress):
             argv = self.recipe_argv(run, caches[run.cache])
-            self.commands["train"][run.name] = command_line("python recipes/train.py", argv)
+            command = command_line("python recipes/train.py", argv)
+            self.commands["train"][run.name] = command
             connector_dir = self.run_dir(run) / "connector"
-            if (connector_dir / TRAIN_RESULTS).is_file():
+            fingerprint = run_fingerprint(parse_recipe_args(argv))
+            record = finished_record(connector_dir, TRAIN_RESULTS)
+            if record is not None:
+                check_trained_as_planned(
+                    run.name, connector_dir, record, fingerprint, command, recorded_commands.get(run.name)
+                )
                 self.log(f"runs: {run.name} already trained")
                 continue
             if any(connector_dir.glob("checkpoint-*")):
                 argv += ["--resume_from_checkpoint", "last"]  # an interrupted run continues
             self.log(f"runs: training {run.name} ({run.purpose})")
-            self._timed(f"train/{run.name}", lambda a=argv: run_training(*parse_recipe_args(a)))
+            self._timed(
+                f"train/{run.name}",
+                lambda a=argv, c=command, f=fingerprint: run_training(
+                    *parse_recipe_args(a), command=c, fingerprint=f
+                ),
+            )
+
+    def _recorded_train_commands(self) -> dict[str, str]:
+        """The training commands that the previous invocation's `results.json` recorded for each run."""
+        path = self.out / RESULTS_FILE
+        if not path.is_file():
+            return {}
+        return json.loads(path.read_text()).get("commands", {}).get("train", {})
 
     # ------------------------------------------------------------------------------------ 4. evaluation
     def backbone(self) -> tuple[Any, Any]:
@@ -853,6 +875,43 @@ def _preset_dict(preset: ExperimentPreset) -> dict[str, Any]:
 def _same_path(recorded: str | None, path: Path) -> bool:
     """Whether a path recorded in a cache's metadata names `path` (relative paths are taken from the cwd)."""
     return recorded is not None and Path(recorded).resolve() == Path(path).resolve()
+
+
+def _without_progress_flag(command: str) -> str:
+    return command.replace(" --disable_tqdm True", "")
+
+
+def check_trained_as_planned(
+    name: str,
+    connector_dir: Path,
+    record: dict[str, Any],
+    fingerprint: str,
+    command: str,
+    recorded_command: str | None,
+) -> None:
+    """Refuse to reuse a finished connector that was trained with other flags than this invocation plans.
+
+    The recipe records its fingerprint (`bev_connector.output_guard`) in `all_results.json`; a connector trained
+    before it did is checked against the training command of the folder's previous `results.json`, where there is
+    one (the progress flag aside). Without either, it is reused unchecked, as before.
+
+    Raises:
+        ValueError: the recorded fingerprint or command differs from this invocation's.
+    """
+    recorded = record.get("fingerprint")
+    if recorded is not None:
+        if recorded == fingerprint:
+            return
+        found = f"fingerprint {recorded}, this one {fingerprint}"
+    elif recorded_command is None or _without_progress_flag(recorded_command) == _without_progress_flag(command):
+        return
+    else:
+        found = f"trained by: {recorded_command}"
+    raise ValueError(
+        f"runs: {name}: {connector_dir} holds a connector trained with other flags than this invocation's "
+        f"({found}); this invocation would train it by: {command}. Rerun with the flags that trained it "
+        "(the folder's results.json records its experiments command), or use a new --out folder"
+    )
 
 
 def run_experiments(
