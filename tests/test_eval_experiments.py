@@ -396,15 +396,21 @@ def test_a_rerun_with_other_training_flags_refuses_to_reuse_the_trained_connecto
     """A finished connector is reused only when this invocation would train it the same way."""
     out, results = experiment
     record = json.loads((out / "runs" / "bev_injection" / "connector" / "all_results.json").read_text())
-    assert record["fingerprint"] and record["command"] == results["commands"]["train"]["bev_injection"]
+    planned = results["commands"]["train"]["bev_injection"]
+    assert record["fingerprint"] and record["command"] == planned
     changed = get_preset("smoke").replace(training={**get_preset("smoke").training, "learning_rate": 3e-3})
-    with pytest.raises(ValueError, match="runs: bev_injection: .* trained with other flags .*fingerprint"):
+    with pytest.raises(ValueError, match="runs: bev_injection: .* trained with other flags .*--learning_rate 0.003"):
         run_experiments(changed, out, progress=False)
-    # a connector trained before fingerprints were recorded: checked against the folder's recorded command
     from bev_connector.experiments.runner import check_trained_as_planned
 
-    legacy, planned = {"fingerprint": None}, results["commands"]["train"]["bev_injection"]
-    check_trained_as_planned("bev_injection", tmp_path, legacy, "f", planned, planned + " --disable_tqdm True")
-    check_trained_as_planned("bev_injection", tmp_path, legacy, "f", planned, None)  # nothing to check against
-    with pytest.raises(ValueError, match="trained by: .*--learning_rate 0.003"):
-        check_trained_as_planned("bev_injection", tmp_path, legacy, "f", planned, planned + " --learning_rate 0.003")
+    dataset = out / "dataset"
+    assert f"--dataset_dir {dataset}" in planned
+    # a flag spelled out at its default value, the progress bars off, another dataset folder: the same training
+    for same in (planned + " --alignment_eval_steps 0", planned + " --disable_tqdm True",
+                 planned.replace(str(dataset), str(tmp_path / "moved"))):  # fmt: skip
+        check_trained_as_planned("bev_injection", tmp_path, same, planned, dataset)
+    check_trained_as_planned("bev_injection", tmp_path, None, planned, dataset)  # nothing to check against
+    for other in (planned + " --learning_rate 0.003", planned + " --no_such_flag 1"):
+        with pytest.raises(ValueError, match="trained by: .*(--learning_rate 0.003|--no_such_flag)"):
+            check_trained_as_planned("bev_injection", tmp_path, other, planned, dataset)
+

@@ -58,8 +58,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
         default=[],
         metavar="FIELD=VALUE",
         help="a recipes/train.py field for every connector run, on top of the preset's (repeatable; the value "
-        "is read as YAML), e.g. --training alignment_steps=400; use a new --out, since a rerun into a "
-        "folder keeps the connectors it holds",
+        "is read as YAML), e.g. --training alignment_steps=400 or --training readout_from_answers=false; "
+        "a rerun into a folder whose connectors were trained otherwise stops and names both: use a new --out",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars or stage messages")
 
@@ -106,7 +106,13 @@ def preset_from_args(args: argparse.Namespace) -> Any:
     if args.helper_counts is not None:
         changes["helper_counts"] = tuple(int(k) for k in args.helper_counts.split(","))
     if args.training:
-        changes["training"] = {**preset.training, **training_overrides(args.training)}
+        overrides = training_overrides(args.training)
+        # a connector field the preset sets (e.g. readout_from_answers) is replaced where the preset keeps it, or
+        # the preset's value, merged after the training fields, would win; a run's own fields still win
+        own = {key: value for key, value in overrides.items() if key in preset.connector}
+        changes["training"] = {**preset.training, **{k: v for k, v in overrides.items() if k not in own}}
+        if own:
+            changes["connector"] = {**preset.connector, **own}
     return preset.replace(**changes) if changes else preset
 
 

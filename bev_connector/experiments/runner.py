@@ -352,9 +352,8 @@ class ExperimentRunner:
             fingerprint = run_fingerprint(parse_recipe_args(argv))
             record = finished_record(connector_dir, TRAIN_RESULTS)
             if record is not None:
-                check_trained_as_planned(
-                    run.name, connector_dir, record, fingerprint, command, recorded_commands.get(run.name)
-                )
+                recorded = record.get("command") or recorded_commands.get(run.name)
+                check_trained_as_planned(run.name, connector_dir, recorded, command, self.dataset_dir)
                 self.log(f"runs: {run.name} already trained")
                 continue
             if any(connector_dir.glob("checkpoint-*")):
@@ -877,40 +876,49 @@ def _same_path(recorded: str | None, path: Path) -> bool:
     return recorded is not None and Path(recorded).resolve() == Path(path).resolve()
 
 
-def _without_progress_flag(command: str) -> str:
-    return command.replace(" --disable_tqdm True", "")
+def _command_fingerprint(command: str, dataset_dir: Path) -> str | None:
+    """A digest of what a `python recipes/train.py ...` command trains: its recipe arguments read against
+    `dataset_dir` (a moved experiment folder keeps its connectors: the runner checks the dataset's content
+    itself), with the connector flags resolved into the `BevConnectorConfig` they build (so a flag spelled out
+    at the config's default is the same connector). None if the command no longer parses."""
+    import shlex
+    from types import SimpleNamespace
+
+    from ..configuration_bev_connector import BevConnectorConfig
+    from ..training.arguments import parse_recipe_args
+
+    argv = shlex.split(command)[2:]
+    if "--dataset_dir" in argv[:-1]:
+        argv[argv.index("--dataset_dir") + 1] = str(dataset_dir)
+    try:
+        model_args, data_args, connector_args, training_args = parse_recipe_args(argv)
+        connector = SimpleNamespace(**BevConnectorConfig(**connector_args.overrides()).to_dict())
+    except (SystemExit, ValueError):
+        return None
+    return run_fingerprint((model_args, data_args, connector, training_args))
 
 
 def check_trained_as_planned(
-    name: str,
-    connector_dir: Path,
-    record: dict[str, Any],
-    fingerprint: str,
-    command: str,
-    recorded_command: str | None,
+    name: str, connector_dir: Path, recorded_command: str | None, command: str, dataset_dir: Path
 ) -> None:
     """Refuse to reuse a finished connector that was trained with other flags than this invocation plans.
 
-    The recipe records its fingerprint (`bev_connector.output_guard`) in `all_results.json`; a connector trained
-    before it did is checked against the training command of the folder's previous `results.json`, where there is
-    one (the progress flag aside). Without either, it is reused unchecked, as before.
+    The two training commands are compared by their recipe fingerprints (`bev_connector.output_guard`), so a flag
+    spelled out at its default value, the progress bars or the folders do not count. `recorded_command` is the
+    one in the connector's `all_results.json`, or for a connector trained before it was recorded there, the one in
+    the experiment folder's previous `results.json`; without either the connector is reused unchecked.
 
     Raises:
-        ValueError: the recorded fingerprint or command differs from this invocation's.
+        ValueError: the recorded command trains another configuration (or no longer parses).
     """
-    recorded = record.get("fingerprint")
-    if recorded is not None:
-        if recorded == fingerprint:
-            return
-        found = f"fingerprint {recorded}, this one {fingerprint}"
-    elif recorded_command is None or _without_progress_flag(recorded_command) == _without_progress_flag(command):
+    if recorded_command is None:
         return
-    else:
-        found = f"trained by: {recorded_command}"
+    if _command_fingerprint(recorded_command, dataset_dir) == _command_fingerprint(command, dataset_dir):
+        return
     raise ValueError(
         f"runs: {name}: {connector_dir} holds a connector trained with other flags than this invocation's "
-        f"({found}); this invocation would train it by: {command}. Rerun with the flags that trained it "
-        "(the folder's results.json records its experiments command), or use a new --out folder"
+        f"(trained by: {recorded_command}; this invocation would train it by: {command}). Rerun with the flags "
+        "that trained it (the folder's results.json records its experiments command), or use a new --out folder"
     )
 
 
