@@ -414,3 +414,33 @@ def test_a_rerun_with_other_training_flags_refuses_to_reuse_the_trained_connecto
         with pytest.raises(ValueError, match="trained by: .*(--learning_rate 0.003|--no_such_flag)"):
             check_trained_as_planned("bev_injection", tmp_path, other, planned, dataset)
 
+
+def test_every_benchmark_run_builds_a_valid_connector_config(tmp_path):
+    """The benchmark preset's readout start holds for every run with a readout token; the paper's recipe has none."""
+    preset = get_preset("benchmark")
+    runner = ExperimentRunner(preset, tmp_path / "x", dataset_dir=tmp_path / "data")
+    for run in plan_runs(preset):
+        _, _, connector_args, training_args = parse_recipe_args(runner.recipe_argv(run, "camera+lidar"))
+        config = BevConnectorConfig(**connector_args.overrides())
+        assert config.readout_from_answers == (run.name != "lm_loss_only"), run.name
+        assert training_args.alignment_steps == (0 if run.name == "lm_loss_only" else 1600), run.name
+
+
+def test_a_connector_field_of_the_preset_is_replaced_from_the_command_line(tmp_path):
+    """`--training readout_from_answers=false` turns off the preset's readout start (merged after the training
+    fields, the preset's own value would otherwise win)."""
+    import argparse
+
+    from bev_connector.experiments.cli import configure, preset_from_args
+
+    parser = argparse.ArgumentParser()
+    configure(parser)
+    for value, expected in (("false", False), ("true", True)):
+        args = parser.parse_args(["--preset", "benchmark", "--out", "x", "--training", f"readout_from_answers={value}"])
+        preset = preset_from_args(args)
+        runner = ExperimentRunner(preset, tmp_path / "x", dataset_dir=tmp_path / "data")
+        for run in plan_runs(preset):
+            connector_args = parse_recipe_args(runner.recipe_argv(run, "camera+lidar"))[2]
+            config = BevConnectorConfig(**connector_args.overrides())
+            # the paper's recipe has no readout token, so its own field still wins
+            assert config.readout_from_answers == (expected and run.name != "lm_loss_only"), (run.name, value)

@@ -231,6 +231,7 @@ PRESETS: dict[str, ExperimentPreset] = {
             "qformer_intermediate_size": 64,
             "aggregator_channels": 16,
             **_SMALL_CONNECTOR_RECIPE,
+            "readout_from_answers": True,  # the benchmark preset's start, so the tests run its path too
         },
         encoder_config="recipes/configs/encoder_smoke.yaml",
         # a coarse 32 x 32 grid (4 m cells) keeps every connector forward cheap
@@ -304,10 +305,26 @@ PRESETS: dict[str, ExperimentPreset] = {
     ),
 }
 
-# `benchmark`: the `small` preset's backbone and connector recipe unchanged (alignment, joint probe loss, weighted
-# verdict, readout token), so that what moves between the two tables is the data
+# `benchmark`: the `small` preset's backbone and connector recipe (alignment, joint probe loss, weighted verdict,
+# readout token) with two changes measured on this data (results/benchmark/README.md). Stage 1 runs four times as
+# long (1 600 steps, scored on 600 validation questions every 400 and the best connector kept): at 400 steps
+# neither connector learned blockage at four seeds. The readout token starts at the frozen LLM's own "Yes" / "No"
+# embeddings: from a random start the LLM passed the connector's helper-only blockage verdict on at one of two
+# seeds (+0.7 and +6.2 points over the ego-only LLM), from the answers at both (+22.6 and +17.5, the ego-only LLM
+# under the same start).
+_BENCHMARK_TRAINING = {
+    **_SMALL_TRAINING,
+    "alignment_steps": 1600,
+    "alignment_eval_steps": 400,
+    "max_eval_samples": 600,
+    "eval_steps": 80,
+    "save_steps": 80,
+}
+_BENCHMARK_CONNECTOR_RECIPE = {**_SMALL_CONNECTOR_RECIPE, "readout_from_answers": True}
 PRESETS["benchmark"] = PRESETS["small"].replace(
     name="benchmark",
+    training=_BENCHMARK_TRAINING,
+    connector=_BENCHMARK_CONNECTOR_RECIPE,
     simulate_preset="benchmark",
     simulate_overrides={},
     # +-144 m in 4 m cells: the RSU and the `beyond_range` blockers lie up to about 131 m from the ego
@@ -332,6 +349,10 @@ PRESETS["benchmark"] = PRESETS["small"].replace(
 # helpers) beside the full one. Too few test episodes to separate systems: `benchmark` does.
 PRESETS["demo"] = PRESETS["benchmark"].replace(
     name="demo",
+    # the recipe whose time and output the README reports (the `small` preset's): the benchmark's longer stage 1
+    # and readout_from_answers are not yet measured at this size
+    training=dict(_SMALL_TRAINING),
+    connector=dict(_SMALL_CONNECTOR_RECIPE),
     simulate_overrides={"num_episodes": 30, "cameras": {"width": 64, "height": 64}},
     encoder={"bev_height": 48, "bev_width": 48, "frame_stride": 2},
     modalities=("camera+lidar",),
@@ -373,7 +394,7 @@ def plan_runs(preset: ExperimentPreset) -> list[RunSpec]:
         RunSpec(
             "lm_loss_only",
             "camera+lidar",
-            connector={"use_readout_token": False, "readout_asked_task": False},
+            connector={"use_readout_token": False, "readout_asked_task": False, "readout_from_answers": False},
             training={
                 "alignment_steps": 0,
                 "probe_loss_weight": 0.0,
