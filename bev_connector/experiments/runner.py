@@ -349,7 +349,6 @@ class ExperimentRunner:
             command = command_line("python recipes/train.py", argv)
             self.commands["train"][run.name] = command
             connector_dir = self.run_dir(run) / "connector"
-            fingerprint = run_fingerprint(parse_recipe_args(argv))
             record = finished_record(connector_dir, TRAIN_RESULTS)
             if record is not None:
                 recorded = record.get("command") or recorded_commands.get(run.name)
@@ -361,9 +360,7 @@ class ExperimentRunner:
             self.log(f"runs: training {run.name} ({run.purpose})")
             self._timed(
                 f"train/{run.name}",
-                lambda a=argv, c=command, f=fingerprint: run_training(
-                    *parse_recipe_args(a), command=c, fingerprint=f
-                ),
+                lambda a=argv, c=command: run_training(*parse_recipe_args(a), command=c),
             )
 
     def _recorded_train_commands(self) -> dict[str, str]:
