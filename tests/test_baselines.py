@@ -102,6 +102,29 @@ def test_training_repeats_with_its_seed(splits):
     assert any(not torch.equal(t, other.state_dict()[n]) for n, t in first.state_dict().items())
 
 
+def test_training_on_rows_of_a_window_table_is_training_on_the_copied_windows(splits):
+    """`train_rows` / `validation_rows` let examples share a window without copying it: same draws, same head."""
+    (train_bev, train_labels), (val_bev, val_labels), _ = splits
+    config = SequenceHeadConfig(kind="gru", in_channels=CHANNELS, num_frames=FRAMES, stem_channels=8, hidden_size=16)
+    rows = torch.tensor([5, 3, 3, 60, 7, 5, 11, 42] * 4)  # 32 examples over 6 windows, some read twice
+    val_rows = torch.tensor([0, 2, 2, 9])
+    arguments = HeadTrainingArguments(seed=0, max_epochs=2, batch_size=8)
+    copied = train_sequence_head(
+        config, train_bev[rows], train_labels[rows], val_bev[val_rows], val_labels[val_rows], arguments
+    )
+    shared = train_sequence_head(
+        config, train_bev, train_labels[rows], val_bev, val_labels[val_rows], arguments,
+        train_rows=rows, validation_rows=val_rows,
+    )  # fmt: skip
+    for name, tensor in copied.model.state_dict().items():
+        assert torch.equal(tensor, shared.model.state_dict()[name]), name
+    assert copied.history == shared.history
+    with pytest.raises(ValueError, match="train rows must index"):
+        train_sequence_head(config, train_bev[:4], train_labels[:2], val_bev, val_labels, train_rows=torch.tensor([0, 9]))
+    with pytest.raises(ValueError, match=r"labels must be \[N\] with N=2"):
+        train_sequence_head(config, train_bev, train_labels[:3], val_bev, val_labels, train_rows=torch.tensor([0, 1]))
+
+
 def test_bfloat16_heads_compute_what_float32_heads_do_and_learn(splits):
     (train_bev, train_labels), (val_bev, val_labels), (test_bev, test_labels) = splits
     shape = dict(kind="lstm", in_channels=CHANNELS, num_frames=FRAMES, stem_channels=16, hidden_size=32)

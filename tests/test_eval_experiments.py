@@ -87,6 +87,24 @@ def test_the_collaborative_head_reads_the_helpers_and_is_compared_with_the_ego_o
     assert "collaborative LSTM (fused helpers)" in (out / "report.md").read_text()
 
 
+def test_the_test_split_predicted_a_frame_at_a_time_gives_the_heads_records(experiment):
+    """The heads gather the test windows in blocks of frames after training (all at once is more than 24 GB on
+    the benchmark with the fused helpers): one frame per block gives the same records in the same order."""
+    from bev_connector.experiments.steps import run_sequence_heads
+
+    out, results = experiment
+    stored = json.loads((out / "heads" / "collaborative_lstm.json").read_text())
+    cache = get_preset("smoke").cache_name("camera+lidar")
+    again = run_sequence_heads(
+        "collaborative_lstm", out / "dataset", cache, get_preset("smoke"), progress=False, test_block_frames=1
+    )
+    assert len({(r["episode_id"], r["sample_id"].split("/")[1]) for r in stored["records"]}) > 1  # several blocks
+    assert [r["sample_id"] for r in again["records"]] == [r["sample_id"] for r in stored["records"]]
+    assert [r["prediction"] for r in again["records"]] == [r["prediction"] for r in stored["records"]]
+    assert again["records"][0]["score"] == pytest.approx(stored["records"][0]["score"], abs=1e-4)
+    assert [r["score"] for r in again["records"]] == pytest.approx([r["score"] for r in stored["records"]], abs=1e-4)
+
+
 def test_likelihood_and_head_records_carry_the_score_behind_their_verdict(experiment):
     """The margin log p(Yes) - log p(No) (a head's logit margin) decides each verdict and gives the task's AUC."""
     out, results = experiment

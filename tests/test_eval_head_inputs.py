@@ -52,8 +52,8 @@ def test_symmetric_window_and_task_selection():
     assert windows.inputs()[0, :, 0, 0, 0].tolist() == [20.0, 30.0, 40.0]
     los = windows.of_task("los")
     assert len(los) == 2 and los.samples["sample_id"] == ["0/3/los/0", "0/3/los/1"]
-    inputs, labels = los.distinct()  # the two paraphrases collapse to one training row
-    assert inputs.shape[0] == 1 and labels.tolist() == [1]
+    rows, labels = los.distinct_rows()  # the two paraphrases collapse to one training row
+    assert rows.tolist() == [0] and labels.tolist() == [1]  # frame (0, 3) is the table's first row
 
 
 def test_no_samples_is_refused():

@@ -217,12 +217,18 @@ class TrainedHead:
         }
 
 
-def _check_split(bev: torch.Tensor, labels: torch.Tensor, name: str) -> None:
+def _check_split(bev: torch.Tensor, labels: torch.Tensor, name: str, rows: torch.Tensor | None = None) -> None:
     if bev.ndim != 5:
         raise ValueError(f"{name} bev must be [N, T, C, H, W], got shape {tuple(bev.shape)}")
-    if labels.ndim != 1 or labels.shape[0] != bev.shape[0]:
-        raise ValueError(f"{name} labels must be [N] with N={bev.shape[0]}, got shape {tuple(labels.shape)}")
-    if bev.shape[0] == 0:
+    if rows is not None:
+        if rows.ndim != 1 or rows.dtype != torch.long:
+            raise ValueError(f"{name} rows must be a [N] int64 tensor, got {rows.dtype} of shape {tuple(rows.shape)}")
+        if rows.numel() and not bool(((rows >= 0) & (rows < bev.shape[0])).all()):
+            raise ValueError(f"{name} rows must index the {bev.shape[0]} windows of {name} bev")
+    examples = bev.shape[0] if rows is None else rows.shape[0]
+    if labels.ndim != 1 or labels.shape[0] != examples:
+        raise ValueError(f"{name} labels must be [N] with N={examples}, got shape {tuple(labels.shape)}")
+    if examples == 0:
         raise ValueError(f"{name} split is empty")
     if not bool(((labels == 0) | (labels == 1)).all()):
         raise ValueError(f"{name} labels must be 0 or 1")
@@ -241,9 +247,13 @@ def predict_logits(
 
 
 def _loss_and_accuracy(
-    model: SequenceHead, bev: torch.Tensor, labels: torch.Tensor, weight: torch.Tensor
+    model: SequenceHead,
+    bev: torch.Tensor,
+    labels: torch.Tensor,
+    weight: torch.Tensor | None,
+    rows: torch.Tensor | None = None,
 ) -> tuple:
-    logits = predict_logits(model, bev)
+    logits = predict_logits(model, bev, rows=rows)
     loss = F.cross_entropy(logits, labels, weight=weight).item()
     accuracy = (logits.argmax(-1) == labels).float().mean().item()
     return loss, accuracy
@@ -258,23 +268,30 @@ def train_sequence_head(
     arguments: HeadTrainingArguments | None = None,
     description: str = "head",
     progress: bool = True,
+    train_rows: torch.Tensor | None = None,
+    validation_rows: torch.Tensor | None = None,
 ) -> TrainedHead:
     """Train one head from scratch; return the weights of the epoch with the lowest validation loss.
 
     Args:
         config: the head's shape.
-        train_bev: `[N, T, C, H, W]` ego windows of the training split (any float dtype).
+        train_bev: `[N, T, C, H, W]` windows of the training split (any float dtype), or with `train_rows` the
+            `[F, T, C, H, W]` table of windows the examples read.
         train_labels: `[N]` labels in {0, 1}.
         validation_bev, validation_labels: the same for the validation split (early stopping only).
         arguments: optimiser and stopping settings; the seed fixes initialisation and shuffling.
         description: label of the progress bar.
         progress: show the progress bar.
+        train_rows, validation_rows: `[N]` int64, the row of the window table each example reads; batches are
+            gathered from it, so examples that share a window (the tasks of one frame) need no copy of it. The
+            same draws as passing `train_bev[train_rows]`.
     """
     arguments = arguments or HeadTrainingArguments()
     train_labels = train_labels.long()
     validation_labels = validation_labels.long()
-    _check_split(train_bev, train_labels, "train")
-    _check_split(validation_bev, validation_labels, "validation")
+    _check_split(train_bev, train_labels, "train", train_rows)
+    _check_split(validation_bev, validation_labels, "validation", validation_rows)
+    examples = train_labels.shape[0]
     torch.manual_seed(arguments.seed)
     generator = torch.Generator().manual_seed(arguments.seed)
     model = SequenceHead(config)
@@ -283,7 +300,7 @@ def train_sequence_head(
     optimizer = torch.optim.AdamW(
         model.parameters(), lr=arguments.learning_rate, weight_decay=arguments.weight_decay
     )
-    steps_per_epoch = math.ceil(train_bev.shape[0] / arguments.batch_size)
+    steps_per_epoch = math.ceil(examples / arguments.batch_size)
     scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(
         optimizer, T_max=steps_per_epoch * arguments.max_epochs
     )
@@ -294,25 +311,26 @@ def train_sequence_head(
     )
     for epoch in progress:
         model.train()
-        order = torch.randperm(train_bev.shape[0], generator=generator)
+        order = torch.randperm(examples, generator=generator)
         total = 0.0
         for start in range(0, order.numel(), arguments.batch_size):
             index = order[start : start + arguments.batch_size]
             if index.numel() < 2:  # BatchNorm needs two samples in training mode
                 continue
-            loss = F.cross_entropy(model(train_bev[index]), train_labels[index], weight=weight)
+            windows = train_bev[index if train_rows is None else train_rows[index]]
+            loss = F.cross_entropy(model(windows), train_labels[index], weight=weight)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
             scheduler.step()
             total += loss.item() * index.numel()
         validation_loss, validation_accuracy = _loss_and_accuracy(
-            model, validation_bev, validation_labels, weight
+            model, validation_bev, validation_labels, weight, validation_rows
         )
         history.append(
             {
                 "epoch": epoch,
-                "train_loss": total / train_bev.shape[0],
+                "train_loss": total / examples,
                 "validation_loss": validation_loss,
                 "validation_accuracy": validation_accuracy,
             }

@@ -60,11 +60,12 @@ class HeadWindows:
     def labels(self) -> torch.Tensor:
         return torch.as_tensor(self.samples["label"], dtype=torch.long)
 
-    def distinct(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """`(inputs [M, T, C, H, W], labels [M])` with one row per distinct (frame, label) pair.
+    def distinct_rows(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """`(rows [M], labels [M])`: one row of `bev` per distinct (frame, label) pair, for training.
 
         Within one task a frame has one label, so this drops the paraphrase duplicates, which would only
-        re-weight the training loss.
+        re-weight the training loss. The rows index `bev` (`train_sequence_head(..., train_rows=rows)`) instead
+        of copying the windows out: with the fused helpers a split's windows are gigabytes.
         """
         pairs = sorted(
             {
@@ -72,8 +73,8 @@ class HeadWindows:
                 for f, label in zip(self.frame_of_sample.tolist(), self.samples["label"], strict=True)
             }
         )
-        frames = torch.as_tensor([f for f, _ in pairs], dtype=torch.long)
-        return self.bev[frames], torch.as_tensor([label for _, label in pairs], dtype=torch.long)
+        rows = torch.as_tensor([f for f, _ in pairs], dtype=torch.long)
+        return rows, torch.as_tensor([label for _, label in pairs], dtype=torch.long)
 
 
 SAMPLE_COLUMNS = ("sample_id", "episode_id", "frame_index", "task", "weather", "label")
@@ -88,7 +89,7 @@ def head_windows(
     rsu_positions: Mapping[int, np.ndarray] | None = None,
     bev_range_m: float | None = None,
     num_helpers: int = 0,
-    chunk_frames: int = 256,
+    chunk_frames: int | None = None,
 ) -> HeadWindows:
     """Gather the window `[T, C', H, W]` of every sample from a BEV feature cache.
 
@@ -108,7 +109,9 @@ def head_windows(
         rsu_positions: `{episode_id: [3]}` the RSU antenna's world position (`load_rsu_positions`), or `None`.
         bev_range_m: half-width of the cache's grid (needed with `rsu_positions` or helpers).
         num_helpers: helper slots to fuse (0: ego only; the dataset's helpers beyond these are left out).
-        chunk_frames: distinct frames gathered at once (bounds the memory beyond the result's).
+        chunk_frames: distinct frames gathered at once (bounds the memory beyond the result's); by default 256
+            for the ego alone and fewer with helpers, so that a chunk holds about 256 agent windows (each
+            helper's is also warped in float32).
     """
     columns = {key: list(samples[key]) for key in SAMPLE_COLUMNS}
     if not columns["sample_id"]:
@@ -123,6 +126,8 @@ def head_windows(
     position = {key: row for row, key in enumerate(distinct)}
     bev: torch.Tensor | None = None
     # a chunk of frames at a time: the gathered windows of every agent are 1 + num_helpers times the result
+    if chunk_frames is None:
+        chunk_frames = max(1, 256 // (1 + num_helpers))
     for begin in range(0, len(distinct), chunk_frames):
         block = _windows(
             cache, meta, distinct[begin : begin + chunk_frames], num_frames, temporal_window, rsu_positions,

@@ -295,10 +295,12 @@ def run_sequence_heads(
     preset: Any,
     progress: bool = True,
     test_ids: set[str] | None = None,
+    test_block_frames: int = 256,
 ) -> dict[str, Any]:
     """Train one `kind` head per task (train split), early-stopped on validation, and predict the test split (its
     `test_ids` questions only, when given). The train and validation questions are those of every
-    `preset.head_frame_stride`-th frame.
+    `preset.head_frame_stride`-th frame; the test split's windows are gathered `test_block_frames` distinct
+    frames at a time, after training.
 
     `kind` is a `SequenceHeadConfig.kind` (the head reads the ego's windows) or `collaborative_<kind>` (the ego's
     windows beside the max-fused helpers', `head_windows(num_helpers=max_agents - 1)`). Returns
@@ -334,38 +336,83 @@ def run_sequence_heads(
             column = "frame_index"
         return samples if keep is None else samples.filter(keep, input_columns=column)
 
-    splits = {split: head_windows(cache, questions(split), num_frames, window, **inputs) for split in SPLITS}
+    # train and validation at once (the heads train on them); the test split afterwards, a block of frames at a
+    # time: with the fused helpers a frame's window is 5.6 MB on the benchmark, and every split at once is more
+    # than 24 GB
+    splits = {split: head_windows(cache, questions(split), num_frames, window, **inputs) for split in SPLITS[:2]}
     channels = int(splits["train"].bev.shape[2])
     head_fields = dict(preset.head)
-    records: list[EvalRecord] = []
+    models: dict[str, Any] = {}
     training: dict[str, Any] = {}
     for task_index, task in enumerate(TASKS):
-        train, validation, test = (splits[s].of_task(task) for s in SPLITS)
-        if len(train) == 0 or len(validation) == 0 or len(test) == 0:
+        train, validation = (splits[s].of_task(task) for s in SPLITS[:2])
+        if len(train) == 0 or len(validation) == 0:
             training[task] = {"skipped": f"no {task} samples in one of the splits"}
             continue
         config = SequenceHeadConfig(kind=kind, in_channels=channels, num_frames=num_frames, **head_fields)
         arguments = HeadTrainingArguments(seed=preset.seed + task_index, **preset.head_training)
-        train_bev, train_labels = train.distinct()
-        validation_bev, validation_labels = validation.distinct()
+        train_rows, train_labels = train.distinct_rows()
+        validation_rows, validation_labels = validation.distinct_rows()
         trained = train_sequence_head(
-            config, train_bev, train_labels, validation_bev, validation_labels, arguments, f"{kind}/{task}",
-            progress=progress,
-        )
-        logits = predict_logits(trained.model, test.bev, rows=test.frame_of_sample)  # [N, 2]
-        predictions, margins = logits.argmax(-1).tolist(), (logits[:, 1] - logits[:, 0]).tolist()
-        samples = test.samples
-        records += [
-            EvalRecord(samples["sample_id"][i], int(samples["episode_id"][i]), task, samples["weather"][i],
-                       int(samples["label"][i]), int(predictions[i]), float(margins[i]))
-            for i in range(len(test))
-        ]  # fmt: skip
+            config, train.bev, train_labels, validation.bev, validation_labels, arguments, f"{kind}/{task}",
+            progress=progress, train_rows=train_rows, validation_rows=validation_rows,
+        )  # fmt: skip
+        models[task] = trained.model
         training[task] = {
             **trained.summary(),
             "train_rows": int(train_labels.numel()),
             "seed": arguments.seed,
         }
+    del splits, train, validation
+    records = _predict_in_blocks(
+        models, cache, questions("test"), num_frames, window, inputs, block_frames=test_block_frames
+    )
+    for task in models:
+        if not any(record.task == task for record in records):
+            training[task] = {"skipped": f"no {task} samples in one of the splits"}
     return {"records": records_to_dicts(records), "training": training}
+
+
+def _predict_in_blocks(
+    models: Mapping[str, Any],
+    cache: Any,
+    samples: Any,
+    num_frames: int,
+    window: str,
+    inputs: Mapping[str, Any],
+    block_frames: int,
+) -> list[EvalRecord]:
+    """Each sample's record from its task's head, the windows gathered `block_frames` distinct frames at a time;
+    the records in the order of the tasks, then of `samples` (as from one `head_windows` of the whole split)."""
+    from ..eval.head_inputs import SAMPLE_COLUMNS, head_windows
+
+    columns = {key: list(samples[key]) for key in SAMPLE_COLUMNS}
+    frames = sorted(set(zip(columns["episode_id"], columns["frame_index"], strict=True)))
+    block_of = {frame: index // block_frames for index, frame in enumerate(frames)}
+    members: dict[int, list[int]] = {}
+    for i, frame in enumerate(zip(columns["episode_id"], columns["frame_index"], strict=True)):
+        members.setdefault(block_of[frame], []).append(i)
+    ordered: list[tuple[int, int, EvalRecord]] = []
+    for indices in members.values():
+        block = head_windows(
+            cache, {key: [values[i] for i in indices] for key, values in columns.items()}, num_frames, window,
+            **inputs,
+        )  # fmt: skip
+        for task_index, task in enumerate(TASKS):
+            if task not in models:
+                continue
+            positions = [p for p, name in enumerate(block.samples["task"]) if name == task]
+            if not positions:
+                continue
+            part = block.select(positions)
+            logits = predict_logits(models[task], part.bev, rows=part.frame_of_sample)  # [N, 2]
+            predictions, margins = logits.argmax(-1).tolist(), (logits[:, 1] - logits[:, 0]).tolist()
+            for p, i in enumerate(positions):
+                row = {key: values[i] for key, values in block.samples.items()}
+                record = EvalRecord(row["sample_id"], int(row["episode_id"]), task, row["weather"],
+                                    int(row["label"]), int(predictions[p]), float(margins[p]))  # fmt: skip
+                ordered.append((task_index, indices[i], record))
+    return [record for _, _, record in sorted(ordered, key=lambda item: item[:2])]
 
 
 def recipe_value(preset: Any, key: str) -> Any:
