@@ -314,6 +314,35 @@ def test_the_demo_prints_the_helper_only_story(experiment, tmp_path, capsys):
     assert "ego_llm_img_lidar" not in results["systems"]  # the demo's systems only
 
 
+def test_the_validation_strata_analysis_scores_each_connector_per_stratum(experiment, capsys):
+    """`examples/analysis/validation_strata.py`: one line per decoding and stratum, covering every validation
+    question of the task, with the stratum's positives as the dataset labels them."""
+    import collections
+    import importlib.util
+    from pathlib import Path
+
+    out, _ = experiment
+    path = Path(__file__).resolve().parents[1] / "examples" / "analysis" / "validation_strata.py"
+    spec = importlib.util.spec_from_file_location("validation_strata", path)
+    analysis = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(analysis)
+    connector = out / "runs" / "bev_injection" / "connector"
+    cache = get_preset("smoke").cache_name("camera+lidar")
+    with contextlib.redirect_stderr(io.StringIO()):
+        assert analysis.main([str(out / "dataset"), str(connector), "--preset", "smoke", "--cache", cache,
+                              "--task", "los"]) == 0  # fmt: skip
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    samples = load_samples(out / "dataset", "validation").filter(lambda task: task == "los", input_columns="task")
+    expected = collections.Counter(zip(samples["stratum"], samples["label"]))
+    assert {line["decoding"] for line in lines} == {"likelihood", "readout"}  # the smoke connector has a readout
+    for decoding in ("likelihood", "readout"):
+        rows = {line["stratum"]: line for line in lines if line["decoding"] == decoding}
+        assert {s: (r["n"], r["positives"]) for s, r in rows.items()} == {
+            s: (expected[(s, 0)] + expected[(s, 1)], expected[(s, 1)]) for s, _ in expected
+        }
+        assert all(0.0 <= r["balanced_accuracy"] <= 1.0 for r in rows.values())
+
+
 def test_ask_answers_one_test_sample_like_the_evaluation(experiment, capsys):
     from bev_connector.cli import main
 
