@@ -20,24 +20,26 @@ from pathlib import Path
 
 from bev_connector.data.dataset import load_samples
 from bev_connector.eval.evaluate import evaluate_connector
-from bev_connector.eval.metrics import binary_metrics, roc_auc
+from bev_connector.eval.metrics import breakdown, with_sample_fields
+from bev_connector.eval.references import sample_fields
 from bev_connector.experiments.runner import ExperimentRunner
 from bev_connector.tasks import TASKS
 
 
-def stratum_figures(records, stratum_of: dict[str, str]) -> dict[str, dict[str, float]]:
-    """`{stratum: {"balanced_accuracy", "auc", "n", "positives"}}` of a connector's records."""
-    figures = {}
-    for stratum in sorted({stratum_of[r.sample_id] for r in records}):
-        kept = [r for r in records if stratum_of[r.sample_id] == stratum]
-        labels = [r.label for r in kept]
-        figures[stratum] = {
-            "balanced_accuracy": binary_metrics(labels, [r.prediction for r in kept])["balanced_accuracy"],
-            "auc": roc_auc(labels, [r.score for r in kept]),
-            "n": len(kept),
-            "positives": int(sum(labels)),
+def stratum_figures(records, fields: dict[str, dict[str, str | None]], task: str) -> dict[str, dict[str, float]]:
+    """`{stratum: {"balanced_accuracy", "auc", "n", "positives"}}` of a connector's records of `task`, the strata
+    from `fields` (`sample_fields`), the figures those of every report (`metrics.breakdown`)."""
+    by_stratum = breakdown(with_sample_fields(records, fields), key=lambda record: record.stratum)
+    return {
+        stratum: {
+            "balanced_accuracy": figures[task]["balanced_accuracy"],
+            "auc": figures[task]["auc"],
+            "n": figures[task]["support"],
+            "positives": figures[task]["positives"],
         }
-    return figures
+        for stratum, figures in by_stratum.items()
+        if task in figures
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -55,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     if "stratum" not in samples.column_names:
         parser.error(f"{args.dataset}: the {args.split} samples have no `stratum` column (simulate it again)")
     ids = [sample_id for sample_id, task in zip(samples["sample_id"], samples["task"], strict=True) if task == args.task]
-    stratum_of = dict(zip(samples["sample_id"], samples["stratum"], strict=True))
+    fields = sample_fields(args.dataset, args.split)
     with tempfile.TemporaryDirectory() as scratch:  # the runner only lends its backbone loading here
         backbone, tokenizer = ExperimentRunner(args.preset, scratch, args.dataset, progress=False).backbone()
     for connector in args.connectors:
@@ -66,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
             decodings=decodings, sample_ids=ids, progress=False,
         )  # fmt: skip
         for decoding in decodings:
-            for stratum, figures in stratum_figures(result[decoding]["records"], stratum_of).items():
+            for stratum, figures in stratum_figures(result[decoding]["records"], fields, args.task).items():
                 line = {"connector": connector, "split": args.split, "task": args.task, "decoding": decoding,
                         "stratum": stratum, **figures}  # fmt: skip
                 print(json.dumps(line), flush=True)
