@@ -14,7 +14,9 @@ One step is cut where the connector hands its tokens to the LLM:
 The LLM's vocabulary projection runs on the answer span only (`logits_to_keep`, as `BevInjectedModel.forward`
 does with labels). It also times the fused step (`model(**batch).loss.backward()` + step, what the Trainer runs)
 to check the sum, and the same step with the projection on every position (`logits_to_keep=0`, the backbone's
-default) as the baseline of that cut.
+default) as the baseline of that cut, and the fused step and a no-grad forward (what the test scoring runs)
+without the cached prompt opening (`cache_prompt_opening = False`, `bev_connector.prefix_cache`), alternating
+with the cached ones in the same loop.
 Timings are medians over `--steps` after `--warmup` steps. Prints a JSON summary.
 """
 
@@ -144,6 +146,9 @@ def main() -> None:
                                                      "connector_backward", "optimizer_step", "split_total")}  # fmt: skip
     fused: list[float] = []
     fused_full: list[float] = []
+    fused_uncached: list[float] = []
+    scoring: dict[bool, list[float]] = {True: [], False: []}
+    losses: dict[bool, float] = {}
     clock = time.perf_counter
     for step in range(args.warmup + args.steps):
         optimizer.zero_grad(set_to_none=True)
@@ -175,11 +180,25 @@ def main() -> None:
         model(**batch, logits_to_keep=0).loss.backward()  # the LM head on every position
         optimizer.step()
         t7 = clock()
+        optimizer.zero_grad(set_to_none=True)
+        model.cache_prompt_opening = False
+        model(**batch).loss.backward()
+        optimizer.step()
+        t8 = clock()
+        for cached in (True, False):
+            model.cache_prompt_opening = cached
+            started = clock()
+            with torch.no_grad():
+                losses[cached] = float(model(**batch).loss)
+            if step >= args.warmup:
+                scoring[cached].append(clock() - started)
+        model.cache_prompt_opening = True
         if step >= args.warmup:
             for key, value in zip(split, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t5 - t0), strict=True):
                 split[key].append(value)
             fused.append(t6 - t5)
             fused_full.append(t7 - t6)
+            fused_uncached.append(t8 - t7)
     frozen = [p for p in model.backbone.parameters()]
     summary = {
         "backbone": args.backbone,
@@ -203,6 +222,16 @@ def main() -> None:
         "full_logits_over_answer_span_time": round(
             statistics.median(fused_full) / statistics.median(fused), 3
         ),
+        "prompt_opening_tokens": max(model.opening_cache.lengths(), default=0),
+        "median_fused_uncached_opening_step_seconds": round(statistics.median(fused_uncached), 4),
+        "uncached_over_cached_opening_step_time": round(
+            statistics.median(fused_uncached) / statistics.median(fused), 3
+        ),
+        "median_no_grad_forward_seconds": {
+            "cached_opening": round(statistics.median(scoring[True]), 4),
+            "uncached_opening": round(statistics.median(scoring[False]), 4),
+        },
+        "no_grad_loss_cached_minus_uncached": losses[True] - losses[False],
         "steps_timed": args.steps,
     }
     print(json.dumps(summary, indent=2))

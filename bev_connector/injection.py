@@ -32,6 +32,7 @@ from transformers.modeling_outputs import CausalLMOutputWithPast
 from .backbones import introspection as backbones
 from .configuration_bev_connector import BevConnectorConfig
 from .modeling_bev_connector import BevConnectorOutput, BevInjectionConnector, check_connector_source
+from .prefix_cache import OpeningCache, SharedOpening, cache_argument, can_cache_opening, shared_opening
 from .prompting import PLACEHOLDER_TOKEN, add_placeholder_token
 from .sequence_assembly import AssembledInputs, assemble_inputs, select_instruction
 from .tasks import IGNORE_INDEX
@@ -53,7 +54,9 @@ class BevInjectedOutput(CausalLMOutputWithPast):
 
     When labels are given, `logits` cover only the last `K` positions of the assembled sequence (`[B, K, V]`):
     from the one before the first labelled token to the end (see `BevInjectedModel.forward`); `labels` is cut to
-    the same `K`, so `logits[:, i]` predicts `labels[:, i + 1]` either way.
+    the same `K`, so `logits[:, i]` predicts `labels[:, i + 1]` either way. With a cached prompt opening
+    (`BevInjectedModel.cache_prompt_opening`, `L_o` tokens), `L_out` counts the positions after it, and
+    `attention_mask`, `injected_mask` and `logits` cover those.
 
     Args:
         attention_mask (`[B, L_out]`): attention mask of the assembled sequence.
@@ -104,6 +107,12 @@ class BevInjectedModel(nn.Module):
     The Q-Former reads `instruction_input_ids` (through the backbone's own input embeddings, no grad) if given;
     otherwise the prompt tokens of `input_ids`: attended, not placeholders, and label `-100` when labels are
     given (so training and generation read the same prompt), at most the last `max_instruction_tokens`.
+
+    In the placeholder layout the prompt opening that every row of a batch shares (a chat template's system turn
+    and user header) runs through the frozen backbone once, and later batches reuse its keys and values
+    (`bev_connector.prefix_cache`); the output's logits, labels and masks then cover the positions after it.
+    `cache_prompt_opening = False` turns that off; `opening_cache.clear()` forgets the memo (needed only after
+    changing the backbone's weights in place).
     """
 
     main_input_name = "input_ids"  # what the Trainer reads to count tokens
@@ -115,6 +124,8 @@ class BevInjectedModel(nn.Module):
         self.backbone = backbone
         self.connector = connector
         self._activation_checkpointing = False
+        self.cache_prompt_opening = True
+        self.opening_cache = OpeningCache()
         self._takes_logits_to_keep = backbones.takes_logits_to_keep(backbone)
         backbones.make_lm_head_input_contiguous(backbone)
         if not backbones.is_peft_model(backbone):
@@ -517,29 +528,64 @@ class BevInjectedModel(nn.Module):
             token_aligned,
             rsu_position=rsu_position,
         )
-        labels = assembled.labels
+        inputs_embeds, positions = assembled.inputs_embeds, assembled.position_ids
+        attention, labels, injected_mask = assembled.attention_mask, assembled.labels, assembled.injected_mask
+        opening = self._cacheable_opening(input_ids, assembled, backbone_kwargs)
+        if opening is not None:
+            # The frozen opening's keys and values from the memo; the backbone runs on the rest of each row only.
+            rest = opening.rest_columns(inputs_embeds.shape[1])
+            backbone_kwargs[cache_argument(self.backbone)] = self.opening_cache.past_key_values(
+                self.backbone, self.embed(opening.tokens[None].to(self.device))[0], opening.tokens, len(rest)
+            )
+            inputs_embeds = inputs_embeds.gather(1, rest[..., None].expand(-1, -1, inputs_embeds.shape[-1]))
+            attention, positions = attention.gather(1, rest), positions.gather(1, rest)
+            injected_mask = injected_mask.gather(1, rest)
+            labels = None if labels is None else labels.gather(1, rest)
+            # the backbone's mask spans the cached opening too
+            backbone_kwargs["attention_mask"] = torch.cat(
+                [attention.new_ones(len(rest), opening.length), attention], 1
+            )
         if labels is not None and "logits_to_keep" not in backbone_kwargs and self._takes_logits_to_keep:
             # Answers sit at the end of every row, so the vocabulary projection (a fifth of SmolLM2's FLOPs)
             # and its backward run on the answer span only; the loss is unchanged.
             keep = logits_span(labels)
             backbone_kwargs["logits_to_keep"] = keep
             labels = labels[:, -keep:]
+        backbone_kwargs.setdefault("attention_mask", attention)
         outputs = self.backbone(
-            inputs_embeds=assembled.inputs_embeds,
-            attention_mask=assembled.attention_mask,
-            position_ids=assembled.position_ids,
+            inputs_embeds=inputs_embeds,
+            position_ids=positions,
             labels=labels,
             **assembled.token_aligned,
             **backbone_kwargs,
         )
         # Keep the backbone's own output fields (loss, logits, cache, ...) that a causal-LM output has.
         shared = {k: v for k, v in outputs.items() if k in _CAUSAL_LM_FIELDS}
+        if opening is not None:
+            for name in ("cache", "past_key_values"):  # the opening's memo, expanded: of no use to a caller
+                shared.pop(name, None)
         return BevInjectedOutput(
             **shared,
-            attention_mask=assembled.attention_mask,
+            attention_mask=attention,
             labels=labels,
-            injected_mask=assembled.injected_mask,
+            injected_mask=injected_mask,
             connector_output=connector_output,
+        )
+
+    def _cacheable_opening(
+        self, input_ids: torch.LongTensor | None, assembled: AssembledInputs, backbone_kwargs: dict[str, Any]
+    ) -> SharedOpening | None:
+        """The batch's shared prompt opening where its cached keys and values are exact (`bev_connector.prefix_cache`).
+
+        Placeholder layout only: there the assembled sequence has the columns of `input_ids`."""
+        if not self.cache_prompt_opening or input_ids is None or assembled.token_aligned:
+            return None
+        if input_ids.shape != assembled.attention_mask.shape or not bool(assembled.injected_mask.any()):
+            return None
+        if not can_cache_opening(self.backbone, self._activation_checkpointing, set(backbone_kwargs)):
+            return None
+        return shared_opening(
+            input_ids.to(self.device), assembled.attention_mask, assembled.labels, assembled.injected_mask
         )
 
     @torch.no_grad()

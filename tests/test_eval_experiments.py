@@ -333,7 +333,7 @@ def test_the_validation_strata_analysis_scores_each_connector_per_stratum(experi
                               "--task", "los"]) == 0  # fmt: skip
     lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     samples = load_samples(out / "dataset", "validation").filter(lambda task: task == "los", input_columns="task")
-    expected = collections.Counter(zip(samples["stratum"], samples["label"]))
+    expected = collections.Counter(zip(samples["stratum"], samples["label"], strict=True))
     assert {line["decoding"] for line in lines} == {"likelihood", "readout"}  # the smoke connector has a readout
     for decoding in ("likelihood", "readout"):
         rows = {line["stratum"]: line for line in lines if line["decoding"] == decoding}
