@@ -30,6 +30,8 @@ from .tasks import IGNORE_INDEX
 CACHEABLE_MODEL_TYPES = frozenset({"llama", "qwen2"})
 # shorter openings are not worth a cache lookup
 MIN_OPENING_TOKENS = 4
+# backbone arguments that leave the opening's keys and values as they are
+_PASSED_THROUGH = frozenset({"logits_to_keep", "num_items_in_batch"})
 
 
 @dataclass(frozen=True)
@@ -90,7 +92,8 @@ def shared_opening(
 
 
 def cache_argument(backbone: nn.Module) -> str:
-    """The forward argument that takes a `Cache`: `cache` since transformers 5.27, `past_key_values` before."""
+    """The forward argument that takes a `Cache`: `cache` in recent transformers releases (5.27 warns that
+    `past_key_values` goes away), `past_key_values` in older ones."""
     return "cache" if "cache" in inspect.signature(backbone.forward).parameters else "past_key_values"
 
 
@@ -99,10 +102,7 @@ def can_cache_opening(backbone: nn.Module, activation_checkpointing: bool, extra
     config = getattr(backbone, "config", None)
     if getattr(config, "model_type", None) not in CACHEABLE_MODEL_TYPES or activation_checkpointing:
         return False
-    if extra_inputs - {
-        "logits_to_keep",
-        "num_items_in_batch",
-    }:  # a cache, use_cache or images of the caller's
+    if extra_inputs - _PASSED_THROUGH:  # the caller's own cache, use_cache or images
         return False
     return not any(parameter.requires_grad for parameter in backbone.parameters())
 
