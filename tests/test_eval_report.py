@@ -278,6 +278,19 @@ def test_runner_pairs_bev_injection_with_the_ego_only_systems_on_the_same_questi
     assert any("no paired difference bev_injection - lstm" in note for note in runner.notes)
 
 
+def test_runner_pairs_the_full_connector_with_each_ablation(tmp_path):
+    from bev_connector.experiments.runner import ExperimentRunner
+
+    runner = ExperimentRunner("smoke", tmp_path, progress=False)
+    evaluations = {name: {"likelihood": _records(k)} for k, name in
+                   enumerate(("bev_injection", "no_temporal_fusion", "no_qformer", "no_warp"), start=3)}  # fmt: skip
+    paired = runner._paired(evaluations, {}, {})
+    assert set(paired) == {f"bev_injection - {name}" for name in ("no_temporal_fusion", "no_qformer", "no_warp")}
+    wrong_full = {r.sample_id for r in _records(3) if r.prediction != r.label}
+    wrong_no_warp = {r.sample_id for r in _records(6) if r.prediction != r.label}
+    assert paired["bev_injection - no_warp"]["overall"]["disagreements"] == len(wrong_full ^ wrong_no_warp) > 0
+
+
 def test_probe_accuracies_read_the_training_metrics(tmp_path):
     import json
 

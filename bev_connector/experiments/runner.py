@@ -68,6 +68,10 @@ PAIRED_COMPARISONS = (
     ("bev_injection", "collaborative_lstm"),
     ("collaborative_lstm", "lstm"),
     ("bev_injection", "lm_loss_only"),
+    # Table II: the full connector against each ablation, trained at the same seeds on the same data
+    ("bev_injection", "no_temporal_fusion"),
+    ("bev_injection", "no_qformer"),
+    ("bev_injection", "no_warp"),
     # the connectors' own verdicts (readout logit, no LLM): the comparison of what the two connectors know, apart
     # from how well each LLM stage learned to read it
     ("bev_injection_readout", "ego_llm_img_lidar_readout"),
@@ -584,8 +588,8 @@ class ExperimentRunner:
         fields: dict[str, dict[str, str | None]],
     ) -> dict[str, Any]:
         """Paired episode-bootstrap differences of `PAIRED_COMPARISONS` (BEV injection against the ego-only LLM,
-        itself with its helpers masked, the ego-only and the collaborative LSTM head and the paper's LM-loss
-        recipe; the collaborative head against the ego-only one; the two connectors' readout verdicts and their
+        itself with its helpers masked, the ego-only and the collaborative LSTM head, the paper's LM-loss
+        recipe and Table II's ablations; the collaborative head against the ego-only one; the two connectors' readout verdicts and their
         LLMs' prior-adjusted verdicts), on the same test questions (likelihood decoding unless the pair names
         another): `{"A - B": paired_bootstrap(A, B)}`, plus one per stratum when
         the questions carry strata."""
