@@ -380,6 +380,14 @@ def test_the_roc_figure_is_drawn_from_the_results_curves_only(tmp_path):
     assert paths["report"].read_text().count(f"]({ROC_FIGURE})") == 1
 
 
+def test_every_readout_verdict_is_named_after_its_system():
+    from bev_connector.experiments.report import system_title
+
+    assert system_title("no_warp_readout") == "w/o multi-agent warp's readout verdict (no LLM)"
+    assert system_title("bev_injection_readout") == "BEV injection's readout verdict (no LLM)"
+    assert system_title("no_qformer") == "w/o Q-Former" and system_title("unknown_readout") == "unknown_readout"
+
+
 def test_the_runner_draws_roc_curves_of_the_helper_only_blockages_with_each_systems_operating_point(tmp_path):
     import dataclasses
 

@@ -57,6 +57,17 @@ EXTRA_SYSTEM_TITLES = {
     "bev_injection_helpers_dropped_prior_adjusted": "BEV injection, helpers dropped, prior-adjusted verdict",
 }
 SYSTEM_TITLES = {**PAPER_SYSTEM_TITLES, **EXTRA_SYSTEM_TITLES, **REFERENCE_TITLES}
+READOUT_SUFFIX = "_readout"
+
+
+def system_title(name: str) -> str:
+    """A system's printed name; `<system>_readout` (its connector's readout verdict) named after its system."""
+    if name in SYSTEM_TITLES:
+        return SYSTEM_TITLES[name]
+    base = name.removesuffix(READOUT_SUFFIX)
+    if base != name and base in SYSTEM_TITLES:
+        return f"{SYSTEM_TITLES[base]}'s readout verdict (no LLM)"
+    return name
 STRATUM_ORDER = STRATA
 
 TASK_TITLES = {
@@ -477,10 +488,15 @@ def plot_roc(results: Mapping[str, Any], path: str | Path) -> Path | None:
     plt = _pyplot()
     figure, axis = plt.subplots(figsize=(8.6, 4.4), dpi=120)
     axis.plot([0, 1], [0, 1], color="0.6", linestyle=":", linewidth=1)
-    for index, (name, curve) in enumerate(curves.items()):
-        color = f"C{index % 10}"
-        title = SYSTEM_TITLES.get(name, name)
-        axis.plot(curve["fpr"], curve["tpr"], color=color, linewidth=1.4, label=f"{title} (AUC {100 * curve['auc']:.1f})")
+    # a readout verdict takes its system's colour, dashed, so that each connector's two curves read as a pair
+    systems = list(dict.fromkeys(name.removesuffix(READOUT_SUFFIX) for name in curves))
+    colors = plt.get_cmap("tab20" if len(systems) > 10 else "tab10")
+    for name, curve in curves.items():
+        base = name.removesuffix(READOUT_SUFFIX)
+        color = colors(systems.index(base) % colors.N)
+        style = "--" if base != name else "-"
+        axis.plot(curve["fpr"], curve["tpr"], color=color, linewidth=1.4, linestyle=style,
+                  label=f"{system_title(name)} (AUC {100 * curve['auc']:.1f})")  # fmt: skip
         axis.plot(*curve["point"], "o", color=color, markersize=6)
         if "prior_adjusted_point" in curve:
             axis.plot(*curve["prior_adjusted_point"], "x", color=color, markersize=7, markeredgewidth=2)
