@@ -341,7 +341,7 @@ PRESETS["benchmark"] = PRESETS["small"].replace(
 )
 
 # `make demo` (examples/demo.py): the benchmark preset at a slice of its size, for the helper-only story in minutes
-# on two cores. The same scene families, weathers, town, link budget, grid range and connector recipe and budget;
+# on two cores. The same scene families, weathers, town, link budget and grid range;
 # 30 episodes (17 train / 3 validation / 10 test), cameras of 64 x 64 instead of 128 x 128 (12.4 simulated
 # frames/s against the full benchmark's 8.0 on one 2-core machine), 48 x 48 cells of 6 m instead of 72 x 72 of
 # 4 m (the feature cache encodes 2x faster per frame, an LM step takes 1.08 s against 1.30 s;
@@ -349,8 +349,8 @@ PRESETS["benchmark"] = PRESETS["small"].replace(
 # helpers) beside the full one. Too few test episodes to separate systems: `benchmark` does.
 PRESETS["demo"] = PRESETS["benchmark"].replace(
     name="demo",
-    # the recipe whose time and output the README reports (the `small` preset's): the benchmark's longer stage 1
-    # and readout_from_answers are not yet measured at this size
+    # the `small` preset's recipe: the benchmark's longer stage 1 and readout_from_answers took 21.9-22.4 min here
+    # and did not show a helper-only gain at this size either (docs/performance.md)
     training=dict(_SMALL_TRAINING),
     connector=dict(_SMALL_CONNECTOR_RECIPE),
     simulate_overrides={"num_episodes": 30, "cameras": {"width": 64, "height": 64}},
