@@ -50,14 +50,14 @@ EXTRA_SYSTEM_TITLES = {
     "collaborative_lstm": "collaborative LSTM (fused helpers)",
     "lm_loss_only": "BEV injection, LM loss only (paper recipe)",
     "bev_injection_helpers_dropped": "BEV injection, helpers dropped",
-    "bev_injection_readout": "BEV injection's readout verdict (no LLM)",
-    "ego_llm_img_lidar_readout": "ego LLM Img+LiDAR's readout verdict (no LLM)",
     "bev_injection_prior_adjusted": "BEV injection, prior-adjusted verdict",
     "ego_llm_img_lidar_prior_adjusted": "ego LLM Img+LiDAR, prior-adjusted verdict",
     "bev_injection_helpers_dropped_prior_adjusted": "BEV injection, helpers dropped, prior-adjusted verdict",
 }
 SYSTEM_TITLES = {**PAPER_SYSTEM_TITLES, **EXTRA_SYSTEM_TITLES, **REFERENCE_TITLES}
+# `<system>_readout`: that connector's readout verdict, scored without its LLM
 READOUT_SUFFIX = "_readout"
+STRATUM_ORDER = STRATA
 
 
 def system_title(name: str) -> str:
@@ -68,7 +68,7 @@ def system_title(name: str) -> str:
     if base != name and base in SYSTEM_TITLES:
         return f"{SYSTEM_TITLES[base]}'s readout verdict (no LLM)"
     return name
-STRATUM_ORDER = STRATA
+
 
 TASK_TITLES = {
     "los": "LoS/NLoS",
@@ -127,7 +127,7 @@ def format_table1(results: Mapping[str, Any], decoding: str = "likelihood") -> s
     measured = [name for name in EXTRA_SYSTEM_TITLES if name in results.get("systems", {})]
     columns = list(TABLE1_SYSTEMS) + measured + reference_names(results)
     lines = [
-        _row(["task", "metric", *(SYSTEM_TITLES.get(name, name) for name in columns)]),
+        _row(["task", "metric", *(system_title(name) for name in columns)]),
         _row(["---"] * (2 + len(columns))),
     ]
     for task in (*TASKS, "overall"):
@@ -175,7 +175,7 @@ def format_accuracy_table(results: Mapping[str, Any], decoding: str = "likelihoo
         evaluation = system_evaluation(results, name, decoding)
         if evaluation is None:
             continue
-        cells = [SYSTEM_TITLES.get(name, name)]
+        cells = [system_title(name)]
         for task in TASKS:
             cells += [cell(evaluation, task, metric, None) for metric in ("accuracy", "balanced_accuracy")]
         cells.append(cell(evaluation, "overall", "macro_accuracy", None))
@@ -204,7 +204,7 @@ def format_breakdown_table(
             continue
         by_group = evaluation[key]
         cells = [_accuracies(by_group[group]) if group in by_group else "-" for group in columns]
-        lines.append(_row([SYSTEM_TITLES.get(name, name), *cells]))
+        lines.append(_row([system_title(name), *cells]))
     return "\n".join(lines)
 
 
@@ -228,7 +228,7 @@ def format_headline_table(results: Mapping[str, Any], decoding: str = "likelihoo
         evaluation = system_evaluation(results, name, decoding)
         if evaluation is None or not evaluation.get("by_stratum"):
             continue
-        cells = [SYSTEM_TITLES.get(name, name), cell(evaluation, "overall", "macro_accuracy", None)]
+        cells = [system_title(name), cell(evaluation, "overall", "macro_accuracy", None)]
         for task, stratum in columns:
             figures = evaluation["by_stratum"].get(stratum, {}).get(task)
             bounds = evaluation.get("by_stratum_intervals", {}).get(stratum, {}).get(task, {})
@@ -267,7 +267,7 @@ def format_paired(results: Mapping[str, Any], strata: Sequence[str] | None = Non
 
     draws = set()
     for comparison in paired.values():
-        a, b = (SYSTEM_TITLES.get(comparison[key], comparison[key]) for key in ("a", "b"))
+        a, b = (system_title(comparison[key]) for key in ("a", "b"))
         title = f"{a} - {b}"
         draws.add(comparison.get("bootstrap", {}).get("distinct_draws"))
         sections = [("all", comparison)] + sorted((comparison.get("by_stratum") or {}).items())
@@ -298,7 +298,7 @@ def format_probe_table(results: Mapping[str, Any]) -> str | None:
     rows = []
     for name, entry in results.get("systems", {}).items():
         for split, figures in (entry.get("probe") or {}).items():
-            cells = [SYSTEM_TITLES.get(name, name), split]
+            cells = [system_title(name), split]
             for task in TASKS:
                 cells.append(f"{_percent(figures['llm'].get(task))} / {_percent(figures['probe'].get(task))}")
             rows.append(_row(cells))
@@ -312,7 +312,7 @@ def format_probe_table(results: Mapping[str, Any]) -> str | None:
                 if stratum in (llm.get("by_stratum") or {})
             ]
             for label, llm_metrics, probe_metrics in groups:
-                cells = [SYSTEM_TITLES.get(name, name), label]
+                cells = [system_title(name), label]
                 for task in TASKS:
                     pair = (m.get(task, {}).get("accuracy") for m in (llm_metrics, probe_metrics))
                     cells.append(" / ".join(_percent(value) for value in pair))
@@ -344,7 +344,7 @@ def format_auc_table(results: Mapping[str, Any], decoding: str = "likelihood") -
                 figures = evaluation.get("by_stratum", {}).get(stratum, {}).get(task) or {}
                 bounds = evaluation.get("by_stratum_intervals", {}).get(stratum, {}).get(task, {})
                 cells.append(cell({"metrics": {task: figures}, "intervals": {task: bounds}}, task, "auc", None))
-        rows.append(_row([SYSTEM_TITLES.get(name, name), *cells]))
+        rows.append(_row([system_title(name), *cells]))
     if not rows:
         return None
     titles = [f"{TASK_TITLES[task]} AUC" for task in TASKS]
@@ -376,7 +376,7 @@ def format_table2(results: Mapping[str, Any], decoding: str = "likelihood") -> s
     for name in reference_names(results):
         evaluation = system_evaluation(results, name, decoding)
         cells = [cell(evaluation, task, metric, None) for task, metric in TABLE2_COLUMNS]
-        lines.append(_row([SYSTEM_TITLES.get(name, name), *cells]))
+        lines.append(_row([system_title(name), *cells]))
     return "\n".join(lines)
 
 
@@ -418,7 +418,7 @@ def format_fig4(results: Mapping[str, Any]) -> str:
             low, high = entry["interval"]
             text = f"{_percent(entry['macro_accuracy'])} [{_percent(low)}, {_percent(high)}]"
             cells.append(f"{text} / {paper:.1f}" if paper is not None else text)
-        lines.append(_row([SYSTEM_TITLES.get(name, name), *cells]))
+        lines.append(_row([system_title(name), *cells]))
     return "\n".join(lines)
 
 
@@ -538,7 +538,7 @@ def plot_fig4(results: Mapping[str, Any], path: str | Path) -> Path | None:
             yerr=errors,
             capsize=3,
             color=f"C{index}",
-            label=SYSTEM_TITLES.get(name, name),
+            label=system_title(name),
         )
         paper = [FIG4.get(name, {}).get(weather, math.nan) for weather in weathers]
         axis.plot(positions, paper, "k_", markersize=14, markeredgewidth=2)

@@ -55,7 +55,7 @@ from ..output_guard import finished_record, run_fingerprint
 from ..recipe_configs import resolve_recipe_config
 from ..redaction import command_line
 from .plan import COLLABORATIVE_PREFIX, HEAD_KINDS, ExperimentPreset, RunSpec, get_preset, plan_runs
-from .report import write_report
+from .report import READOUT_SUFFIX, write_report
 
 RESULTS_FILE = "results.json"
 # (A, B) pairs whose paired difference A - B every report shows, when both systems ran
@@ -82,7 +82,7 @@ PAIRED_COMPARISONS = (
 # the ROC figure's questions: the blockages that only a helper saw coming, the package's question
 ROC_TASK, ROC_STRATUM = "blockage", "helper_only"
 # a system name with one of these suffixes means that LLM system under another decoding than likelihood
-DECODING_SUFFIXES = {"_readout": "readout", f"_{PRIOR_ADJUSTED}": PRIOR_ADJUSTED}
+DECODING_SUFFIXES = {READOUT_SUFFIX: "readout", f"_{PRIOR_ADJUSTED}": PRIOR_ADJUSTED}
 
 
 def _write_json(path: Path, content: Any) -> None:
@@ -589,8 +589,8 @@ class ExperimentRunner:
     ) -> dict[str, Any]:
         """Paired episode-bootstrap differences of `PAIRED_COMPARISONS` (BEV injection against the ego-only LLM,
         itself with its helpers masked, the ego-only and the collaborative LSTM head, the paper's LM-loss
-        recipe and Table II's ablations; the collaborative head against the ego-only one; the two connectors' readout verdicts and their
-        LLMs' prior-adjusted verdicts), on the same test questions (likelihood decoding unless the pair names
+        recipe and Table II's ablations; the collaborative head against the ego-only one; the two connectors'
+        readout verdicts and their LLMs' prior-adjusted verdicts), on the same test questions (likelihood decoding unless the pair names
         another): `{"A - B": paired_bootstrap(A, B)}`, plus one per stratum when
         the questions carry strata."""
         records = _record_sets(evaluations, heads)
