@@ -388,6 +388,18 @@ def test_every_readout_verdict_is_named_after_its_system():
     assert system_title("no_qformer") == "w/o Q-Former" and system_title("unknown_readout") == "unknown_readout"
 
 
+def test_every_planned_system_has_a_printed_name():
+    from bev_connector.experiments.report import system_title
+
+    for name in PRESETS:
+        preset = get_preset(name)
+        for runs in (plan_runs(preset), plan_runs(preset.replace(fig3_mode="train_per_count"))):
+            for run in runs:
+                assert system_title(run.name) != run.name, run.name
+    assert system_title("helpers_3") == "BEV injection trained with 3 helpers (Fig. 3)"
+    assert system_title("fig4_bev_injection") == "BEV injection, noon-trained (Fig. 4)"
+
+
 def test_the_runner_draws_roc_curves_of_the_helper_only_blockages_with_each_systems_operating_point(tmp_path):
     import dataclasses
 

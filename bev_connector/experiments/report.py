@@ -54,9 +54,16 @@ EXTRA_SYSTEM_TITLES = {
     "ego_llm_img_lidar_prior_adjusted": "ego LLM Img+LiDAR, prior-adjusted verdict",
     "bev_injection_helpers_dropped_prior_adjusted": "BEV injection, helpers dropped, prior-adjusted verdict",
 }
-SYSTEM_TITLES = {**PAPER_SYSTEM_TITLES, **EXTRA_SYSTEM_TITLES, **REFERENCE_TITLES}
+# Fig. 4's noon-trained twins: named in every table, but not Table I's columns (they answer another question)
+FIG4_SYSTEM_TITLES = {
+    "fig4_bev_injection": "BEV injection, noon-trained (Fig. 4)",
+    "fig4_ego_llm_img_lidar": "ego LLM Img+LiDAR, noon-trained (Fig. 4)",
+}
+SYSTEM_TITLES = {**PAPER_SYSTEM_TITLES, **EXTRA_SYSTEM_TITLES, **FIG4_SYSTEM_TITLES, **REFERENCE_TITLES}
 # `<system>_readout`: that connector's readout verdict, scored without its LLM
 READOUT_SUFFIX = "_readout"
+# `helpers_<n>`: Fig. 3's connector trained and tested with n helpers (plan.py, the `train_per_count` mode)
+TRAINED_HELPERS_PREFIX = "helpers_"
 STRATUM_ORDER = STRATA
 
 
@@ -64,6 +71,9 @@ def system_title(name: str) -> str:
     """A system's printed name; `<system>_readout` (its connector's readout verdict) named after its system."""
     if name in SYSTEM_TITLES:
         return SYSTEM_TITLES[name]
+    count = name.removeprefix(TRAINED_HELPERS_PREFIX)
+    if count != name and count.isdigit():
+        return f"BEV injection trained with {count} helpers (Fig. 3)"
     base = name.removesuffix(READOUT_SUFFIX)
     if base != name and base in SYSTEM_TITLES:
         return f"{SYSTEM_TITLES[base]}'s readout verdict (no LLM)"
