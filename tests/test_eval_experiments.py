@@ -12,6 +12,7 @@ import io
 import json
 import math
 import shlex
+import shutil
 
 import pytest
 
@@ -273,6 +274,30 @@ def test_a_cache_made_by_another_runs_encoder_is_recorded_as_reused(experiment, 
     assert not (tmp_path / "other" / "encoders").exists()
 
 
+def test_a_cache_deleted_after_its_runs_finished_is_not_rebuilt(experiment, tmp_path):
+    """A feature cache is about as large as its dataset: once every run on it is trained and evaluated it may be
+    deleted to make room, and a rerun assembles the report without pre-training its encoder again."""
+    out, results = experiment
+    copy = tmp_path / "smoke"
+    shutil.copytree(out, copy)
+    cache = copy / "dataset" / "bev_cache" / "camera+lidar"
+    shutil.rmtree(cache)
+    again = run_experiments("smoke", copy, progress=False)
+    assert not cache.exists()
+    assert not [key for key in again["timings_s"] if key.startswith(("pretrain_encoder/", "encode/", "train/"))]
+    # its commands are those that made it (the copy's other caches count as another folder's, reused)
+    for stage in ("pretrain_encoder", "encode", "caches"):
+        assert again["commands"][stage]["camera+lidar"] == results["commands"][stage]["camera+lidar"], stage
+    assert again["systems"]["bev_injection"]["evaluations"] == results["systems"]["bev_injection"]["evaluations"]
+    # a run on that modality left to evaluate needs the cache again
+    runner = ExperimentRunner(get_preset("smoke"), copy, progress=False)
+    modality = "camera+lidar"
+    assert runner._finished_without(modality)
+    run = next(run for run in runner.runs if run.cache == modality)
+    (runner.run_dir(run) / "evaluation.json").unlink()
+    assert not runner._finished_without(modality)
+
+
 def test_the_recorded_command_is_the_one_given_to_the_cli(experiment, capsys):
     """`examples/demo.py` calls `main(argv)` from a script with arguments of its own: the record names `argv`."""
     from bev_connector.cli import main
@@ -290,7 +315,6 @@ def test_the_demo_prints_the_helper_only_story(experiment, tmp_path, capsys):
     headline table and the paired differences on the helper-only questions, the connector against itself with its
     helpers dropped."""
     import importlib.util
-    import shutil
     from pathlib import Path
 
     out, _ = experiment

@@ -72,6 +72,9 @@ PAIRED_COMPARISONS = (
     ("bev_injection", "no_temporal_fusion"),
     ("bev_injection", "no_qformer"),
     ("bev_injection", "no_warp"),
+    # Table I: what each of the ego's modalities adds to its LLM
+    ("ego_llm_img_lidar", "ego_llm_lidar"),
+    ("ego_llm_img_lidar", "ego_llm_image"),
     # the connectors' own verdicts (readout logit, no LLM): the comparison of what the two connectors know, apart
     # from how well each LLM stage learned to read it
     ("bev_injection_readout", "ego_llm_img_lidar_readout"),
@@ -221,6 +224,14 @@ class ExperimentRunner:
             if cache_is_complete(folder):
                 check_cache_current(self.dataset_dir, folder)
                 self.log(f"encoders: reusing cache {folder}")
+            elif self._finished_without(modality):
+                # a cache deleted to make room once its runs were done (each is about as large as the dataset)
+                self.log(f"encoders: {folder} is gone, but every run on {modality} features is finished: not rebuilt")
+                previous = self._recorded_commands()
+                for key in ("pretrain_encoder", "encode", "caches"):
+                    if modality in previous.get(key, {}):
+                        self.commands[key][modality] = previous[key][modality]
+                continue
             else:
                 self._timed(
                     f"pretrain_encoder/{modality}", lambda a=argv, d=encoder_dir: pretrain_encoder(a, d)
@@ -250,6 +261,23 @@ class ExperimentRunner:
                 self.commands["pretrain_encoder"][modality] = reused
                 self.commands["encode"][modality] = reused
         return caches
+
+    def _finished_without(self, modality: str) -> bool:
+        """Whether every planned run (and head) on `modality`'s features is trained and evaluated, so that its
+        missing cache is needed by no stage of this invocation."""
+        from ..training.recipe import RESULTS_FILE as TRAIN_RESULTS
+
+        runs = [run for run in self.runs if run.cache == modality]
+        heads = self.head_kinds if modality == "camera+lidar" else []
+        return (
+            bool(runs or heads)
+            and all(
+                finished_record(self.run_dir(run) / "connector", TRAIN_RESULTS) is not None
+                and (self.run_dir(run) / "evaluation.json").is_file()
+                for run in runs
+            )
+            and all((self.out / "heads" / f"{kind}.json").is_file() for kind in heads)
+        )
 
     def _prepare_visible_ground_truth(self) -> dict[str, str]:
         """The perception oracle's cache in place of the camera+lidar encoder's (`features`)."""
@@ -369,10 +397,14 @@ class ExperimentRunner:
 
     def _recorded_train_commands(self) -> dict[str, str]:
         """The training commands that the previous invocation's `results.json` recorded for each run."""
+        return self._recorded_commands().get("train", {})
+
+    def _recorded_commands(self) -> dict[str, Any]:
+        """The commands that the previous invocation's `results.json` recorded, `{}` without one."""
         path = self.out / RESULTS_FILE
         if not path.is_file():
             return {}
-        return json.loads(path.read_text()).get("commands", {}).get("train", {})
+        return json.loads(path.read_text()).get("commands", {})
 
     # ------------------------------------------------------------------------------------ 4. evaluation
     def backbone(self) -> tuple[Any, Any]:
@@ -589,7 +621,8 @@ class ExperimentRunner:
     ) -> dict[str, Any]:
         """Paired episode-bootstrap differences of `PAIRED_COMPARISONS` (BEV injection against the ego-only LLM,
         itself with its helpers masked, the ego-only and the collaborative LSTM head, the paper's LM-loss
-        recipe and Table II's ablations; the collaborative head against the ego-only one; the two connectors'
+        recipe and Table II's ablations; the ego-only LLM against its one-modality twins (Table I); the
+        collaborative head against the ego-only one; the two connectors'
         readout verdicts and their LLMs' prior-adjusted verdicts), on the same test questions (likelihood decoding unless the pair names
         another): `{"A - B": paired_bootstrap(A, B)}`, plus one per stratum when
         the questions carry strata."""
