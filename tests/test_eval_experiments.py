@@ -289,6 +289,15 @@ def test_a_cache_deleted_after_its_runs_finished_is_not_rebuilt(experiment, tmp_
     for stage in ("pretrain_encoder", "encode", "caches"):
         assert again["commands"][stage]["camera+lidar"] == results["commands"][stage]["camera+lidar"], stage
     assert again["systems"]["bev_injection"]["evaluations"] == results["systems"]["bev_injection"]["evaluations"]
+    # an invocation on other systems left the cache's commands out of results.json: they are this folder's own
+    recorded = json.loads((copy / RESULTS_FILE).read_text())
+    for stage in ("pretrain_encoder", "encode", "caches"):
+        del recorded["commands"][stage]["camera+lidar"]
+    (copy / RESULTS_FILE).write_text(json.dumps(recorded))
+    commands = run_experiments("smoke", copy, progress=False)["commands"]
+    for stage in ("pretrain_encoder", "encode"):
+        assert commands[stage]["camera+lidar"] == results["commands"][stage]["camera+lidar"].replace(str(out), str(copy))
+    assert commands["caches"]["camera+lidar"]["encoder"] == str(copy / "encoders" / "camera+lidar")
     # a run on that modality left to evaluate needs the cache again
     runner = ExperimentRunner(get_preset("smoke"), copy, progress=False)
     modality = "camera+lidar"

@@ -228,9 +228,15 @@ class ExperimentRunner:
                 # a cache deleted to make room once its runs were done (each is about as large as the dataset)
                 self.log(f"encoders: {folder} is gone, but every run on {modality} features is finished: not rebuilt")
                 previous = self._recorded_commands()
-                for key in ("pretrain_encoder", "encode", "caches"):
-                    if modality in previous.get(key, {}):
+                if modality in previous.get("encode", {}):
+                    for key in ("pretrain_encoder", "encode", "caches"):
                         self.commands[key][modality] = previous[key][modality]
+                else:  # an earlier invocation on other systems left it out: the commands are this folder's own
+                    self.commands["pretrain_encoder"][modality] = command_line(
+                        "python recipes/pretrain_encoder.py", argv
+                    )
+                    self.commands["encode"][modality] = self._encode_command(encoder_dir, name, modality)
+                    self.commands["caches"][modality] = {"encoder": str(encoder_dir), "modality": modality}
                 continue
             else:
                 self._timed(
@@ -252,15 +258,15 @@ class ExperimentRunner:
                 self.commands["pretrain_encoder"][modality] = command_line(
                     "python recipes/pretrain_encoder.py", argv
                 )
-                self.commands["encode"][modality] = (
-                    f"bev-connector encode {self.dataset_dir} --encoder {encoder_dir} --name {name} "
-                    f"--modality {modality}"
-                )
+                self.commands["encode"][modality] = self._encode_command(encoder_dir, name, modality)
             else:  # another run's encoder made the cache: this run's commands were not run, so none is recorded
                 reused = f"(not run: the cache {folder} of encoder {info.get('encoder')} was reused)"
                 self.commands["pretrain_encoder"][modality] = reused
                 self.commands["encode"][modality] = reused
         return caches
+
+    def _encode_command(self, encoder_dir: Path, name: str, modality: str) -> str:
+        return f"bev-connector encode {self.dataset_dir} --encoder {encoder_dir} --name {name} --modality {modality}"
 
     def _finished_without(self, modality: str) -> bool:
         """Whether every planned run (and head) on `modality`'s features is trained and evaluated, so that its
