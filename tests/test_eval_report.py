@@ -400,6 +400,19 @@ def test_every_planned_system_has_a_printed_name():
     assert system_title("fig4_bev_injection") == "BEV injection, noon-trained (Fig. 4)"
 
 
+def test_the_roc_figure_gives_the_ablations_and_the_noon_trained_systems_panels_of_their_own():
+    from bev_connector.experiments.report import roc_panels
+
+    headline = ["bev_injection", "ego_llm_img_lidar", "lstm"]
+    assert roc_panels(headline) == [("", headline)]
+    panels = roc_panels([*headline, "no_warp", "fig4_bev_injection", "fig4_ego_llm_img_lidar"])
+    assert panels == [
+        ("headline systems", headline),
+        ("Table II: ablations", ["bev_injection", "no_warp"]),
+        ("Fig. 4: trained on noon", ["fig4_bev_injection", "fig4_ego_llm_img_lidar"]),
+    ]
+
+
 def test_the_runner_draws_roc_curves_of_the_helper_only_blockages_with_each_systems_operating_point(tmp_path):
     import dataclasses
 

@@ -447,7 +447,7 @@ def _save(figure: Any, path: str | Path) -> Path:
 
     figure.tight_layout()
     path = Path(path)
-    figure.savefig(path)
+    figure.savefig(path, bbox_inches="tight")  # legends placed outside their axes stay in the file
     plt.close(figure)
     return path
 
@@ -487,39 +487,68 @@ def plot_fig3(results: Mapping[str, Any], path: str | Path) -> Path | None:
 ROC_FIGURE = "roc_helper_only_blockage.png"
 
 
+# the ROC figure's panels: one per question, so that no panel holds more curves than a reader can tell apart
+ROC_PANELS = (
+    ("Table II: ablations", ("bev_injection", "no_temporal_fusion", "no_qformer", "no_warp")),
+    ("Fig. 4: trained on noon", tuple(FIG4_SYSTEM_TITLES)),
+)
+
+
+def roc_panels(systems: Sequence[str]) -> list[tuple[str, list[str]]]:
+    """`[(title, systems)]`: a panel for each of `ROC_PANELS` that holds a system besides BEV injection, then
+    every other system in the first one; one untitled panel when no group was run."""
+    rest = list(systems)
+    panels = []
+    for title, members in ROC_PANELS:
+        chosen = [name for name in systems if name in members]
+        extra = [name for name in chosen if name != "bev_injection"]
+        if extra and len(chosen) > 1:
+            panels.append((title, chosen))
+            rest = [name for name in rest if name not in extra]
+    return [("headline systems", rest), *panels] if panels else [("", rest)]
+
+
 def plot_roc(results: Mapping[str, Any], path: str | Path) -> Path | None:
     """ROC curves of the scored systems on one task within one stratum (`results["roc"]`), each with the
     operating point of its own verdicts (a dot) and, for the LLMs, of the prior-adjusted ones (a cross): a curve
-    far above the diagonal with its dot in the lower-left corner ranks the cases and still answers "No"."""
+    far above the diagonal with its dot in the lower-left corner ranks the cases and still answers "No".
+    Table II's ablations and Fig. 4's noon-trained systems, where run, get panels of their own."""
     roc = results.get("roc") or {}
     curves = roc.get("curves") or {}
     if not curves:
         return None
     plt = _pyplot()
-    figure, axis = plt.subplots(figsize=(8.6, 4.4), dpi=120)
-    axis.plot([0, 1], [0, 1], color="0.6", linestyle=":", linewidth=1)
-    # a readout verdict takes its system's colour, dashed, so that each connector's two curves read as a pair
     systems = list(dict.fromkeys(name.removesuffix(READOUT_SUFFIX) for name in curves))
+    panels = roc_panels(systems)
+    figure, axes = plt.subplots(1, len(panels), figsize=(4.3 * len(panels), 5.6), dpi=120, squeeze=False)
+    # a readout verdict takes its system's colour, dashed, so that each connector's two curves read as a pair;
+    # a system keeps its colour in every panel
     colors = plt.get_cmap("tab20" if len(systems) > 10 else "tab10")
-    for name, curve in curves.items():
-        base = name.removesuffix(READOUT_SUFFIX)
-        color = colors(systems.index(base) % colors.N)
-        style = "--" if base != name else "-"
-        axis.plot(curve["fpr"], curve["tpr"], color=color, linewidth=1.4, linestyle=style,
-                  label=f"{system_title(name)} (AUC {100 * curve['auc']:.1f})")  # fmt: skip
-        axis.plot(*curve["point"], "o", color=color, markersize=6)
-        if "prior_adjusted_point" in curve:
-            axis.plot(*curve["prior_adjusted_point"], "x", color=color, markersize=7, markeredgewidth=2)
-    axis.set_xlabel("false-positive rate")
-    axis.set_ylabel("true-positive rate")
-    axis.set_xlim(0, 1)
-    axis.set_ylim(0, 1.01)
+    for axis, (title, members) in zip(axes[0], panels, strict=True):
+        axis.plot([0, 1], [0, 1], color="0.6", linestyle=":", linewidth=1)
+        for name, curve in curves.items():
+            base = name.removesuffix(READOUT_SUFFIX)
+            if base not in members:
+                continue
+            color = colors(systems.index(base) % colors.N)
+            style = "--" if base != name else "-"
+            axis.plot(curve["fpr"], curve["tpr"], color=color, linewidth=1.4, linestyle=style,
+                      label=f"{system_title(name)} (AUC {100 * curve['auc']:.1f})")  # fmt: skip
+            axis.plot(*curve["point"], "o", color=color, markersize=6)
+            if "prior_adjusted_point" in curve:
+                axis.plot(*curve["prior_adjusted_point"], "x", color=color, markersize=7, markeredgewidth=2)
+        axis.set_xlabel("false-positive rate")
+        axis.set_ylabel("true-positive rate")
+        axis.set_xlim(0, 1)
+        axis.set_ylim(0, 1.01)
+        axis.set_aspect("equal")
+        axis.grid(alpha=0.3)
+        if title:
+            axis.set_title(title, fontsize=9)
+        axis.legend(fontsize=6, loc="upper center", bbox_to_anchor=(0.5, -0.14), frameon=False)
     task = TASK_TITLES.get(roc.get("task", ""), roc.get("task", ""))
     stratum = str(roc.get("stratum", "")).replace("_", "-")
-    axis.set_title(f"{task}, {stratum} questions\no: its verdicts, x: prior-adjusted verdicts", fontsize=9)
-    axis.set_aspect("equal")
-    axis.grid(alpha=0.3)
-    axis.legend(fontsize=6.5, loc="center left", bbox_to_anchor=(1.02, 0.5))
+    figure.suptitle(f"{task}, {stratum} questions; o: its verdicts, x: prior-adjusted verdicts", fontsize=9)
     return _save(figure, path)
 
 
