@@ -298,6 +298,11 @@ def test_a_cache_deleted_after_its_runs_finished_is_not_rebuilt(experiment, tmp_
     for stage in ("pretrain_encoder", "encode"):
         assert commands[stage]["camera+lidar"] == results["commands"][stage]["camera+lidar"].replace(str(out), str(copy))
     assert commands["caches"]["camera+lidar"]["encoder"] == str(copy / "encoders" / "camera+lidar")
+    # nor recorded, nor made by this folder's encoder: said to be unknown, not invented
+    (copy / RESULTS_FILE).write_text(json.dumps(recorded))
+    shutil.rmtree(copy / "encoders" / "camera+lidar")
+    commands = run_experiments("smoke", copy, progress=False)["commands"]
+    assert commands["pretrain_encoder"]["camera+lidar"].startswith("(unknown: the cache ")
     # a run on that modality left to evaluate needs the cache again
     runner = ExperimentRunner(get_preset("smoke"), copy, progress=False)
     modality = "camera+lidar"

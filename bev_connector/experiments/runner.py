@@ -231,6 +231,11 @@ class ExperimentRunner:
                 if modality in previous.get("encode", {}):
                     for key in ("pretrain_encoder", "encode", "caches"):
                         self.commands[key][modality] = previous[key][modality]
+                elif not (encoder_dir / "config.json").is_file():  # another folder's encoder made it: unknown
+                    unknown = f"(unknown: the cache {folder} was deleted and no results.json records what made it)"
+                    self.commands["pretrain_encoder"][modality] = unknown
+                    self.commands["encode"][modality] = unknown
+                    self.commands["caches"][modality] = {"modality": modality}
                 else:  # an earlier invocation on other systems left it out: the commands are this folder's own
                     self.commands["pretrain_encoder"][modality] = command_line(
                         "python recipes/pretrain_encoder.py", argv
