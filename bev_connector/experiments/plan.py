@@ -31,6 +31,8 @@ MODALITY_OF_CACHE = {"camera+lidar": "camera+lidar", "camera": "camera", "lidar"
 HEAD_KINDS = ("lstm", "gru", "transformer", "collaborative_lstm")
 COLLABORATIVE_PREFIX = "collaborative_"
 FIG3_MODES = ("eval_mask", "train_per_count")
+# `helpers_<n>`: Fig. 3's connector trained and tested with n helpers (the `train_per_count` mode)
+TRAINED_HELPERS_PREFIX = "helpers_"
 # What the connectors and heads read: the frozen encoders' features, or the perception oracle of
 # `bev_connector.encoder.visible_ground_truth` (each agent's true class map of the objects its LiDAR hit), which
 # takes the encoder out of the comparison
@@ -424,7 +426,7 @@ def plan_runs(preset: ExperimentPreset) -> list[RunSpec]:
     if preset.fig3_mode == "train_per_count":
         runs += [
             RunSpec(
-                f"helpers_{k}", "camera+lidar", data={"num_helpers": k}, purpose="Fig. 3 (trained per count)"
+                f"{TRAINED_HELPERS_PREFIX}{k}", "camera+lidar", data={"num_helpers": k}, purpose="Fig. 3 (trained per count)"
             )
             for k in preset.helper_counts
         ]

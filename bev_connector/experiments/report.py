@@ -35,6 +35,7 @@ from ..eval.prior_adjustment import PRIOR_ADJUSTED
 from ..tasks import STRATA, TASKS
 from .paper_numbers import FIG4, TABLE1, TABLE1_SYSTEMS, TABLE2, TABLE2_COLUMNS, TABLE2_SYSTEMS
 from .paper_numbers import SYSTEM_TITLES as PAPER_SYSTEM_TITLES
+from .plan import TRAINED_HELPERS_PREFIX
 
 # the references' rows, in the order tables print them (see bev_connector.eval.references)
 REFERENCE_TITLES = {
@@ -62,8 +63,6 @@ FIG4_SYSTEM_TITLES = {
 SYSTEM_TITLES = {**PAPER_SYSTEM_TITLES, **EXTRA_SYSTEM_TITLES, **FIG4_SYSTEM_TITLES, **REFERENCE_TITLES}
 # `<system>_readout`: that connector's readout verdict, scored without its LLM
 READOUT_SUFFIX = "_readout"
-# `helpers_<n>`: Fig. 3's connector trained and tested with n helpers (plan.py, the `train_per_count` mode)
-TRAINED_HELPERS_PREFIX = "helpers_"
 STRATUM_ORDER = STRATA
 
 

@@ -237,10 +237,7 @@ class ExperimentRunner:
                     self.commands["encode"][modality] = unknown
                     self.commands["caches"][modality] = {"modality": modality}
                 else:  # an earlier invocation on other systems left it out: the commands are this folder's own
-                    self.commands["pretrain_encoder"][modality] = command_line(
-                        "python recipes/pretrain_encoder.py", argv
-                    )
-                    self.commands["encode"][modality] = self._encode_command(encoder_dir, name, modality)
+                    self._record_own_commands(modality, argv, encoder_dir, name)
                     self.commands["caches"][modality] = {"encoder": str(encoder_dir), "modality": modality}
                 continue
             else:
@@ -260,18 +257,19 @@ class ExperimentRunner:
                 k: info.get(k) for k in ("encoder", "modality", "rows", "shape")
             }
             if _same_path(info.get("encoder"), encoder_dir):
-                self.commands["pretrain_encoder"][modality] = command_line(
-                    "python recipes/pretrain_encoder.py", argv
-                )
-                self.commands["encode"][modality] = self._encode_command(encoder_dir, name, modality)
+                self._record_own_commands(modality, argv, encoder_dir, name)
             else:  # another run's encoder made the cache: this run's commands were not run, so none is recorded
                 reused = f"(not run: the cache {folder} of encoder {info.get('encoder')} was reused)"
                 self.commands["pretrain_encoder"][modality] = reused
                 self.commands["encode"][modality] = reused
         return caches
 
-    def _encode_command(self, encoder_dir: Path, name: str, modality: str) -> str:
-        return f"bev-connector encode {self.dataset_dir} --encoder {encoder_dir} --name {name} --modality {modality}"
+    def _record_own_commands(self, modality: str, argv: list[str], encoder_dir: Path, name: str) -> None:
+        """Record the commands by which this folder's own encoder made `modality`'s cache."""
+        self.commands["pretrain_encoder"][modality] = command_line("python recipes/pretrain_encoder.py", argv)
+        self.commands["encode"][modality] = (
+            f"bev-connector encode {self.dataset_dir} --encoder {encoder_dir} --name {name} --modality {modality}"
+        )
 
     def _finished_without(self, modality: str) -> bool:
         """Whether every planned run (and head) on `modality`'s features is trained and evaluated, so that its
@@ -633,10 +631,9 @@ class ExperimentRunner:
         """Paired episode-bootstrap differences of `PAIRED_COMPARISONS` (BEV injection against the ego-only LLM,
         itself with its helpers masked, the ego-only and the collaborative LSTM head, the paper's LM-loss
         recipe and Table II's ablations; the ego-only LLM against its one-modality twins (Table I); the
-        collaborative head against the ego-only one; the two connectors'
-        readout verdicts and their LLMs' prior-adjusted verdicts), on the same test questions (likelihood decoding unless the pair names
-        another): `{"A - B": paired_bootstrap(A, B)}`, plus one per stratum when
-        the questions carry strata."""
+        collaborative head against the ego-only one; the two connectors' readout verdicts and their LLMs'
+        prior-adjusted verdicts), on the same test questions (likelihood decoding unless the pair names another):
+        `{"A - B": paired_bootstrap(A, B)}`, plus one per stratum when the questions carry strata."""
         records = _record_sets(evaluations, heads)
         paired: dict[str, Any] = {}
         for a, b in PAIRED_COMPARISONS:
